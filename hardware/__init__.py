@@ -1,0 +1,1 @@
+"""The physical world and its description: primitives, tasks, cell, safety, sim."""

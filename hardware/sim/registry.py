@@ -1,0 +1,29 @@
+"""Build a simulated cell or its expert by task name."""
+
+from __future__ import annotations
+
+from hardware.sim.base import Expert, SimCell
+from hardware.tasks import get_task
+
+
+def make_cell(task_name: str, seed: int, **object_kwargs) -> SimCell:
+    """A fresh cell of ``task_name`` with a seeded random initial state."""
+    task = get_task(task_name)
+    if task.name == "granular":
+        from hardware.sim.granular import GranularPile as cls
+    elif task.name == "rope":
+        from hardware.sim.rope import Rope as cls
+    else:
+        from hardware.sim.cloth import TShirt as cls
+    return SimCell(task, cls.random(task, seed, **object_kwargs), seed)
+
+
+def make_expert(task_name: str) -> Expert:
+    task = get_task(task_name)
+    if task.name == "granular":
+        from hardware.sim.granular_expert import GranularExpert as cls
+    elif task.name == "rope":
+        from hardware.sim.rope_expert import RopeExpert as cls
+    else:
+        from hardware.sim.cloth_expert import TShirtExpert as cls
+    return cls(task)

@@ -1,0 +1,151 @@
+"""Task specifications: an object, a target, a primitive and the limits of a trial.
+
+A ``TaskSpec`` is the single place that says where actions may go (its workspace)
+and how a state is scored (its metric frame and disc radius), so the simulator,
+the experts, the policy's normalisation and the console all agree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hardware.errors import InvalidActionError
+from hardware.geometry import Box, Frame2D
+from hardware.primitives import Action, PrimitiveKind, PrimitiveParams
+from hardware.targets import circle_points, letter_t_points, tshirt_points
+
+# The default cell's table top: 1.6 m x 1.2 m at z = 0, centred on the world origin.
+TABLE = Box((-0.80, -0.60, 0.0), (0.80, 0.60, 0.0))
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything that is fixed about a task.
+
+    workspace: where both action points must lie (metres, world frame).
+    metric_frame: the 100 x 100 top-down grid that IoU and coverage use.
+    disc_radius: radius (m) of the disc each object point paints on that grid.
+    coverage: "overlap" = |state ∩ target| / |target| (shaping tasks);
+        "area" = |state| / |flat target| (cloth unfolding).
+    align: "none" = the target is fixed on the table; "centroid" = the target moves
+        with the object's centroid (the object may be shaped anywhere).
+    rotations: extra target rotations (radians) tried by rotation-tolerant metrics.
+    success_metric / success_threshold: the trial ends successfully once reached.
+    voxel_size: de-duplication voxel of the policy's input cloud (m).
+    xy_scale: the policy divides re-centred xy by this (m), so inputs are about unit size.
+    """
+
+    name: str
+    primitive: PrimitiveKind
+    params: PrimitiveParams
+    workspace: Box
+    metric_frame: Frame2D
+    disc_radius: float
+    coverage: str
+    align: str
+    max_steps: int
+    success_metric: str
+    success_threshold: float
+    voxel_size: float
+    xy_scale: float
+    target_fn: Callable[[], np.ndarray] = field(repr=False, compare=False, default=lambda: np.zeros((0, 3)))
+    rotations: tuple[float, ...] = (0.0,)
+    description: str = ""
+
+    def target_points(self) -> np.ndarray:
+        """The canonical target as points (M, 3) float32 on the table."""
+        return self.target_fn()
+
+    def validate_action(self, action: Action) -> Action:
+        """Return ``action`` if it belongs to this task; raise a ``ValueError`` naming what is wrong."""
+        if action.primitive is not self.primitive:
+            raise InvalidActionError(
+                f"task '{self.name}' uses primitive '{self.primitive.value}', got '{action.primitive.value}'"
+            )
+        lo, hi = np.asarray(self.workspace.lo), np.asarray(self.workspace.hi)
+        for i, role in enumerate(self.primitive.roles):
+            p = action.points[i]
+            for j, axis in enumerate("xyz"):
+                if not (lo[j] - 1e-6 <= p[j] <= hi[j] + 1e-6):
+                    where = "off the table" if axis != "z" else "outside the workspace height"
+                    raise InvalidActionError(
+                        f"action point '{role}' {axis}={p[j]:+.3f} m is {where}: "
+                        f"task '{self.name}' allows {axis} in [{lo[j]:+.3f}, {hi[j]:+.3f}] m"
+                    )
+        return action
+
+    def make_action(self, points) -> Action:
+        """Build and validate an action of this task's primitive from two points (2, 3)."""
+        return self.validate_action(Action(self.primitive, np.asarray(points), self.params))
+
+    def clip_to_workspace(self, points: np.ndarray) -> np.ndarray:
+        return self.workspace.clip(np.asarray(points, dtype=np.float64)).astype(np.float32)
+
+
+GRANULAR = TaskSpec(
+    name="granular",
+    primitive=PrimitiveKind.SWEEP,
+    params=PrimitiveParams(board_width=0.10, contact_height=0.004, approach_height=0.10),
+    workspace=Box((-0.35, -0.35, -0.02), (0.35, 0.35, 0.15)),
+    metric_frame=Frame2D((0.0, 0.0), 0.70),
+    disc_radius=0.006,
+    coverage="overlap",
+    align="none",
+    max_steps=15,
+    success_metric="iou",
+    success_threshold=0.70,
+    voxel_size=0.006,
+    xy_scale=0.35,
+    target_fn=lambda: letter_t_points(2000, seed=0),
+    description="sweep a disordered pile of nuts into the letter T",
+)
+
+ROPE = TaskSpec(
+    name="rope",
+    primitive=PrimitiveKind.PICK_PLACE,
+    params=PrimitiveParams(contact_height=0.01, lift_height=0.10, approach_height=0.10),
+    workspace=Box((-0.40, -0.40, -0.02), (0.40, 0.40, 0.15)),
+    metric_frame=Frame2D((0.0, 0.0), 0.80),
+    disc_radius=0.012,
+    coverage="overlap",
+    align="centroid",
+    max_steps=20,
+    success_metric="iou",
+    success_threshold=0.75,
+    voxel_size=0.0035,
+    xy_scale=0.40,
+    target_fn=lambda: circle_points(600),
+    description="shape a looped rope into a circle",
+)
+
+TSHIRT = TaskSpec(
+    name="tshirt",
+    primitive=PrimitiveKind.FLING,
+    params=PrimitiveParams(lift_height=0.55, max_grasp_distance=0.70, fling_distance=0.30, lay_distance=0.25),
+    workspace=Box((-0.50, -0.45, -0.02), (0.50, 0.45, 0.30)),
+    metric_frame=Frame2D((0.0, 0.0), 1.0),
+    disc_radius=0.02,
+    coverage="area",
+    align="centroid",
+    max_steps=10,
+    success_metric="coverage",
+    success_threshold=0.90,
+    voxel_size=0.0035,
+    xy_scale=0.50,
+    target_fn=lambda: tshirt_points(3000, seed=0),
+    rotations=tuple(np.deg2rad(a) for a in (0, 90, 180, 270)),
+    description="unfold a crumpled T-shirt flat",
+)
+
+TASKS: dict[str, TaskSpec] = {t.name: t for t in (GRANULAR, ROPE, TSHIRT)}
+
+
+def get_task(name: str) -> TaskSpec:
+    """The task called ``name``; a clear error lists the known ones."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
