@@ -8,14 +8,14 @@ policy; their roles are named so that records and the console can label them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 from hardware.errors import InvalidActionError
 
 
-class PrimitiveKind(str, Enum):
+class PrimitiveKind(StrEnum):
     """The three primitives of the method; values are stable identifiers on disk."""
 
     SWEEP = "sweep"

@@ -1,0 +1,25 @@
+# The two commands of the README. Each bootstraps .venv first (scripts/bootstrap.sh).
+SHELL := /bin/bash
+PY := .venv/bin/python
+export PYTHONDONTWRITEBYTECODE := 1
+
+.PHONY: demo test lint bench venv clean
+
+venv:
+	@bash scripts/bootstrap.sh
+
+demo: venv
+	@$(PY) -m console.cli demo
+
+test: venv
+	@$(PY) -m ruff check --quiet .
+	@$(PY) -m pytest -q 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
+
+lint: venv
+	@$(PY) -m ruff check .
+
+bench: venv
+	@$(PY) -m console.cli bench sim
+
+clean:
+	rm -rf .venv build *.egg-info

@@ -1,0 +1,51 @@
+"""The ``deformpam`` command line: one entry point, one subcommand per job.
+
+Each subcommand lives in its own module and registers itself here; ``--help`` on
+any of them explains what it does and what it writes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from console import cmd_bench, cmd_demo, cmd_sim
+
+COMMANDS = (cmd_demo, cmd_sim, cmd_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="deformpam",
+        description=(
+            "Operator console for learning long-horizon deformable-object manipulation "
+            "(DeformPAM: supervised diffusion policy + preference-based action alignment). "
+            "Runs on a simulated cell by default: no robot and no GPU needed."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run 'deformpam COMMAND --help' for the options of each command.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for mod in COMMANDS:
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except ValueError as exc:  # bad input: say what is wrong, no traceback
+        print(f"deformpam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Create or refresh .venv so that `make demo` and `make test` work on a fresh Debian machine.
+# The install is skipped when .venv/.stamp holds the hash of pyproject.toml already.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3}
+VENV=.venv
+STAMP="$VENV/.stamp"
+want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+
+# open3d's binary needs libusb-1.0 from the system (ImportError: libusb-1.0.so.0 otherwise).
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "bootstrap: installing libusb-1.0-0 (needed by open3d)"
+    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
+  else
+    echo "bootstrap: WARNING libusb-1.0-0 is missing and I cannot apt-get it (not root); 'import open3d' will fail." >&2
+    echo "bootstrap:         install it with: sudo apt-get install libusb-1.0-0" >&2
+  fi
+fi
+
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x "$VENV/bin/python" ]; then
+  exit 0
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "bootstrap: creating $VENV with $($PYTHON --version)"
+  "$PYTHON" -m venv "$VENV"
+fi
+echo "bootstrap: installing deformpam and its dependencies into $VENV (first time: about 2 minutes)"
+log="$VENV/pip-install.log"
+if ! "$VENV/bin/pip" install --disable-pip-version-check -e '.[test]' >"$log" 2>&1; then
+  grep -v 'is ignored: it is neither a file nor a directory' "$log" | tail -30 >&2
+  echo "bootstrap: pip install failed; full log in $log" >&2
+  exit 1
+fi
+echo "$want" > "$STAMP"
+echo "bootstrap: done"
