@@ -1,1 +1,78 @@
-"""sessions layer (see docs/ARCHITECTURE.md)."""
+"""sessions layer: what happened at the cell and what it teaches (see docs/ARCHITECTURE.md, "Sessions").
+
+The public API is re-exported here; the modules behind it are implementation detail.
+
+    store = open_store()                      # --sessions DIR / $DEFORMPAM_SESSIONS / ./data/sessions
+    info = store.create_session("rope", "ranking", operator="alice")
+    store.start_trial(info.id, seed=3)
+    store.record_step(info.id, StepRecord(trial=0, index=0, observation=..., decision=Decision.selected(2), ...))
+    data = build_preference_dataset(store, Selection(task="rope"))
+"""
+
+from sessions.datasets import (
+    PreferenceDataset,
+    PreferenceState,
+    Selection,
+    SLDataset,
+    SLState,
+    build_preference_dataset,
+    build_sl_dataset,
+    split_trials,
+)
+from sessions.errors import (
+    BlobError,
+    CorruptBlobError,
+    CorruptRecordError,
+    DuplicateError,
+    ExportFormatError,
+    InvalidRecordError,
+    MissingBlobError,
+    SchemaVersionError,
+    SessionStoreError,
+    StoreCorruptError,
+    StoreNotFoundError,
+    UnknownSessionError,
+)
+from sessions.portable import ExportReport, ImportReport, export_session, import_session
+from sessions.records import (
+    AnnotationKind,
+    AnnotationRevision,
+    Decision,
+    DecisionKind,
+    Event,
+    ExecutionRecord,
+    Observation,
+    ResumePoint,
+    SafetyRecord,
+    SessionInfo,
+    SessionMode,
+    Stage1Annotation,
+    StepKey,
+    StepProblem,
+    StepRecord,
+    StoredStep,
+    TrialInfo,
+    TrialOutcome,
+)
+from sessions.store import (
+    DEFAULT_ROOT,
+    ENV_VAR,
+    SCHEMA_VERSION,
+    SessionStore,
+    SQLiteSessionStore,
+    default_root,
+    file_sha256,
+    open_store,
+)
+
+__all__ = [
+    "DEFAULT_ROOT", "ENV_VAR", "SCHEMA_VERSION",
+    "AnnotationKind", "AnnotationRevision", "BlobError", "CorruptBlobError", "CorruptRecordError", "Decision",
+    "DecisionKind", "DuplicateError", "Event", "ExecutionRecord", "ExportFormatError", "ExportReport", "ImportReport",
+    "InvalidRecordError", "MissingBlobError", "Observation", "PreferenceDataset", "PreferenceState", "ResumePoint",
+    "SafetyRecord", "SchemaVersionError", "Selection", "SessionInfo", "SessionMode", "SessionStore", "SessionStoreError",
+    "SLDataset", "SLState", "SQLiteSessionStore", "Stage1Annotation", "StepKey", "StepProblem", "StepRecord",
+    "StoreCorruptError", "StoreNotFoundError", "StoredStep", "TrialInfo", "TrialOutcome", "UnknownSessionError",
+    "build_preference_dataset", "build_sl_dataset", "default_root", "export_session", "file_sha256", "import_session", "open_store",
+    "split_trials",
+]

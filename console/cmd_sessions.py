@@ -1,0 +1,253 @@
+"""``deformpam sessions``: browse, summarise, export and import recorded sessions."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from datetime import datetime
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from sessions import (
+    ENV_VAR,
+    StoreNotFoundError,
+    default_root,
+    export_session,
+    import_session,
+    open_store,
+)
+from sessions.summary import SessionSummary, stats, summarize
+
+
+def _add_root(p: argparse.ArgumentParser, default) -> None:
+    p.add_argument("--sessions", dest="sessions_root", metavar="DIR", type=Path, default=default,
+                   help=f"sessions root (default: ${ENV_VAR}, else ./data/sessions)")
+
+
+def _date(text: str) -> datetime:
+    try:
+        return datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a date/time (use YYYY-MM-DD or YYYY-MM-DDTHH:MM): {text!r}") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sessions",
+        help="list, show, summarise, export and import recorded sessions",
+        description=(
+            "Recorded sessions: every observation, candidate, decision, annotation, safety verdict and "
+            "result of the cell, in a SQLite store with one .npz file per observation."
+        ),
+    )
+    _add_root(p, None)
+    ssub = p.add_subparsers(dest="sessions_cmd", metavar="SUBCOMMAND")
+    s = ssub.add_parser("list", help="one line per session", description="List sessions, oldest first.")
+    s.add_argument("--task", help="only this task's sessions")
+    s.add_argument("--operator", help="only this operator's sessions")
+    s.add_argument("--since", type=_date, help="created at or after this date (local time)")
+    s.add_argument("--until", type=_date, help="created before this date (local time)")
+    s.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
+    s.set_defaults(func=cmd_list)
+    s = ssub.add_parser("show", help="one session: trials, metrics, decisions, annotation coverage, steps",
+                        description="Show one session. ID may be any unique prefix of a session id.")
+    s.add_argument("id", metavar="ID")
+    s.add_argument("--trial", type=int, help="only this trial's steps")
+    s.add_argument("--check-blobs", action="store_true", help="also read every observation file and report unreadable ones")
+    s.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    s.set_defaults(func=cmd_show)
+    s = ssub.add_parser("stats", help="totals per task: sessions, trials, steps, decisions, annotation coverage",
+                        description="Totals per task over the store (or one task / operator).")
+    s.add_argument("--task", help="only this task")
+    s.add_argument("--operator", help="only this operator's sessions")
+    s.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    s.set_defaults(func=cmd_stats)
+    s = ssub.add_parser("export", help="write a session to a portable folder (npz per state + manifest.jsonl)",
+                        description="Export one session to DIR (new or empty); DIR/README.md documents the format.")
+    s.add_argument("id", metavar="ID")
+    s.add_argument("dir", metavar="DIR", type=Path)
+    s.add_argument("--json", action="store_true", help="print what was written as JSON")
+    s.set_defaults(func=cmd_export)
+    s = ssub.add_parser("import", help="add an exported session folder to the store (idempotent)",
+                        description="Import an export folder. Importing it again adds nothing; conflicting content is refused.")
+    s.add_argument("dir", metavar="DIR", type=Path)
+    s.add_argument("--json", action="store_true", help="print what was added as JSON")
+    s.set_defaults(func=cmd_import)
+    for name in ("list", "show", "stats", "export", "import"):
+        _add_root(ssub.choices[name], argparse.SUPPRESS)  # --sessions also accepted after the subcommand
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def _when(t: float | None) -> str:
+    return "-" if t is None else time.strftime("%Y-%m-%d %H:%M", time.localtime(t))
+
+
+def _m(d: dict | None, name: str, scale: float = 1.0) -> str:
+    if not d or d.get(name) is None:
+        return "-"
+    return f"{d[name] * scale:.3f}" if scale == 1.0 else f"{d[name] * scale:.2f}"
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    root = default_root(args.sessions_root)
+    try:
+        store = open_store(root, create=False)
+    except StoreNotFoundError:
+        if args.json:
+            print("[]")
+        else:
+            Console().print(f"no sessions under {root}")
+        return 0
+    with store:
+        infos = store.list_sessions(task=args.task, operator=args.operator, since=args.since, until=args.until)
+        rows = []
+        for info in infos:
+            s = summarize(store, info.id)
+            rows.append((info, s))
+    if args.json:
+        print(json.dumps([{"id": i.id, "task": i.task, "mode": i.mode.value, "operator": i.operator,
+                           "created": i.created, "trials": len(s.trials), "steps": s.steps} for i, s in rows]))
+        return 0
+    t = Table(title=f"sessions in {root}")
+    t.add_column("id", no_wrap=True)
+    for c in ("task", "mode", "operator"):
+        t.add_column(c)
+    t.add_column("created", no_wrap=True)
+    for c in ("trials", "steps", "a0", "ranked"):
+        t.add_column(c, justify="right")
+    for i, s in rows:
+        t.add_row(i.id, i.task, i.mode.value, i.operator, _when(i.created), str(len(s.trials)), str(s.steps),
+                  str(s.coverage.with_a0), str(s.coverage.with_ranking))
+    Console().print(t)
+    return 0
+
+
+def _step_json(st) -> dict:
+    r = st.record
+    chosen = r.decision.candidate
+    return {
+        "trial": st.key.trial, "index": st.key.index, "decision": r.decision.kind.value, "candidate": chosen,
+        "n_candidates": len(r.candidates),
+        "reward": None if r.rewards is None or chosen is None else r.rewards[chosen],
+        "safety": [s.ok for s in r.safety], "executed_ok": None if r.execution is None else r.execution.ok,
+        "metrics_after": None if r.metrics_after is None else {k: (v if v == v else None) for k, v in r.metrics_after.to_dict().items()},
+        "stage1_revision": st.stage1_revision, "ranking_revision": st.ranking_revision,
+        "has_a0": r.stage1 is not None and r.stage1.a0 is not None,
+        "n_auxiliary": 0 if r.stage1 is None else len(r.stage1.auxiliary),
+        "ranked": None if r.ranking is None else len(r.ranking.ranking),
+    }
+
+
+def _print_summary(console: Console, s: SessionSummary) -> None:
+    i = s.info
+    console.print(f"[bold]{i.id}[/bold]  task {i.task}  mode {i.mode.value}  operator {i.operator}  created {_when(i.created)}")
+    console.print(f"code {i.code_version}  cell {i.cell_hash or '-'}  policy "
+                  + (", ".join(f"{k}={v}" for k, v in i.policy.items()) or "-"))
+    t = Table(title="trials")
+    for c in ("trial", "seed", "steps", "outcome", "IoU start", "IoU end", "coverage end", "EMD end (cm)"):
+        t.add_column(c, justify="right")
+    for tr in s.trials:
+        t.add_row(str(tr.index), "-" if tr.seed is None else str(tr.seed), str(tr.steps), tr.outcome or "open",
+                  _m(tr.initial, "iou"), _m(tr.final, "iou"), _m(tr.final, "coverage"), _m(tr.final, "emd", 100.0))
+    console.print(t)
+    d = Table(title="decisions")
+    for k in s.decisions:
+        d.add_column(k, justify="right")
+    d.add_row(*(str(v) for v in s.decisions.values()))
+    console.print(d)
+    c = s.coverage
+    a = Table(title="annotation coverage (states with ...)")
+    for col in ("states", "a0", "auxiliary", "aux actions", "ranking"):
+        a.add_column(col, justify="right")
+    a.add_row(*(str(v) for v in c.as_tuple()))
+    console.print(a)
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    with open_store(args.sessions_root, create=False) as store:
+        sid = store.resolve_session_id(args.id)
+        s = summarize(store, sid, check_blobs=args.check_blobs)
+        steps = list(store.steps(sid, trial=args.trial, problems=[]))
+    if args.json:
+        print(json.dumps({**s.to_json(), "step_records": [_step_json(st) for st in steps]}))
+        return 1 if s.problems else 0
+    console = Console()
+    _print_summary(console, s)
+    t = Table(title="steps" if args.trial is None else f"steps of trial {args.trial}")
+    for c in ("trial", "step", "decision", "N", "reward", "safe", "exec", "IoU", "cov", "EMD cm", "a0", "aux", "rank"):
+        t.add_column(c, justify="right", no_wrap=True)
+    for st in steps:
+        j = _step_json(st)
+        m = j["metrics_after"]
+        safety = "".join("✓" if ok else "✗" for ok in j["safety"]) or "-"
+        t.add_row(str(j["trial"]), str(j["index"]), st.record.decision.describe(), str(j["n_candidates"]),
+                  "-" if j["reward"] is None else f"{j['reward']:+.3f}", safety,
+                  "-" if j["executed_ok"] is None else ("ok" if j["executed_ok"] else "fail"),
+                  _m(m, "iou"), _m(m, "coverage"), _m(m, "emd", 100.0), "✓" if j["has_a0"] else "-",
+                  str(j["n_auxiliary"]), "-" if j["ranked"] is None else str(j["ranked"]))
+    console.print(t)
+    for p in s.problems:
+        console.print(f"[red]unreadable:[/red] {p}")
+    return 1 if s.problems else 0
+
+
+def cmd_stats(args: argparse.Namespace) -> int:
+    root = default_root(args.sessions_root)
+    try:
+        store = open_store(root, create=False)
+    except StoreNotFoundError:
+        result = []
+    else:
+        with store:
+            result = stats(store, task=args.task, operator=args.operator)
+    if args.json:
+        print(json.dumps([r.to_json() for r in result]))
+        return 0
+    console = Console()
+    t = Table(title=f"sessions in {root}, per task: counts and annotation coverage (states with ...)")
+    for c in ("task", "sessions", "trials", "successes", "steps", "a0", "auxiliary", "aux actions", "ranking"):
+        t.add_column(c, justify="right")
+    d = Table(title="decisions per task")
+    d.add_column("task", justify="right")
+    for r in result:
+        c = r.coverage
+        t.add_row(r.task, str(r.sessions), str(r.trials), str(r.successes), str(r.steps),
+                  str(c.with_a0), str(c.with_auxiliary), str(c.auxiliary_actions), str(c.with_ranking))
+    for k in (result[0].decisions if result else {}):
+        d.add_column(k, justify="right")
+    for r in result:
+        d.add_row(r.task, *(str(v) for v in r.decisions.values()))
+    console.print(t)
+    console.print(d)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    with open_store(args.sessions_root, create=False) as store:
+        rep = export_session(store, store.resolve_session_id(args.id), args.dir)
+    if args.json:
+        print(json.dumps({"session": rep.session_id, "dir": str(rep.directory), "trials": rep.trials,
+                          "steps": rep.steps, "annotations": rep.annotations, "events": rep.events}))
+    else:
+        Console().print(f"exported {rep.session_id}: {rep.trials} trials, {rep.steps} steps, "
+                        f"{rep.annotations} annotation revisions to {rep.directory} (see its README.md)")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    with open_store(args.sessions_root) as store:
+        rep = import_session(store, args.dir)
+    if args.json:
+        print(json.dumps({"session": rep.session_id, "created_session": rep.created_session,
+                          "trials_added": rep.trials_added, "steps_added": rep.steps_added,
+                          "annotations_added": rep.annotations_added, "events_added": rep.events_added,
+                          "unchanged": rep.unchanged}))
+    elif rep.unchanged:
+        Console().print(f"{rep.session_id} is already in the store: nothing to import")
+    else:
+        Console().print(f"imported {rep.session_id}: {rep.steps_added} steps, {rep.trials_added} trials, "
+                        f"{rep.annotations_added} annotation revisions")
+    return 0

@@ -1,0 +1,817 @@
+"""The session store: the ``SessionStore`` protocol and its SQLite + blob-file implementation.
+
+Layout under the root (default ``./data/sessions``, or ``$DEFORMPAM_SESSIONS``)::
+
+    sessions.db                         SQLite, WAL, foreign keys on: every record but the observations
+    blobs/<session>/tTTTT-sSSSS.npz     one observation per step (cloud, optionally the RGB-D frame)
+
+Crash safety: a step's blob is written to a temporary name, fsynced and renamed before the
+step's transaction commits (``synchronous=FULL``), so a killed process loses at most the step
+in flight and ``resume`` says where to continue. One writer per session at a time; any number
+of readers (WAL).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import secrets
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from datetime import datetime
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+from hardware.annotation import RankingAnnotation
+from hardware.primitives import Action, PrimitiveKind, PrimitiveParams
+from sessions import codec
+from sessions.blobs import atomic_write, ensure_dir, read_blob, sweep_temp_files
+from sessions.errors import (
+    BlobError,
+    CorruptBlobError,
+    CorruptRecordError,
+    DuplicateError,
+    InvalidRecordError,
+    SchemaVersionError,
+    StoreCorruptError,
+    StoreNotFoundError,
+    UnknownSessionError,
+)
+from sessions.records import (
+    AnnotationKind,
+    AnnotationRevision,
+    Event,
+    Observation,
+    ResumePoint,
+    SessionInfo,
+    SessionMode,
+    Stage1Annotation,
+    StepKey,
+    StepProblem,
+    StepRecord,
+    StoredStep,
+    TrialInfo,
+    TrialOutcome,
+    check_json_dict,
+    is_metrics,
+)
+
+SCHEMA_VERSION = 1
+DB_NAME = "sessions.db"
+ENV_VAR = "DEFORMPAM_SESSIONS"
+DEFAULT_ROOT = Path("data/sessions")
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE sessions (
+    id TEXT PRIMARY KEY,
+    task TEXT NOT NULL,
+    mode TEXT NOT NULL,
+    operator TEXT NOT NULL,
+    primitive TEXT NOT NULL,
+    params_json TEXT NOT NULL,
+    cell_hash TEXT,
+    policy_json TEXT NOT NULL,
+    code_version TEXT NOT NULL,
+    created REAL NOT NULL,
+    notes TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE trials (
+    session_id TEXT NOT NULL REFERENCES sessions(id),
+    idx INTEGER NOT NULL CHECK (idx >= 0),
+    seed INTEGER,
+    started REAL NOT NULL,
+    ended REAL,
+    outcome TEXT,
+    initial_metrics_json TEXT,
+    PRIMARY KEY (session_id, idx)
+);
+CREATE TABLE steps (
+    session_id TEXT NOT NULL,
+    trial INTEGER NOT NULL,
+    idx INTEGER NOT NULL CHECK (idx >= 0),
+    created REAL NOT NULL,
+    blob TEXT NOT NULL,
+    blob_sha256 TEXT NOT NULL,
+    n_points INTEGER NOT NULL,
+    has_frame INTEGER NOT NULL,
+    fields_json TEXT NOT NULL,
+    decision TEXT NOT NULL,
+    n_candidates INTEGER NOT NULL,
+    PRIMARY KEY (session_id, trial, idx),
+    FOREIGN KEY (session_id, trial) REFERENCES trials(session_id, idx)
+);
+CREATE TABLE annotations (
+    session_id TEXT NOT NULL,
+    trial INTEGER NOT NULL,
+    step INTEGER NOT NULL,
+    kind TEXT NOT NULL CHECK (kind IN ('stage1', 'ranking')),
+    revision INTEGER NOT NULL CHECK (revision >= 1),
+    created REAL NOT NULL,
+    author TEXT NOT NULL,
+    value_json TEXT NOT NULL,
+    PRIMARY KEY (session_id, trial, step, kind, revision),
+    FOREIGN KEY (session_id, trial, step) REFERENCES steps(session_id, trial, idx)
+);
+CREATE TABLE events (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    session_id TEXT NOT NULL REFERENCES sessions(id),
+    time REAL NOT NULL,
+    kind TEXT NOT NULL,
+    trial INTEGER,
+    step INTEGER,
+    payload_json TEXT NOT NULL
+);
+CREATE INDEX events_by_session ON events(session_id, id);
+"""
+_TABLES = {"meta", "sessions", "trials", "steps", "annotations", "events"}
+
+
+def default_root(explicit: str | os.PathLike | None = None) -> Path:
+    """The sessions root: ``explicit`` (``--sessions DIR``), else ``$DEFORMPAM_SESSIONS``, else ./data/sessions."""
+    if explicit is not None and str(explicit) != "":
+        return Path(explicit)
+    env = os.environ.get(ENV_VAR)
+    return Path(env) if env else DEFAULT_ROOT
+
+
+def code_version() -> str:
+    """The installed deformpam version, recorded with every session."""
+    try:
+        from importlib.metadata import version
+
+        return version("deformpam")
+    except Exception:  # not installed (a bare checkout)
+        return "unknown"
+
+
+_code_version = code_version
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file (the cell file a session ran with is recorded by this hash)."""
+    return codec.sha256(Path(path).read_bytes())
+
+
+def _to_timestamp(value: float | datetime | None) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, datetime):
+        return value.timestamp()  # naive datetimes are local time
+    return float(value)
+
+
+def check_session_id(session_id: str) -> str:
+    """Session ids name folders: letters, digits, '.', '_', '-' only."""
+    if not isinstance(session_id, str) or not _ID_RE.match(session_id):
+        raise InvalidRecordError(
+            f"session id must be 1-128 letters, digits, '.', '_' or '-' (not starting with a symbol), got {session_id!r}"
+        )
+    return session_id
+
+
+@runtime_checkable
+class SessionStore(Protocol):
+    """Where the console records and training reads. One writer per session, many readers."""
+
+    root: Path
+
+    def create_session(self, task, mode: SessionMode | str, operator: str, *, cell_hash: str | None = None,
+                       policy: dict[str, str] | None = None, code_version: str | None = None, notes: str = "",
+                       session_id: str | None = None, created: float | None = None,
+                       primitive: PrimitiveKind | None = None, params: PrimitiveParams | None = None) -> SessionInfo: ...
+    def get_session(self, session_id: str) -> SessionInfo: ...
+    def resolve_session_id(self, prefix: str) -> str: ...
+    def list_sessions(self, *, task: str | None = None, operator: str | None = None,
+                      since: float | datetime | None = None, until: float | datetime | None = None,
+                      session_ids: Sequence[str] | None = None) -> list[SessionInfo]: ...
+    def start_trial(self, session_id: str, *, seed: int | None = None, initial_metrics=None,
+                    started: float | None = None) -> TrialInfo: ...
+    def end_trial(self, session_id: str, trial: int, outcome: TrialOutcome | str,
+                  ended: float | None = None) -> TrialInfo: ...
+    def trials(self, session_id: str) -> list[TrialInfo]: ...
+    def record_step(self, session_id: str, step: StepRecord) -> StepKey: ...
+    def resume(self, session_id: str) -> ResumePoint: ...
+    def read_step(self, key: StepKey, load_observation: bool = True) -> StoredStep: ...
+    def load_observation(self, step: StoredStep) -> Observation: ...
+    def steps(self, session_id: str, trial: int | None = None, load_observation: bool = False,
+              problems: list[StepProblem] | None = None) -> Iterator[StoredStep]: ...
+    def annotate(self, key: StepKey, kind: AnnotationKind | str, value, author: str = "",
+                 created: float | None = None) -> AnnotationRevision: ...
+    def annotate_stage1(self, key: StepKey, value: Stage1Annotation | None, author: str = "") -> AnnotationRevision: ...
+    def annotate_ranking(self, key: StepKey, value: RankingAnnotation | None, author: str = "") -> AnnotationRevision: ...
+    def add_auxiliary(self, key: StepKey, actions: Sequence[Action], author: str = "") -> AnnotationRevision: ...
+    def annotation_history(self, key: StepKey, kind: AnnotationKind | str) -> tuple[AnnotationRevision, ...]: ...
+    def log_event(self, session_id: str, kind: str, payload: dict | None = None, *, trial: int | None = None,
+                  step: int | None = None, time: float | None = None) -> Event: ...
+    def events(self, session_id: str) -> list[Event]: ...
+    def verify(self, session_id: str) -> list[StepProblem]: ...
+    def close(self) -> None: ...
+
+
+class SQLiteSessionStore:
+    """The embedded default: SQLite for records, compressed .npz files for observations.
+
+    ``create=False`` refuses a root without a store (for commands that only read).
+    """
+
+    def __init__(self, root: str | os.PathLike | None = None, *, create: bool = True):
+        self.root = default_root(root)
+        self.db_path = self.root / DB_NAME
+        if not self.db_path.exists():
+            if not create:
+                raise StoreNotFoundError(f"no session store at {self.root} (no {DB_NAME}): nothing recorded there yet")
+            ensure_dir(self.root)
+        self._lock = threading.RLock()
+        self._sessions: dict[str, SessionInfo] = {}
+        self._conn = self._open()
+
+    # --- opening, schema ---------------------------------------------------------------------
+
+    def _corrupt(self, why: str) -> StoreCorruptError:
+        return StoreCorruptError(
+            f"{self.db_path} is not a readable deformpam session store ({why}). "
+            f"Move it aside and restore it from a backup or an export; nothing was changed."
+        )
+
+    def _open(self) -> sqlite3.Connection:
+        try:
+            conn = sqlite3.connect(self.db_path, isolation_level=None, check_same_thread=False, timeout=30)
+        except sqlite3.Error as exc:
+            raise self._corrupt(str(exc)) from None
+        try:
+            conn.execute("PRAGMA foreign_keys = ON")
+            conn.execute("PRAGMA journal_mode = WAL").fetchone()
+            conn.execute("PRAGMA synchronous = FULL")
+            check = conn.execute("PRAGMA quick_check").fetchone()[0]
+            if check != "ok":
+                raise self._corrupt(f"integrity check: {check}")
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if not tables:
+                tables = self._create_schema(conn)
+            if "meta" not in tables:
+                raise self._corrupt(f"a SQLite file without the store's tables; it has {sorted(tables)}")
+            row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            conn.close()
+            raise self._corrupt(str(exc)) from None
+        except StoreCorruptError:
+            conn.close()
+            raise
+        try:
+            version = int(row[0]) if row else None
+        except ValueError:
+            version = None
+        if version is None:
+            conn.close()
+            raise self._corrupt("no readable schema_version in its meta table")
+        if version > SCHEMA_VERSION:
+            conn.close()
+            raise SchemaVersionError(
+                f"{self.db_path} was written with session schema version {version}; this deformpam "
+                f"({code_version()}) reads up to version {SCHEMA_VERSION}. Upgrade deformpam to open it."
+            )
+        if version < 1:
+            conn.close()
+            raise SchemaVersionError(f"{self.db_path} has unknown session schema version {version}")
+        missing = _TABLES - tables
+        if missing:
+            conn.close()
+            raise self._corrupt(f"tables missing: {sorted(missing)}")
+        return conn
+
+    def _create_schema(self, conn: sqlite3.Connection) -> set[str]:
+        """Create the tables, unless another process did so first (checked under the write lock)."""
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if tables:
+                conn.execute("ROLLBACK")
+                return tables
+            for stmt in _SCHEMA.split(";"):
+                if stmt.strip():
+                    conn.execute(stmt)
+            conn.executemany(
+                "INSERT INTO meta (key, value) VALUES (?, ?)",
+                [("schema_version", str(SCHEMA_VERSION)), ("created", repr(time.time())), ("code_version", code_version())],
+            )
+            conn.execute("COMMIT")
+        except BaseException:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
+        return set(_TABLES) | {"sqlite_sequence"}
+
+    @property
+    def schema_version(self) -> int:
+        return int(self._query_one("SELECT value FROM meta WHERE key = 'schema_version'")[0])
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    def __enter__(self) -> SQLiteSessionStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._conn
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+            self._conn.execute("COMMIT")
+
+    def _query(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._lock:
+            return self._conn.execute(sql, args).fetchall()
+
+    def _query_one(self, sql: str, args: tuple = ()) -> tuple | None:
+        with self._lock:
+            return self._conn.execute(sql, args).fetchone()
+
+    @staticmethod
+    def _event(conn: sqlite3.Connection, sid: str, t: float, kind: str, payload: dict,
+               trial: int | None = None, step: int | None = None) -> int:
+        cur = conn.execute(
+            "INSERT INTO events (session_id, time, kind, trial, step, payload_json) VALUES (?, ?, ?, ?, ?, ?)",
+            (sid, t, kind, trial, step, codec.dumps(payload)),
+        )
+        return int(cur.lastrowid)
+
+    # --- sessions ------------------------------------------------------------------------------
+
+    def create_session(self, task, mode, operator, *, cell_hash=None, policy=None, code_version=None, notes="",
+                       session_id=None, created=None, primitive=None, params=None) -> SessionInfo:
+        """Start a session. ``task``: a task name or TaskSpec (its primitive and params are recorded)."""
+        from hardware.tasks import TaskSpec, get_task
+
+        if isinstance(task, TaskSpec):
+            spec = task
+        elif primitive is not None and params is not None:
+            spec = None  # e.g. an import of a task this version does not know
+        else:
+            spec = get_task(task)
+        task_name = spec.name if spec is not None else str(task)
+        prim = PrimitiveKind(primitive) if primitive is not None else spec.primitive
+        prm = params if params is not None else spec.params
+        try:
+            mode = SessionMode(mode)
+        except ValueError:
+            raise InvalidRecordError(f"mode must be one of {[m.value for m in SessionMode]}, got {mode!r}") from None
+        if not isinstance(operator, str) or not operator.strip():
+            raise InvalidRecordError(f"operator must be a non-empty name, got {operator!r}")
+        policy = dict(policy or {})
+        for k, v in policy.items():
+            if not isinstance(k, str) or not isinstance(v, str):
+                raise InvalidRecordError(f"policy identities map role names to strings, got {k!r}: {v!r}")
+        created = time.time() if created is None else float(created)
+        if session_id is None:
+            stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(created))
+            session_id = f"{stamp}-{re.sub(r'[^A-Za-z0-9]+', '', task_name) or 'task'}-{secrets.token_hex(3)}"
+        check_session_id(session_id)
+        info = SessionInfo(
+            id=session_id, task=task_name, mode=mode, operator=operator, primitive=prim, params=prm,
+            cell_hash=cell_hash, policy=policy, code_version=code_version or _code_version(),
+            created=created, notes=notes,
+        )
+        try:
+            with self._tx() as c:
+                c.execute(
+                    "INSERT INTO sessions (id, task, mode, operator, primitive, params_json, cell_hash, policy_json, "
+                    "code_version, created, notes) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (info.id, info.task, info.mode.value, info.operator, info.primitive.value,
+                     codec.dumps(codec.params_to_json(info.params)), info.cell_hash, codec.dumps(info.policy),
+                     info.code_version, info.created, info.notes),
+                )
+                self._event(c, info.id, created, "session_created",
+                            {"task": info.task, "mode": info.mode.value, "operator": info.operator})
+        except sqlite3.IntegrityError:
+            raise DuplicateError(f"a session with id {session_id!r} already exists in {self.root}") from None
+        ensure_dir(self._blob_dir(info.id))
+        self._sessions[info.id] = info
+        return info
+
+    def _session_from_row(self, row: tuple) -> SessionInfo:
+        sid = row[0]
+        try:
+            return SessionInfo(
+                id=sid, task=row[1], mode=SessionMode(row[2]), operator=row[3], primitive=PrimitiveKind(row[4]),
+                params=codec.params_from_json(json.loads(row[5])), cell_hash=row[6], policy=json.loads(row[7]),
+                code_version=row[8], created=float(row[9]), notes=row[10],
+            )
+        except (ValueError, TypeError, KeyError) as exc:
+            raise CorruptRecordError(f"session {sid}: its record does not decode ({exc})") from None
+
+    _SESSION_COLS = "id, task, mode, operator, primitive, params_json, cell_hash, policy_json, code_version, created, notes"
+
+    def get_session(self, session_id: str) -> SessionInfo:
+        if session_id in self._sessions:
+            return self._sessions[session_id]
+        row = self._query_one(f"SELECT {self._SESSION_COLS} FROM sessions WHERE id = ?", (session_id,))
+        if row is None:
+            raise UnknownSessionError(f"no session {session_id!r} in {self.root}")
+        info = self._session_from_row(row)
+        self._sessions[session_id] = info
+        return info
+
+    def resolve_session_id(self, prefix: str) -> str:
+        """The one session whose id is ``prefix`` or starts with it (so the CLI accepts short ids)."""
+        if self._query_one("SELECT 1 FROM sessions WHERE id = ?", (prefix,)):
+            return prefix
+        like = prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
+        rows = [r[0] for r in self._query("SELECT id FROM sessions WHERE id LIKE ? ESCAPE '\\' ORDER BY id", (like,))]
+        if not rows:
+            raise UnknownSessionError(f"no session {prefix!r} in {self.root}")
+        if len(rows) > 1:
+            raise UnknownSessionError(f"session id {prefix!r} is ambiguous: {', '.join(rows[:5])}{' ...' if len(rows) > 5 else ''}")
+        return rows[0]
+
+    def list_sessions(self, *, task=None, operator=None, since=None, until=None, session_ids=None) -> list[SessionInfo]:
+        """Sessions, oldest first; ``since`` inclusive, ``until`` exclusive (Unix seconds or datetimes)."""
+        where, args = [], []
+        if task is not None:
+            where.append("task = ?")
+            args.append(task)
+        if operator is not None:
+            where.append("operator = ?")
+            args.append(operator)
+        if since is not None:
+            where.append("created >= ?")
+            args.append(_to_timestamp(since))
+        if until is not None:
+            where.append("created < ?")
+            args.append(_to_timestamp(until))
+        if session_ids is not None:
+            ids = list(session_ids)
+            if not ids:
+                return []
+            where.append(f"id IN ({', '.join('?' * len(ids))})")
+            args += ids
+        sql = f"SELECT {self._SESSION_COLS} FROM sessions"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        return [self._session_from_row(r) for r in self._query(sql + " ORDER BY created, id", tuple(args))]
+
+    # --- trials -------------------------------------------------------------------------------
+
+    def _trial_from_row(self, sid: str, row: tuple) -> TrialInfo:
+        idx, seed, started, ended, outcome, m = row
+        try:
+            return TrialInfo(sid, int(idx), seed, float(started), ended, TrialOutcome(outcome) if outcome else None,
+                             codec.metrics_from_json(json.loads(m)) if m else None)
+        except (ValueError, TypeError, KeyError) as exc:
+            raise CorruptRecordError(f"session {sid} trial {idx}: its record does not decode ({exc})") from None
+
+    def _trial_row(self, c, sid: str, trial: int):
+        return c.execute(
+            "SELECT idx, seed, started, ended, outcome, initial_metrics_json FROM trials WHERE session_id = ? AND idx = ?",
+            (sid, trial),
+        ).fetchone()
+
+    def start_trial(self, session_id, *, seed=None, initial_metrics=None, started=None) -> TrialInfo:
+        """Open the next trial; the previous one must be ended first."""
+        self.get_session(session_id)
+        if initial_metrics is not None and not is_metrics(initial_metrics):
+            raise InvalidRecordError(f"initial_metrics must be a hardware.metrics.Metrics, got {type(initial_metrics).__name__}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise InvalidRecordError(f"trial seed must be an integer, got {seed!r}")
+        started = time.time() if started is None else float(started)
+        with self._tx() as c:
+            last = c.execute("SELECT idx, ended FROM trials WHERE session_id = ? ORDER BY idx DESC LIMIT 1",
+                             (session_id,)).fetchone()
+            if last is not None and last[1] is None:
+                raise InvalidRecordError(f"trial {last[0]} of session {session_id} is still open: end it before starting another")
+            idx = 0 if last is None else last[0] + 1
+            c.execute(
+                "INSERT INTO trials (session_id, idx, seed, started, initial_metrics_json) VALUES (?, ?, ?, ?, ?)",
+                (session_id, idx, seed, started,
+                 None if initial_metrics is None else codec.dumps(codec.metrics_to_json(initial_metrics))),
+            )
+            self._event(c, session_id, started, "trial_started", {"seed": seed}, trial=idx)
+        return TrialInfo(session_id, idx, seed, started, initial_metrics=initial_metrics)
+
+    def end_trial(self, session_id, trial, outcome, ended=None) -> TrialInfo:
+        try:
+            outcome = TrialOutcome(outcome)
+        except ValueError:
+            raise InvalidRecordError(f"outcome must be one of {[o.value for o in TrialOutcome]}, got {outcome!r}") from None
+        ended = time.time() if ended is None else float(ended)
+        with self._tx() as c:
+            row = self._trial_row(c, session_id, trial)
+            if row is None:
+                raise UnknownSessionError(f"session {session_id!r} has no trial {trial}")
+            if row[3] is not None:
+                raise DuplicateError(f"trial {trial} of session {session_id} already ended ({row[4]})")
+            c.execute("UPDATE trials SET ended = ?, outcome = ? WHERE session_id = ? AND idx = ?",
+                      (ended, outcome.value, session_id, trial))
+            self._event(c, session_id, ended, "trial_ended", {"outcome": outcome.value}, trial=trial)
+            row = self._trial_row(c, session_id, trial)
+        return self._trial_from_row(session_id, row)
+
+    def trials(self, session_id) -> list[TrialInfo]:
+        self.get_session(session_id)
+        rows = self._query(
+            "SELECT idx, seed, started, ended, outcome, initial_metrics_json FROM trials WHERE session_id = ? ORDER BY idx",
+            (session_id,),
+        )
+        return [self._trial_from_row(session_id, r) for r in rows]
+
+    # --- steps --------------------------------------------------------------------------------
+
+    def _blob_dir(self, sid: str) -> Path:
+        return self.root / "blobs" / sid
+
+    @staticmethod
+    def _blob_rel(sid: str, trial: int, index: int) -> str:
+        return f"blobs/{sid}/t{trial:04d}-s{index:04d}.npz"
+
+    def _check_primitive(self, info: SessionInfo, prim: PrimitiveKind | None, what: str) -> None:
+        if prim is not None and prim is not info.primitive:
+            raise InvalidRecordError(
+                f"{what} uses primitive '{prim.value}', but session {info.id} ({info.task}) uses '{info.primitive.value}'"
+            )
+
+    def record_step(self, session_id, step: StepRecord) -> StepKey:
+        """Store one step: blob first (temp, fsync, rename), then one transaction with its row and annotations.
+
+        Steps are recorded in order: index must be the trial's next one, and the trial must be open.
+        """
+        if not isinstance(step, StepRecord):
+            raise InvalidRecordError(f"record_step takes a StepRecord, got {type(step).__name__}")
+        if step.observation is None:
+            raise InvalidRecordError("a step is recorded with its observation (got observation=None)")
+        info = self.get_session(session_id)
+        self._check_primitive(info, step.primitive, f"step {step.index} of trial {step.trial}")
+        data = codec.npz_bytes(codec.observation_arrays(step.observation))
+        digest = codec.sha256(data)
+        created = time.time() if step.created is None else step.created
+        fields = codec.step_fields_to_json(step)
+        fields["created"] = created
+        rel = self._blob_rel(session_id, step.trial, step.index)
+        key = StepKey(session_id, step.trial, step.index)
+        with self._tx() as c:
+            row = self._trial_row(c, session_id, step.trial)
+            if row is None:
+                raise UnknownSessionError(f"session {session_id} has no trial {step.trial}: start it first")
+            if row[3] is not None:
+                raise InvalidRecordError(f"trial {step.trial} of session {session_id} has ended ({row[4]}); start a new trial")
+            n = c.execute("SELECT COUNT(*) FROM steps WHERE session_id = ? AND trial = ?", (session_id, step.trial)).fetchone()[0]
+            if step.index < n:
+                raise DuplicateError(f"{key} is already recorded (the trial has {n} steps)")
+            if step.index > n:
+                raise InvalidRecordError(f"{key} would leave a gap: the trial has {n} steps, the next index is {n}")
+            blob_path = self.root / rel
+            ensure_dir(blob_path.parent)
+            atomic_write(blob_path, data)
+            c.execute(
+                "INSERT INTO steps (session_id, trial, idx, created, blob, blob_sha256, n_points, has_frame, fields_json, "
+                "decision, n_candidates) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (session_id, step.trial, step.index, created, rel, digest, len(step.observation.cloud),
+                 int(step.observation.frame is not None), codec.dumps(fields), step.decision.kind.value,
+                 len(step.candidates)),
+            )
+            for kind, value in ((AnnotationKind.STAGE1, step.stage1), (AnnotationKind.RANKING, step.ranking)):
+                if value is not None:
+                    c.execute(
+                        "INSERT INTO annotations (session_id, trial, step, kind, revision, created, author, value_json) "
+                        "VALUES (?, ?, ?, ?, 1, ?, ?, ?)",
+                        (session_id, step.trial, step.index, kind.value, created, info.operator,
+                         codec.dumps(self._annotation_to_json(kind, value))),
+                    )
+        return key
+
+    def resume(self, session_id) -> ResumePoint:
+        """The next step to record: continue the open trial, or start the next one. Sweeps crash leftovers."""
+        self.get_session(session_id)
+        sweep_temp_files(self._blob_dir(session_id))
+        last = self._query_one("SELECT idx, ended FROM trials WHERE session_id = ? ORDER BY idx DESC LIMIT 1", (session_id,))
+        if last is None:
+            return ResumePoint(session_id, 0, 0, False)
+        if last[1] is not None:
+            return ResumePoint(session_id, last[0] + 1, 0, False)
+        n = self._query_one("SELECT COUNT(*) FROM steps WHERE session_id = ? AND trial = ?", (session_id, last[0]))[0]
+        return ResumePoint(session_id, last[0], n, True)
+
+    _STEP_COLS = "trial, idx, created, blob, blob_sha256, n_points, has_frame, fields_json"
+
+    def _latest_annotations(self, sid: str, trial: int | None = None, index: int | None = None) -> dict:
+        sql = "SELECT trial, step, kind, revision, value_json FROM annotations WHERE session_id = ?"
+        args: list = [sid]
+        if trial is not None:
+            sql += " AND trial = ?"
+            args.append(trial)
+        if index is not None:
+            sql += " AND step = ?"
+            args.append(index)
+        latest: dict = {}
+        for t, s, kind, rev, value in self._query(sql + " ORDER BY revision", tuple(args)):
+            latest[(t, s, kind)] = (rev, value)
+        return latest
+
+    def _decode_step(self, info: SessionInfo, row: tuple, latest: dict, load: bool,
+                     problems: list[StepProblem] | None) -> StoredStep:
+        trial, idx, created, blob, digest, n_points, has_frame, fields_json = row
+        key = StepKey(info.id, trial, idx)
+        p = info.params
+        try:
+            f = json.loads(fields_json)
+            s1 = latest.get((trial, idx, "stage1"))
+            rk = latest.get((trial, idx, "ranking"))
+            record = StepRecord(
+                trial=trial, index=idx, observation=None,
+                decision=codec.decision_from_json(f["decision"], p),
+                candidates=codec.actions_from_json(f["candidates"], p),
+                rewards=None if f["rewards"] is None else tuple(f["rewards"]),
+                scorer=f["scorer"],
+                stage1=codec.stage1_from_json(json.loads(s1[1]), p) if s1 else None,
+                ranking=codec.ranking_from_json(json.loads(rk[1]), p) if rk else None,
+                safety=codec.safety_from_json(f["safety"]),
+                execution=codec.execution_from_json(f["execution"]),
+                metrics_after=codec.metrics_from_json(f["metrics_after"]),
+                timings=f["timings"],
+                created=float(created),
+            )
+        except (ValueError, TypeError, KeyError, IndexError) as exc:
+            raise CorruptRecordError(f"{key}: its record does not decode ({type(exc).__name__}: {exc})", key) from None
+        stored = StoredStep(key, record, blob, digest, int(n_points), bool(has_frame),
+                            s1[0] if s1 else None, rk[0] if rk else None)
+        if not load:
+            return stored
+        try:
+            return dataclasses.replace(stored, record=_with_observation(record, self.load_observation(stored)))
+        except BlobError as exc:
+            if problems is None:
+                raise
+            problems.append(StepProblem(key, str(exc), str(self.root / blob)))
+            return dataclasses.replace(stored, problem=str(exc))
+
+    def load_observation(self, step: StoredStep) -> Observation:
+        """The observation of a step read without it; a missing or damaged blob raises an error naming the step."""
+        path = self.root / step.blob
+        arrays = read_blob(path, step.blob_sha256, step.key)
+        try:
+            return codec.observation_from_arrays(arrays)
+        except (ValueError, KeyError) as exc:
+            raise CorruptBlobError(f"{step.key}: observation blob holds invalid arrays ({exc}): {path}", step.key, path) from None
+
+    def read_step(self, key: StepKey, load_observation: bool = True) -> StoredStep:
+        """One step with its latest annotations; a missing or damaged blob raises an error naming the step."""
+        info = self.get_session(key.session_id)
+        row = self._query_one(f"SELECT {self._STEP_COLS} FROM steps WHERE session_id = ? AND trial = ? AND idx = ?",
+                              (key.session_id, key.trial, key.index))
+        if row is None:
+            raise UnknownSessionError(f"no step {key}")
+        return self._decode_step(info, row, self._latest_annotations(key.session_id, key.trial, key.index),
+                                 load_observation, None)
+
+    def steps(self, session_id, trial=None, load_observation=False, problems=None) -> Iterator[StoredStep]:
+        """The session's steps in order. With a ``problems`` list, unreadable steps are reported there
+        (a step whose blob is missing is still yielded, observation None, ``problem`` set) instead of raising."""
+        info = self.get_session(session_id)
+        sql = f"SELECT {self._STEP_COLS} FROM steps WHERE session_id = ?"
+        args: tuple = (session_id,)
+        if trial is not None:
+            sql += " AND trial = ?"
+            args += (trial,)
+        rows = self._query(sql + " ORDER BY trial, idx", args)
+        latest = self._latest_annotations(session_id, trial)
+
+        def gen() -> Iterator[StoredStep]:
+            for row in rows:
+                try:
+                    yield self._decode_step(info, row, latest, load_observation, problems)
+                except CorruptRecordError as exc:
+                    if problems is None:
+                        raise
+                    problems.append(StepProblem(exc.key, str(exc)))
+
+        return gen()
+
+    def verify(self, session_id) -> list[StepProblem]:
+        """Every step whose record or blob cannot be read (missing, damaged, sha mismatch)."""
+        problems: list[StepProblem] = []
+        for _ in self.steps(session_id, load_observation=True, problems=problems):
+            pass
+        return problems
+
+    # --- annotations ----------------------------------------------------------------------------
+
+    @staticmethod
+    def _annotation_to_json(kind: AnnotationKind, value) -> dict | None:
+        return codec.stage1_to_json(value) if kind is AnnotationKind.STAGE1 else codec.ranking_to_json(value)
+
+    def annotate(self, key, kind, value, author="", created=None) -> AnnotationRevision:
+        """Add a revision (the next number) of a step's annotation; ``value`` None retracts it."""
+        try:
+            kind = AnnotationKind(kind)
+        except ValueError:
+            raise InvalidRecordError(f"annotation kind must be one of {[k.value for k in AnnotationKind]}, got {kind!r}") from None
+        info = self.get_session(key.session_id)
+        if kind is AnnotationKind.STAGE1:
+            if value is not None and not isinstance(value, Stage1Annotation):
+                raise InvalidRecordError(f"a stage1 annotation is a Stage1Annotation, got {type(value).__name__}")
+            if value is not None and value.actions:
+                self._check_primitive(info, value.actions[0].primitive, f"stage-1 annotation of {key}")
+        else:
+            if value is not None and not isinstance(value, RankingAnnotation):
+                raise InvalidRecordError(f"a ranking annotation is a RankingAnnotation, got {type(value).__name__}")
+            if value is not None and value.a0 is not None:
+                self._check_primitive(info, value.a0.primitive, f"ranking a0 of {key}")
+        created = time.time() if created is None else float(created)
+        author = str(author or info.operator)
+        payload = codec.dumps(self._annotation_to_json(kind, value))
+        with self._tx() as c:
+            row = c.execute("SELECT n_candidates FROM steps WHERE session_id = ? AND trial = ? AND idx = ?",
+                            (key.session_id, key.trial, key.index)).fetchone()
+            if row is None:
+                raise UnknownSessionError(f"no step {key} to annotate")
+            if kind is AnnotationKind.RANKING and value is not None and value.n_candidates != row[0]:
+                raise InvalidRecordError(f"ranking judges {value.n_candidates} candidates, {key} has {row[0]}")
+            rev = c.execute(
+                "SELECT COALESCE(MAX(revision), 0) + 1 FROM annotations WHERE session_id = ? AND trial = ? AND step = ? AND kind = ?",
+                (key.session_id, key.trial, key.index, kind.value),
+            ).fetchone()[0]
+            c.execute(
+                "INSERT INTO annotations (session_id, trial, step, kind, revision, created, author, value_json) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (key.session_id, key.trial, key.index, kind.value, rev, created, author, payload),
+            )
+        return AnnotationRevision(key, kind, rev, created, author, value)
+
+    def annotate_stage1(self, key, value, author="") -> AnnotationRevision:
+        return self.annotate(key, AnnotationKind.STAGE1, value, author)
+
+    def annotate_ranking(self, key, value, author="") -> AnnotationRevision:
+        return self.annotate(key, AnnotationKind.RANKING, value, author)
+
+    def add_auxiliary(self, key, actions, author="") -> AnnotationRevision:
+        """A new stage-1 revision: the latest one (or none) with ``actions`` appended to its auxiliary actions."""
+        hist = self.annotation_history(key, AnnotationKind.STAGE1)
+        base = hist[-1].value if hist and hist[-1].value is not None else Stage1Annotation(None)
+        return self.annotate_stage1(key, Stage1Annotation(base.a0, base.auxiliary + tuple(actions)), author)
+
+    def annotation_history(self, key, kind) -> tuple[AnnotationRevision, ...]:
+        """Every revision of a step's annotation, oldest first (the last is what reading shows)."""
+        kind = AnnotationKind(kind)
+        info = self.get_session(key.session_id)
+        rows = self._query(
+            "SELECT revision, created, author, value_json FROM annotations WHERE session_id = ? AND trial = ? AND step = ? "
+            "AND kind = ? ORDER BY revision",
+            (key.session_id, key.trial, key.index, kind.value),
+        )
+        if not rows and not self._query_one("SELECT 1 FROM steps WHERE session_id = ? AND trial = ? AND idx = ?",
+                                            (key.session_id, key.trial, key.index)):
+            raise UnknownSessionError(f"no step {key}")
+        out = []
+        for rev, created, author, value in rows:
+            try:
+                d = json.loads(value)
+                v = codec.stage1_from_json(d, info.params) if kind is AnnotationKind.STAGE1 else codec.ranking_from_json(d, info.params)
+            except (ValueError, TypeError, KeyError) as exc:
+                raise CorruptRecordError(f"{key}: {kind.value} revision {rev} does not decode ({exc})", key) from None
+            out.append(AnnotationRevision(key, kind, int(rev), float(created), author, v))
+        return tuple(out)
+
+    # --- events ---------------------------------------------------------------------------------
+
+    def log_event(self, session_id, kind, payload=None, *, trial=None, step=None, time=None) -> Event:
+        """Append to the session's event log (mode changes, stops, faults, target captures, ...)."""
+        self.get_session(session_id)
+        if not isinstance(kind, str) or not kind:
+            raise InvalidRecordError(f"event kind must be a non-empty string, got {kind!r}")
+        payload = check_json_dict(payload or {}, f"payload of event {kind!r}")
+        t = _now() if time is None else float(time)
+        with self._tx() as c:
+            eid = self._event(c, session_id, t, kind, payload, trial, step)
+        return Event(session_id, eid, t, kind, trial, step, payload)
+
+    def events(self, session_id) -> list[Event]:
+        self.get_session(session_id)
+        rows = self._query("SELECT id, time, kind, trial, step, payload_json FROM events WHERE session_id = ? ORDER BY id",
+                           (session_id,))
+        return [Event(session_id, r[0], r[1], r[2], r[3], r[4], json.loads(r[5])) for r in rows]
+
+
+def _now() -> float:  # log_event's ``time`` parameter shadows the module inside it
+    return time.time()
+
+
+def _with_observation(record: StepRecord, obs) -> StepRecord:
+    return dataclasses.replace(record, observation=obs)
+
+
+def open_store(root: str | os.PathLike | None = None, *, create: bool = True) -> SQLiteSessionStore:
+    """The store at ``root`` (or ``$DEFORMPAM_SESSIONS``, or ./data/sessions)."""
+    return SQLiteSessionStore(root, create=create)
