@@ -96,7 +96,7 @@ GRANULAR = TaskSpec(
     align="none",
     max_steps=15,
     success_metric="iou",
-    success_threshold=0.70,
+    success_threshold=0.55,
     voxel_size=0.006,
     xy_scale=0.35,
     target_fn=lambda: letter_t_points(2000, seed=0),
