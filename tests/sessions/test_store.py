@@ -11,6 +11,7 @@ import pytest
 
 from hardware.metrics import Metrics
 from hardware.primitives import Action, PrimitiveKind
+from hardware.tasks import get_task
 from sessions import (
     DEFAULT_ROOT,
     CorruptBlobError,
@@ -56,7 +57,7 @@ def test_session_info_is_recorded(store, session):
     info = store.get_session(session.id)
     assert (info.task, info.mode.value, info.operator, info.primitive) == ("rope", "ranking", "alice", PrimitiveKind.PICK_PLACE)
     assert info.cell_hash == "ab" * 32 and info.policy == {"sl": "sha256:01"} and info.code_version
-    assert info.params.lift_height == pytest.approx(0.10)
+    assert info.params == get_task("rope").params
 
 
 def test_steps_are_recorded_in_order_without_gaps_or_duplicates(store, session):
