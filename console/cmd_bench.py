@@ -6,12 +6,15 @@ import argparse
 import json
 import platform
 import statistics
+from pathlib import Path
 
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from hardware.sim.rollout import time_primitives
-from hardware.tasks import TASKS
+from hardware.sim.rollout import run_expert, time_primitives
+from hardware.tasks import TASKS, get_task
+from hardware.topdown import padded_metric, save_metric_bands
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +28,67 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--task", action="append", choices=sorted(TASKS), help="only these tasks (repeatable)")
     s.add_argument("--json", action="store_true", help="print JSON only")
     s.set_defaults(func=bench_sim)
+    e = bsub.add_parser("expert", help="the scripted experts' metric curves from many seeded initial states",
+                        description="Runs each task's scripted expert from --seeds initial states for the task's "
+                                    "max steps; writes OUT/expert_<task>.png (mean ± std per step) and "
+                                    "OUT/expert.json, and prints the first and last step's levels.")
+    e.add_argument("--seeds", type=int, default=20, help="initial states per task (default 20)")
+    e.add_argument("--task", action="append", choices=sorted(TASKS), help="only these tasks (repeatable)")
+    e.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default runs/bench)")
+    e.add_argument("--json", action="store_true", help="print JSON only")
+    e.set_defaults(func=bench_expert)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def _summary(trials: list[list[dict[str, float]]], step: int) -> dict[str, dict[str, float]]:
+    out = {}
+    for name in ("iou", "coverage", "emd"):
+        col = padded_metric(trials, name)[:, step]
+        out[name] = {"mean": float(col.mean()), "std": float(col.std()), "min": float(col.min()),
+                     "max": float(col.max())}
+    return out
+
+
+def bench_expert(args: argparse.Namespace) -> int:
+    tasks = args.task or list(TASKS)
+    console = Console(stderr=args.json)
+    result: dict[str, dict] = {}
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, transient=args.json) as prog:
+        for name in tasks:
+            task = get_task(name)
+            bar = prog.add_task(f"expert {name}", total=args.seeds)
+            trials, successes = [], []
+            for seed in range(args.seeds):
+                ro = run_expert(name, seed, task.max_steps)
+                trials.append(ro.metrics)
+                successes.append(ro.success_step)
+                prog.advance(bar)
+            png = save_metric_bands(args.out / f"expert_{name}.png", {"expert": trials},
+                                    title=f"{name}: scripted expert, {args.seeds} seeds")
+            done = [s for s in successes if s is not None]
+            result[name] = {"seeds": args.seeds, "steps": task.max_steps, "initial": _summary(trials, 0),
+                            "final": _summary(trials, -1), "success_rate": len(done) / args.seeds,
+                            "median_success_step": statistics.median(done) if done else None,
+                            "curve_png": str(png),
+                            "mean_curve": {k: padded_metric(trials, k).mean(axis=0).round(4).tolist()
+                                           for k in ("iou", "coverage", "emd")}}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "expert.json").write_text(json.dumps(result, indent=2))
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    t = Table(title=f"scripted expert, {args.seeds} seeds per task (mean ± std)")
+    for c in ("task", "metric", "initial", "final", "success rate"):
+        t.add_column(c, justify="right")
+    for name, r in result.items():
+        for m in ("iou", "coverage", "emd"):
+            a, b = r["initial"][m], r["final"][m]
+            t.add_row(name, m, f"{a['mean']:.3f} ± {a['std']:.3f}", f"{b['mean']:.3f} ± {b['std']:.3f}",
+                      f"{r['success_rate']:.0%}" if m == "iou" else "")
+    console.print(t)
+    console.print(f"curves: {args.out}/expert_<task>.png   data: {args.out}/expert.json")
+    return 0
 
 
 def bench_sim(args: argparse.Namespace) -> int:

@@ -89,3 +89,36 @@ def save_metric_curves(path: str | Path, curves: dict[str, list[dict[str, float]
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def save_metric_bands(path: str | Path, runs: dict[str, list[list[dict[str, float]]]], title: str = "") -> Path:
+    """Mean ± one standard deviation per step over many trials, one band per label.
+
+    ``runs[label]`` is a list of trials, each a list of per-step metric dicts (step 0 = initial);
+    trials that ended early are held at their last value (a finished task stays finished).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2), dpi=100)
+    for ax, name in zip(axes, ("iou", "coverage", "emd"), strict=True):
+        for label, trials in runs.items():
+            arr = padded_metric(trials, name)
+            mean, std = arr.mean(axis=0), arr.std(axis=0)
+            xs = np.arange(arr.shape[1])
+            ax.plot(xs, mean, label=f"{label} (n={len(trials)})")
+            ax.fill_between(xs, mean - std, mean + std, alpha=0.2)
+        ax.set_xlabel("step")
+        ax.set_ylabel(name + (" (m)" if name == "emd" else ""))
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def padded_metric(trials: list[list[dict[str, float]]], name: str) -> np.ndarray:
+    """(trials, steps) array of one metric, each trial held at its last value to the longest length."""
+    n = max(len(t) for t in trials)
+    return np.array([[t[min(i, len(t) - 1)][name] for i in range(n)] for t in trials], dtype=float)
