@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     console = Console()
     tasks = [TASKS[n] for n in (args.task or TASKS)]
     summary = Table(title="demo: scripted expert on the simulated cell")
-    for c in ("task", "steps", "IoU start → end", "coverage start → end", "EMD cm start → end", "pictures"):
+    for c in ("task", "steps", "IoU", "coverage", "EMD (cm)", "success"):
         summary.add_column(c)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=console) as prog:
@@ -45,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
             a, b = ro.metrics[0], ro.metrics[-1]
             summary.add_row(task.name, str(len(ro.metrics) - 1), f"{a['iou']:.2f} → {b['iou']:.2f}",
                             f"{a['coverage']:.2f} → {b['coverage']:.2f}",
-                            f"{a['emd'] * 100:.1f} → {b['emd'] * 100:.1f}", f"{out}/")
+                            f"{a['emd'] * 100:.1f} → {b['emd'] * 100:.1f}",
+                            "yes" if ro.success_step is not None else "no")
     console.print(summary)
     console.print(f"Pictures: {args.out}/<task>/step_NNN.png (state over target) and curves.png per task.")
     return 0
