@@ -1,0 +1,121 @@
+"""Configuration of the stage-1 policy: network shape and diffusion schedule.
+
+Plain frozen dataclasses that round-trip through JSON, so a checkpoint carries
+exactly the configuration its weights were trained with and a mismatch can be
+named field by field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any
+
+from hardware.tasks import TaskSpec
+
+
+def _tuple_fields(cls) -> set[str]:
+    return {f.name for f in fields(cls) if str(f.type).startswith("tuple")}
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    """JSON-ready dict of a config dataclass (tuples become lists)."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}
+
+
+def from_dict(cls, data: dict[str, Any]):
+    """Build ``cls`` from ``data``; unknown keys are an error (they mean another code version)."""
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} does not have field(s) {unknown}")
+    tup = _tuple_fields(cls)
+    return cls(**{k: (tuple(v) if k in tup else v) for k, v in data.items()})
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Shape of the point-cloud encoder and the action denoiser.
+
+    n_points: points per normalised input cloud (after voxel de-duplication, padded/subsampled).
+    grid: dense voxel grid (x, y, z cells) of the 3-D residual U-Net; each must divide by
+        2 ** (len(unet_channels) - 1).
+    grid_lo / grid_hi: the grid's extent in normalised units (xy divided by the task's xy_scale).
+    unet_channels: channels per U-Net level, finest first.
+    point_dim: width of the per-point MLP that feeds the voxels.
+    n_tokens: point tokens chosen by farthest-point sampling for the Transformer.
+    d_model / n_heads: width and heads of the Transformer and the denoiser.
+    enc_layers / dec_layers: Transformer layers over point tokens / denoiser blocks.
+    ff_mult: MLP hidden width as a multiple of d_model.
+    fourier_bands: sin/cos octaves used to embed coordinates.
+    condition_on_centre: feed the cloud's world xy centre (scaled) to the denoiser; needed where the
+        target is fixed on the table (re-centring alone would hide where the object is).
+    """
+
+    n_points: int = 3000
+    grid: tuple[int, int, int] = (32, 32, 4)
+    grid_lo: tuple[float, float, float] = (-1.1, -1.1, -0.1)
+    grid_hi: tuple[float, float, float] = (1.1, 1.1, 0.7)
+    unet_channels: tuple[int, ...] = (8, 16, 32)
+    point_dim: int = 32
+    n_tokens: int = 256
+    d_model: int = 128
+    n_heads: int = 4
+    enc_layers: int = 2
+    dec_layers: int = 4
+    ff_mult: int = 2
+    fourier_bands: int = 6
+    condition_on_centre: bool = False
+
+    def __post_init__(self) -> None:
+        div = 2 ** (len(self.unet_channels) - 1)
+        for axis, g in zip("xyz", self.grid, strict=True):
+            if g % div:
+                raise ValueError(f"grid {axis}={g} must divide by {div} (2 ** (levels - 1) of the U-Net)")
+        if self.n_tokens > self.n_points:
+            raise ValueError(f"n_tokens={self.n_tokens} exceeds n_points={self.n_points}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model={self.d_model} must divide by n_heads={self.n_heads}")
+        if any(lo >= hi for lo, hi in zip(self.grid_lo, self.grid_hi, strict=True)):
+            raise ValueError(f"grid_lo {self.grid_lo} must be below grid_hi {self.grid_hi}")
+
+    @classmethod
+    def for_task(cls, task: TaskSpec, **overrides) -> ModelConfig:
+        """Defaults for ``task``: centre conditioning only where the target is fixed on the table."""
+        overrides.setdefault("condition_on_centre", task.align == "none")
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> ModelConfig:
+        """A very small network for tests and smoke runs (trains in seconds on a CPU)."""
+        base = dict(n_points=256, grid=(8, 8, 2), unet_channels=(8, 16), point_dim=16, n_tokens=32,
+                    d_model=32, n_heads=2, enc_layers=1, dec_layers=2, fourier_bands=4)
+        base.update(overrides)
+        return cls(**base)
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """The diffusion process over normalised action points.
+
+    train_steps: T of the forward process (method: 100).
+    beta_schedule: diffusers name; squared cosine as in the method.
+    clip_sample_range: predicted x0 is clamped to +/- this (normalised units) at every step;
+        2.0 covers the whole workspace from any cloud centre inside it for every task.
+    inference_steps: default DDIM steps (a measured speed/quality trade-off, docs/ARCHITECTURE.md).
+    eta: default DDIM eta (0 = deterministic given the initial noise).
+    timestep_spacing: diffusers' spacing; "trailing" starts sampling at t = T - 1.
+    """
+
+    train_steps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample_range: float = 2.0
+    inference_steps: int = 10
+    eta: float = 0.0
+    timestep_spacing: str = "trailing"
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.inference_steps <= self.train_steps:
+            raise ValueError(f"inference_steps={self.inference_steps} must be in 1..{self.train_steps}")
+        if self.eta < 0:
+            raise ValueError(f"eta must be >= 0, got {self.eta}")

@@ -1,0 +1,126 @@
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from policy.checkpoint import CheckpointError, load_policy
+from policy.config import ModelConfig
+from policy.model import DiffusionPolicy
+from policy.toy import toy_states
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    pol = DiffusionPolicy("rope", ModelConfig.tiny(), device="cpu", seed=5)
+    with torch.no_grad():
+        for p in pol.net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    pol.refresh_id()
+    d = tmp_path_factory.mktemp("ckpt")
+    mid = pol.save(d, training={"note": "test"})
+    return pol, d, mid
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    return toy_states("rope", 1, seed=4)[0].points
+
+
+def _copy(src, dst):
+    dst.mkdir()
+    for f in src.iterdir():
+        (dst / f.name).write_bytes(f.read_bytes())
+    return dst
+
+
+def test_round_trip_gives_identical_samples(saved, cloud, monkeypatch):
+    pol, d, mid = saved
+    # Loading must never unpickle.
+    def refuse(*a, **k):
+        raise AssertionError("unpickling during load")
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+    monkeypatch.setattr(torch, "load", refuse)
+    back = DiffusionPolicy.load(d, "rope", device="cpu")
+    assert back.model_id == mid == pol.model_id
+    a, b = pol.propose(cloud, 8, seed=7), back.propose(cloud, 8, seed=7)
+    np.testing.assert_array_equal(a.points, b.points)
+    assert a.model_id == b.model_id
+    assert back.checkpoint_meta["training"] == {"note": "test"}
+
+
+def test_checkpoint_files_and_fields(saved):
+    _, d, mid = saved
+    assert sorted(p.name for p in d.iterdir()) == ["model.safetensors", "policy.json"]
+    meta = json.loads((d / "policy.json").read_text())
+    for key in ("task", "primitive", "model", "diffusion", "normalization", "weights", "training", "code_version"):
+        assert key in meta
+    assert meta["model_id"] == mid
+    assert meta["normalization"] == {"voxel_size": 0.0035, "xy_scale": 0.4, "n_points": 256}
+
+
+def test_another_task_is_refused(saved):
+    _, d, _ = saved
+    with pytest.raises(CheckpointError, match="task 'rope', not 'tshirt'.*field 'task'"):
+        load_policy(d, task="tshirt")
+
+
+def test_another_shape_is_refused_naming_the_field(saved):
+    _, d, _ = saved
+    with pytest.raises(CheckpointError, match=r"field 'model\.d_model' is 32 in the checkpoint, expected 64"):
+        load_policy(d, task="rope", model=ModelConfig.tiny(d_model=64))
+
+
+def test_changed_normalisation_is_refused(saved, tmp_path):
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+    meta = json.loads((c / "policy.json").read_text())
+    meta["normalization"]["voxel_size"] = 0.006
+    (c / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=r"field 'normalization\.voxel_size'"):
+        load_policy(c, task="rope")
+
+
+def test_weights_that_do_not_fit_the_config_are_named(saved, tmp_path):
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+    other = DiffusionPolicy("rope", ModelConfig.tiny(d_model=64), device="cpu")
+    other.save(tmp_path / "o")
+    meta = json.loads((c / "policy.json").read_text())
+    meta["weights"] = json.loads((tmp_path / "o" / "policy.json").read_text())["weights"]
+    (c / "policy.json").write_text(json.dumps(meta))
+    (c / "model.safetensors").write_bytes((tmp_path / "o" / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="tensor '.*' has shape"):
+        load_policy(c)
+
+
+def test_truncated_weights_give_a_clear_error(saved, tmp_path):
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+    blob = (c / "model.safetensors").read_bytes()
+    (c / "model.safetensors").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_policy(c)
+
+
+def test_flipped_byte_is_detected(saved, tmp_path):
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+    blob = bytearray((c / "model.safetensors").read_bytes())
+    blob[-10] ^= 0xFF
+    (c / "model.safetensors").write_bytes(bytes(blob))
+    with pytest.raises(CheckpointError, match="corrupt: its sha256"):
+        load_policy(c)
+
+
+def test_corrupt_json_and_missing_folder(saved, tmp_path):
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+    text = (c / "policy.json").read_text()
+    (c / "policy.json").write_text(text[: len(text) // 3])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_policy(c)
+    with pytest.raises(CheckpointError, match="not a policy checkpoint"):
+        load_policy(tmp_path / "nowhere")
