@@ -37,7 +37,56 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default runs/bench)")
     e.add_argument("--json", action="store_true", help="print JSON only")
     e.set_defaults(func=bench_expert)
+    pol = bsub.add_parser("policy", help="propose latency (one pass vs N passes) and training throughput",
+                          description="Median latency of propose(cloud, N) on a 3000-point cloud in one pass "
+                                      "and as N single-candidate passes, and training states/s with all "
+                                      "auxiliary actions in one pass against a loop over them.")
+    pol.add_argument("--checkpoint", type=Path, default=None, help="a policy checkpoint (default: untrained default model)")
+    pol.add_argument("--task", default="tshirt", choices=sorted(TASKS), help="task of the untrained default model")
+    pol.add_argument("--n", type=int, default=8, help="candidates per proposal (default 8)")
+    pol.add_argument("--skip-train", action="store_true", help="only the propose figures")
+    pol.add_argument("--json", action="store_true", help="print JSON only")
+    pol.set_defaults(func=bench_policy)
+    saf = bsub.add_parser("safety", help="safety check, planned check and segmentation latency",
+                          description="Median ms to check one action whose straight move is safe (check_ms), "
+                                      "one that needs OMPL planning (check_planned_ms), and to segment one "
+                                      "FakeCamera frame (segment_ms).")
+    saf.add_argument("--repeats", type=int, default=10, help="samples per figure (default 10)")
+    saf.add_argument("--seed", type=int, default=0, help="seed of the sampled actions and frames")
+    saf.add_argument("--json", action="store_true", help="print JSON only")
+    saf.set_defaults(func=bench_safety)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def bench_safety(args: argparse.Namespace) -> int:
+    from hardware.bench import bench_safety as run_bench
+
+    _print_figures("safety benchmark (medians)", run_bench(repeats=args.repeats, seed=args.seed), args.json)
+    return 0
+
+
+def _print_figures(title: str, figures: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(figures))
+        return
+    t = Table(title=title)
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    for k, v in figures.items():
+        t.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
+    Console().print(t)
+
+
+def bench_policy(args: argparse.Namespace) -> int:
+    from policy import DiffusionPolicy
+    from policy.bench import bench_propose, bench_train
+
+    policy = DiffusionPolicy.load(args.checkpoint) if args.checkpoint else None
+    figures = bench_propose(policy, task=args.task, n=args.n)
+    if not args.skip_train:
+        figures |= bench_train()
+    _print_figures("policy benchmark (medians, side by side)", figures, args.json)
+    return 0
 
 
 def _summary(trials: list[list[dict[str, float]]], step: int) -> dict[str, dict[str, float]]:

@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage
 
 from hardware.cloud import CameraIntrinsics, RGBDFrame
-from hardware.errors import InvalidCloudError
+from hardware.errors import CameraNotConnectedError, InvalidCloudError
 from hardware.tasks import TABLE, TASKS
 
 # Pinhole intrinsics of a RealSense-class colour-aligned depth stream at VGA.
@@ -59,10 +59,6 @@ _PALETTE = (
     (235, 120, 30),
     (30, 160, 160),
 )
-
-
-class CameraNotConnectedError(RuntimeError):
-    """A capture was asked of a camera that is not connected."""
 
 
 @runtime_checkable

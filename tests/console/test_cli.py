@@ -12,11 +12,12 @@ def test_help_lists_every_command(capsys):
         main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for cmd in ("demo", "sim", "bench"):
+    for cmd in ("demo", "sim", "bench", "sessions", "train"):
         assert cmd in out
 
 
-@pytest.mark.parametrize("cmd", [["sim"], ["demo"], ["bench", "sim"]])
+@pytest.mark.parametrize("cmd", [["sim"], ["demo"], ["bench", "sim"], ["bench", "expert"], ["bench", "policy"],
+                                 ["bench", "safety"], ["train", "sl"]])
 def test_each_command_has_help(cmd, capsys):
     with pytest.raises(SystemExit) as exc:
         main([*cmd, "--help"])
@@ -64,3 +65,24 @@ def test_bench_sim_json_shape():
 
 def test_parser_has_entry_point_name():
     assert build_parser().prog == "deformpam"
+
+
+def test_train_sl_on_a_store_without_states_says_so(tmp_path, capsys):
+    from sessions import open_store
+
+    open_store(tmp_path).close()
+    rc = main(["train", "sl", "--task", "rope", "--data", str(tmp_path), "--out", str(tmp_path / "ck")])
+    assert rc == 2
+    assert "no annotated 'rope' states" in capsys.readouterr().err
+
+
+def test_train_sl_on_a_missing_store_is_a_clear_error(tmp_path, capsys):
+    rc = main(["train", "sl", "--task", "rope", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "ck")])
+    assert rc == 2
+    assert "nowhere" in capsys.readouterr().err
+
+
+def test_bench_safety_json(capsys):
+    assert main(["bench", "safety", "--repeats", "1", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"check_ms", "check_planned_ms", "segment_ms"} <= set(data)

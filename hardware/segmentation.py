@@ -1,0 +1,338 @@
+"""Object segmentation: an unsegmented RGB-D frame → the task's object as a world-frame cloud.
+
+``Open3DSegmenter`` (the default ``Segmenter``) works in five steps:
+
+1. back-project the valid depth pixels to world points and crop them to the task's
+   workspace (plus a margin smaller than the 3 cm the cell keeps clutter away from it);
+2. remove the table plane with RANSAC (falling back to the cell's known table top when
+   the fit is not the table), keeping in-plane points only if they have the object's
+   colour (a flat T-shirt lies within millimetres of the table);
+3. cluster what is left with DBSCAN on a voxel-downsampled copy, labels mapped back to
+   every point;
+4. choose the object by the task's ``ObjectPrior``: colour (an HSV box), size, height,
+   and whether it may come in several parts (a pile of nuts in heaps);
+5. drop outliers (3 sigma statistical removal, as in the method).
+
+It never guesses: an empty frame, nothing like the object, the object (partly) off the
+table or outside the workspace, or two objects give typed ``SegmentationError``s.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from hardware.cell import CellConfig, TableConfig
+from hardware.cloud import PointCloud, RGBDFrame
+from hardware.errors import (
+    AmbiguousObjectError,
+    EmptyFrameError,
+    ObjectNotFoundError,
+    ObjectOffTableError,
+)
+from hardware.tasks import TaskSpec, get_task
+
+
+@dataclass(frozen=True)
+class ObjectPrior:
+    """What the task's object looks like, for choosing it among clusters.
+
+    hue: allowed hue range in degrees (wraps through 360 when lo > hi); saturation, value:
+    allowed ranges in [0, 1]. min_color_fraction: share of a cluster's points that must match.
+    min_points: smallest cluster (points) worth considering; min_extent: the smallest xy
+    extent (m) of a whole single-part object (clutter is smaller); max_height: the object's
+    highest point above the table (m). multi_part: every matching cluster is part of the
+    object (a pile in heaps); otherwise two matching clusters are an ambiguity.
+    """
+
+    name: str
+    hue: tuple[float, float]
+    saturation: tuple[float, float]
+    value: tuple[float, float]
+    min_color_fraction: float = 0.6
+    min_points: int = 60
+    min_extent: float = 0.0
+    max_height: float = 0.15
+    multi_part: bool = False
+
+    def matches(self, colors: np.ndarray) -> np.ndarray:
+        """Which colours (N, 3) uint8 RGB fall inside the prior's HSV box."""
+        c = np.asarray(colors, dtype=np.float32) / 255.0
+        mx, mn = c.max(axis=1), c.min(axis=1)
+        delta = mx - mn
+        sat = np.where(mx > 0, delta / np.maximum(mx, 1e-6), 0.0)
+        r, g, b = c[:, 0], c[:, 1], c[:, 2]
+        safe = np.maximum(delta, 1e-6)
+        h = np.where(mx == r, ((g - b) / safe) % 6.0, np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
+        hue = (h * 60.0) % 360.0
+        lo, hi = self.hue
+        in_hue = (hue >= lo) & (hue <= hi) if lo <= hi else (hue >= lo) | (hue <= hi)
+        return (in_hue & (sat >= self.saturation[0]) & (sat <= self.saturation[1])
+                & (mx >= self.value[0]) & (mx <= self.value[1]) & (delta > 1e-3))
+
+
+# Priors of the simulated objects (and of the paper's: brown nuts, a red rope, a blue shirt).
+PRIORS: dict[str, ObjectPrior] = {
+    "granular": ObjectPrior("nuts", hue=(12.0, 45.0), saturation=(0.42, 0.80), value=(0.10, 0.88),
+                            min_color_fraction=0.6, min_points=30, max_height=0.10, multi_part=True),
+    "rope": ObjectPrior("rope", hue=(340.0, 15.0), saturation=(0.60, 1.0), value=(0.15, 1.0),
+                        min_points=80, min_extent=0.15, max_height=0.08),
+    "tshirt": ObjectPrior("T-shirt", hue=(205.0, 240.0), saturation=(0.55, 1.0), value=(0.12, 1.0),
+                          min_points=200, min_extent=0.20, max_height=0.25),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Segmentation:
+    """A segmented object.
+
+    cloud: the object's points (N, 3) float32, world frame, with colours.
+    mask: bool (H, W), the frame's pixels that became those points.
+    plane: the table plane (a, b, c, d) with a x + b y + c z + d = 0, unit normal up.
+    clusters: how many clusters were found in the workspace; parts: how many became the object.
+    timings_ms: per stage.
+    """
+
+    cloud: PointCloud
+    mask: np.ndarray
+    plane: tuple[float, float, float, float]
+    clusters: int
+    parts: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Segmenter(Protocol):
+    """Frame → the task's object. A learned segmenter can stand in for the default one."""
+
+    def segment(self, frame: RGBDFrame) -> Segmentation: ...
+
+
+def _o3d():
+    import open3d as o3d  # ~1.2 s on first import: only when a segmenter runs
+
+    return o3d
+
+
+class Open3DSegmenter:
+    """The default segmenter (see the module docstring).
+
+    task: whose workspace and object prior to use; table: the cell's table (default cell's).
+    crop_margin: m added around the workspace in xy (keep below the 3 cm clutter gap).
+    plane_threshold: RANSAC inlier distance (m); height_threshold: m above the plane that
+    counts as "on top of the table" without the object's colour. cluster_voxel / cluster_eps
+    / cluster_min_points: DBSCAN on the downsampled cloud. outlier_std: statistical outlier
+    ratio (3 sigma). seed: fixes RANSAC so a frame always gives the same answer.
+    """
+
+    def __init__(self, task: TaskSpec | str, table: TableConfig | CellConfig | None = None,
+                 prior: ObjectPrior | None = None, *, crop_margin: float = 0.02, plane_threshold: float = 0.004,
+                 height_threshold: float = 0.004, cluster_voxel: float = 0.01, cluster_eps: float = 0.025,
+                 cluster_min_points: int = 4, outlier_neighbors: int = 20, outlier_std: float = 3.0, seed: int = 0):
+        self.task = get_task(task) if isinstance(task, str) else task
+        if isinstance(table, CellConfig):
+            table = table.table
+        self.table = table or TableConfig()
+        self.prior = prior or PRIORS[self.task.name]
+        self.crop_margin = crop_margin
+        self.plane_threshold = plane_threshold
+        self.height_threshold = height_threshold
+        self.cluster_voxel = cluster_voxel
+        self.cluster_eps = cluster_eps
+        self.cluster_min_points = cluster_min_points
+        self.outlier_neighbors = outlier_neighbors
+        self.outlier_std = outlier_std
+        self.seed = seed
+
+    # -- the pipeline -----------------------------------------------------------------------
+    def segment(self, frame: RGBDFrame) -> Segmentation:
+        o3d = _o3d()
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal t
+            now = time.perf_counter()
+            timings[name] = (now - t) * 1e3
+            t = now
+
+        h, w = frame.depth.shape
+        depth = frame.depth.astype(np.float64)
+        valid = np.isfinite(depth) & (depth > 0.05) & (depth < 10.0)
+        if not valid.any():
+            raise EmptyFrameError("the frame has no valid depth: is the camera covered or disconnected?")
+        pix = np.flatnonzero(valid.ravel())
+        pose = frame.camera_to_world
+        pts = pose[:3, 3] + self._world_rays(frame)[pix] * depth.ravel()[pix, None]
+        color = frame.color.reshape(-1, 3)
+        top = self.table.top_z
+        hx, hy = self.table.size[0] / 2, self.table.size[1] / 2
+        ws = self.task.workspace
+        m = self.crop_margin
+        crop = ((pts[:, 0] >= ws.lo[0] - m) & (pts[:, 0] <= ws.hi[0] + m) & (pts[:, 1] >= ws.lo[1] - m)
+                & (pts[:, 1] <= ws.hi[1] + m) & (pts[:, 2] >= top - 0.02)
+                & (pts[:, 2] <= top + max(ws.hi[2], self.prior.max_height) + 0.05))
+        # Outside the crop only every 4th point is looked at (counts for the off-table checks).
+        outside = np.flatnonzero(~crop)[::4]
+        po, mo = pts[outside], self.prior.matches(color[pix[outside]])
+        over_o = (np.abs(po[:, 0]) <= hx) & (np.abs(po[:, 1]) <= hy) & (po[:, 2] > top - 0.03)
+        self._outside = (po, mo, over_o)
+        lap("crop")
+        if not crop.any():
+            self._raise_if_off()
+            raise EmptyFrameError(f"no depth returns inside the workspace of task '{self.task.name}'")
+        ci = np.flatnonzero(crop)
+        P, C = pts[ci], color[pix[ci]]
+        match = self.prior.matches(C)
+
+        # Table plane (RANSAC), checked against the cell's table; height above it per point.
+        plane = self._table_plane(o3d, P, top)
+        height = P @ np.asarray(plane[:3]) + plane[3]
+        lap("plane")
+        cand = (height > self.height_threshold) | (match & (height > -self.plane_threshold))
+        if cand.sum() < self.prior.min_points:
+            self._raise_if_off()
+            raise EmptyFrameError(f"nothing stands on the table inside the workspace of task '{self.task.name}' "
+                                  f"({int(cand.sum())} points above the table plane)")
+        cidx = np.flatnonzero(cand)
+        labels = self._cluster(o3d, P[cidx])
+        lap("cluster")
+
+        # Choose the object among clusters by the prior.
+        n_clusters = int(labels.max()) + 1 if len(labels) else 0
+        stats = []
+        for k in range(n_clusters):
+            sel = cidx[labels == k]
+            if len(sel) < self.prior.min_points:
+                continue
+            frac = float(match[sel].mean())
+            xy = P[sel, :2]
+            extent = float(np.max(xy.max(axis=0) - xy.min(axis=0)))
+            stats.append((k, len(sel), frac, extent, float(height[sel].max())))
+        objectish = [s for s in stats if s[2] >= self.prior.min_color_fraction and s[4] <= self.prior.max_height + 0.02]
+        if not objectish:
+            self._raise_if_off()
+            best = max((s[2] for s in stats), default=0.0)
+            raise ObjectNotFoundError(
+                f"{len(stats)} cluster(s) stand on the table in the workspace but none looks like the "
+                f"{self.prior.name} (best colour match {best:.0%}, needs {self.prior.min_color_fraction:.0%})")
+        if self.prior.multi_part:
+            chosen = objectish
+        else:
+            objectish.sort(key=lambda s: -s[1])
+            big = [s for s in objectish if s[1] >= max(self.prior.min_points, 0.2 * objectish[0][1])
+                   and s[3] >= 0.5 * self.prior.min_extent]
+            if len(big) > 1:
+                desc = ", ".join(f"{s[1]} points / {s[3] * 100:.0f} cm across" for s in big[:4])
+                raise AmbiguousObjectError(
+                    f"{len(big)} separate clusters look like the {self.prior.name} ({desc}): "
+                    "remove the extra object or segment by hand")
+            chosen = big[:1] if big else objectish[:1]
+        keep = np.zeros(len(P), dtype=bool)
+        for s in chosen:
+            keep[cidx[labels == s[0]]] = True
+        # Inside the object's clusters, keep what has its colour or clearly stands above the
+        # table: single noisy table pixels glued to the object's edge do not.
+        keep &= match | (height > 2 * self.height_threshold)
+        lap("choose")
+        if self.outlier_std > 0 and keep.sum() > self.outlier_neighbors:
+            ki = np.flatnonzero(keep)
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[ki]))
+            _, inl = pc.remove_statistical_outlier(nb_neighbors=self.outlier_neighbors, std_ratio=self.outlier_std)
+            kept = np.zeros(len(ki), dtype=bool)
+            kept[np.asarray(inl, dtype=np.int64)] = True
+            keep[ki[~kept]] = False
+        lap("outliers")
+        self._raise_if_off(inside=P[keep])
+        mask = np.zeros(h * w, dtype=bool)
+        mask[pix[ci[keep]]] = True
+        cloud = PointCloud(P[keep].astype(np.float32), C[keep])
+        return Segmentation(cloud, mask.reshape(h, w), tuple(float(v) for v in plane), n_clusters, len(chosen),
+                            timings)
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _table_plane(self, o3d, P: np.ndarray, top: float) -> tuple[float, float, float, float]:
+        """RANSAC's plane if it is the table (horizontal, at the top's height), else the top."""
+        known = (0.0, 0.0, 1.0, -top)
+        if len(P) < 50:
+            return known
+        o3d.utility.random.seed(self.seed)
+        sub = P[:: max(1, len(P) // 20000)]
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+        model, inliers = pc.segment_plane(self.plane_threshold, 3, 200)
+        a, b, c, d = (float(v) for v in model)
+        n = np.sqrt(a * a + b * b + c * c)
+        a, b, c, d = a / n, b / n, c / n, d / n
+        if c < 0:
+            a, b, c, d = -a, -b, -c, -d
+        # The table: nearly horizontal, within 1 cm of the known top, holding a good share.
+        if c > 0.995 and abs(-d / c - top) < 0.01 and len(inliers) > 0.2 * len(sub):
+            return (a, b, c, d)
+        return known
+
+    def _cluster(self, o3d, Q: np.ndarray) -> np.ndarray:
+        """DBSCAN labels (-1 = noise) for every point of Q, computed on its voxel centroids."""
+        v = self.cluster_voxel
+        keys = np.floor(Q / v).astype(np.int64)
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.ravel()
+        cent = np.zeros((len(counts), 3))
+        np.add.at(cent, inverse, Q)
+        cent /= counts[:, None]
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cent))
+        vox_labels = np.asarray(pc.cluster_dbscan(eps=self.cluster_eps, min_points=self.cluster_min_points))
+        return vox_labels[inverse]
+
+    def _world_rays(self, frame: RGBDFrame) -> np.ndarray:
+        """Unit-depth pixel rays (H*W, 3) rotated into the world frame, cached per camera."""
+        key = (frame.intrinsics, frame.camera_to_world.tobytes())
+        if getattr(self, "_rays_key", None) != key:
+            rays = frame.pixel_rays().reshape(-1, 3)
+            self._rays_cache = np.einsum("ij,kj->ik", rays, frame.camera_to_world[:3, :3])
+            self._rays_key = key
+        return self._rays_cache
+
+    def _raise_if_off(self, inside: np.ndarray | None = None) -> None:
+        """Object-coloured matter off the table (beyond its edge or below its top), or an
+        object-sized one on the table but outside the workspace, is a typed error. Works on the
+        every-4th-point sample of what lies outside the crop."""
+        po, mo, over_o = self._outside
+        need = max(self.prior.min_points // 4, 5)
+        off = mo & ~over_o
+        if off.sum() >= need:
+            c = po[off].mean(axis=0)
+            raise ObjectOffTableError(
+                f"{self.prior.name}-coloured matter lies off the table around "
+                f"({c[0]:+.2f}, {c[1]:+.2f}, {c[2]:+.2f}) m: put the object back on the table")
+        on = mo & over_o
+        if on.sum() < need:
+            return
+        q = po[on]
+        if inside is not None and len(inside):
+            # Matter continuing the chosen object across the crop edge: it sticks out.
+            from scipy.spatial import cKDTree
+
+            near = cKDTree(inside[:, :2]).query(q[:, :2], k=1, distance_upper_bound=0.015)[0] < 0.015
+            if 4 * near.sum() >= max(self.prior.min_points // 2, 0.03 * len(inside)):
+                raise ObjectOffTableError(
+                    f"the {self.prior.name} extends beyond the workspace of task '{self.task.name}' "
+                    f"(about {4 * int(near.sum())} points just outside it): move it back in")
+            return
+        if self.prior.min_extent <= 0:
+            return
+        # Object-sized clusters of object colour on the table outside the workspace (clutter of
+        # the same colour is smaller than the object).
+        o3d = _o3d()
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(q))
+        labels = np.asarray(pc.cluster_dbscan(eps=0.03, min_points=3))
+        for k in range(int(labels.max()) + 1 if len(labels) else 0):
+            part = q[labels == k]
+            extent = float(np.max(part[:, :2].max(axis=0) - part[:, :2].min(axis=0)))
+            if len(part) >= need and extent >= self.prior.min_extent:
+                c = part.mean(axis=0)
+                raise ObjectOffTableError(
+                    f"a {self.prior.name}-like object ({extent * 100:.0f} cm across) lies on the table outside "
+                    f"the workspace of task '{self.task.name}' around ({c[0]:+.2f}, {c[1]:+.2f}) m")

@@ -1,0 +1,153 @@
+"""The safety checker: what it accepts, what it refuses and why, and what a plan guarantees."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hardware.bench import planning_starts
+from hardware.cell import cell_from_dict, load_cell
+from hardware.errors import CellConfigError
+from hardware.primitives import Action, PrimitiveKind
+from hardware.safety import SafetyChecker, Verdict
+from hardware.tasks import GRANULAR, ROPE, TSHIRT
+from hardware.transforms import tool_down
+
+SWEEP_OK = [[-0.2, -0.1, 0.0], [0.0, 0.2, 0.0]]
+PICK_OK = [[0.15, -0.05, 0.01], [0.25, 0.15, 0.01]]
+FLING_OK = [[-0.25, -0.15, 0.0], [0.25, -0.1, 0.0]]
+
+
+def act(task, pts) -> Action:
+    return Action(task.primitive, np.array(pts, dtype=float), task.params)
+
+
+@pytest.mark.parametrize(("task", "pts", "arms"), [
+    (GRANULAR, SWEEP_OK, ("left",)), (ROPE, PICK_OK, ("right",)), (TSHIRT, FLING_OK, ("left", "right"))])
+def test_reachable_actions_get_a_safe_plan_from_home_to_home(checkers, task, pts, arms):
+    ch = checkers(task.name)
+    v = ch.check(act(task, pts))
+    assert v.ok, v.summary()
+    assert v.arms == arms and v.reasons == ()
+    plan = v.plan
+    assert np.allclose(plan.start, ch.world.home) and np.allclose(plan.end, ch.world.home)
+    assert np.all(np.diff(plan.times) > 0) and plan.duration > 1.0
+    assert plan.positions.shape == (len(plan.times), 14)
+    assert not plan.positions.flags.writeable
+    assert plan.segments[0].label == "approach" and plan.segments[-1].label == "home"
+    assert v.timings.total_ms > 0 and v.timings.n_ik > 0 and v.timings.n_configs > 0
+    # The certified clearances hold (lower bounds, metres).
+    c = ch.cell.clearance
+    assert v.clearance["arm_table"] >= c.arm_table_for(task.name) - 1e-9
+    assert v.clearance["arm_arm"] >= c.arm_arm - 1e-9
+    # Dense re-check: every sample of the executed trajectory, exactly.
+    report = ch.recheck(plan, max_motion=0.01)
+    assert report.violations == ()
+    assert report.joint_excess <= 0 and report.velocity_ratio <= 1.0 + 1e-6
+    assert report.min_distance["tool_table"] >= 0.0
+
+
+def test_the_sweep_touches_down_at_contact_height(checkers):
+    ch = checkers("granular")
+    v = ch.check(act(GRANULAR, SWEEP_OK))
+    seg = next(s for s in v.plan.segments if s.label == "sweep")
+    ch.world.set_tool(ch.cell.tools["board"], GRANULAR.params.board_width, arms=(0,))
+    for k in range(seg.start, seg.stop + 1):
+        pos, rot = ch.world.tcp_pose(0, v.plan.positions[k])
+        assert pos[2] == pytest.approx(GRANULAR.params.contact_height, abs=ch.cell.limits.ik_position_tolerance)
+        assert rot[2, 2] < -0.999
+
+
+@pytest.mark.parametrize(("pts", "check", "words"), [
+    ([[0.9, 0.0, 0.0], [0.0, 0.0, 0.0]], "bounds", "off the table"),
+    ([[0.0, 0.0, -0.2], [0.1, 0.0, 0.0]], "bounds", "below the table top"),
+    ([[0.5, 0.0, 0.0], [0.0, 0.0, 0.0]], "workspace", "x=+0.500"),
+])
+def test_points_off_the_table_or_workspace_are_refused_before_any_kinematics(checkers, pts, check, words):
+    v = checkers("granular").check(act(GRANULAR, pts))
+    assert not v.ok and v.plan is None
+    assert v.reasons[0].check == check and words in v.reasons[0].message
+    assert v.timings.n_ik == 0
+
+
+def test_an_unreachable_point_names_the_waypoint_and_the_residual(cell):
+    ch = SafetyChecker(cell)  # no task: only the table and the arms' boxes apply
+    v = ch.check(Action(PrimitiveKind.PICK_PLACE, [[0.0, 0.55, 0.0], [0.0, 0.5, 0.0]], ROPE.params))
+    assert not v.ok
+    r = v.reasons[0]
+    assert r.check in ("ik", "reach", "joint_limits") and r.waypoint == "approach" and r.arm in ("left", "right")
+    assert "mm" in r.message or "reach" in r.message
+    assert {x.arm for x in v.reasons} == {"left", "right"}  # both arms were tried
+    ch.close()
+
+
+def test_fling_points_too_close_together_fail_on_arm_to_arm_distance(checkers):
+    v = checkers("tshirt").check(act(TSHIRT, [[-0.02, 0.0, 0.0], [0.02, 0.0, 0.0]]))
+    assert not v.ok
+    r = v.reasons[0]
+    assert r.check == "arm_arm" and r.distance is not None and r.distance < 0.06
+    assert "left/" in r.message and "right/" in r.message and "cm" in r.message and "6.0 cm" in r.message
+
+
+def test_rope_keeps_six_centimetres_from_the_table(checkers, cell):
+    assert checkers("rope").arm_table == 0.06 and checkers("granular").arm_table == 0.04
+
+
+def test_a_straight_move_that_collides_is_planned_around_and_certified(checkers):
+    ch = checkers("rope")
+    a = act(ROPE, PICK_OK)
+    v = ch.check(a)
+    arm = ch.cell.arm_names.index(v.arms[0])
+    approach = v.plan.positions[next(s for s in v.plan.segments if s.label == "approach").stop]
+    starts = planning_starts(ch, arm, 1, seed=3, target=approach)
+    assert starts, "no start needing a plan was found"
+    v2 = ch.check(a, start=starts[0])
+    assert v2.ok, v2.summary()
+    assert v2.planned == ("approach",)
+    assert v2.plan.segments[0].kind == "planned" and v2.timings.planning_ms > 0
+    assert np.allclose(v2.plan.start, starts[0])
+    assert ch.recheck(v2.plan, max_motion=0.01).violations == ()
+
+
+def test_going_home_from_mid_motion_lifts_the_tool_first(checkers):
+    ch = checkers("granular")
+    v = ch.check(act(GRANULAR, SWEEP_OK))
+    sweep = next(s for s in v.plan.segments if s.label == "sweep")
+    mid = v.plan.positions[(sweep.start + sweep.stop) // 2]
+    h = ch.plan_home(mid, tool="board")
+    assert h.ok, h.summary()
+    assert h.plan.segments[0].label == "lift" and h.plan.segments[0].kind == "linear"
+    assert np.allclose(h.plan.end, ch.world.home)
+    assert ch.recheck(h.plan).violations == ()
+
+
+def in_the_table(ch) -> np.ndarray:
+    """Home, but the left arm's fingers 2 cm into the table top."""
+    w = ch.world
+    w.set_tool(ch.cell.tools["gripper"], arms=(0,))
+    res = w.ik(0, np.array([-0.25, 0.0, -0.02]), tool_down([1.0, 0.0]), [w.arms[0].home])
+    assert res.ok
+    q = w.home.copy()
+    q[:7] = res.q
+    return q
+
+
+def test_a_start_in_collision_is_refused(checkers):
+    ch = checkers("granular")
+    v = ch.check(act(GRANULAR, SWEEP_OK), start=in_the_table(ch))
+    assert not v.ok and "start configuration is not safe" in v.reasons[0].message
+    assert "into the table" in v.reasons[0].message
+
+
+def test_verdict_has_a_plan_exactly_when_ok():
+    with pytest.raises(ValueError):
+        Verdict(ok=True, action=None)
+    with pytest.raises(ValueError):
+        Verdict(ok=False, action=None)
+
+
+def test_an_unsafe_home_is_a_cell_error(checkers):
+    d = load_cell().to_dict()
+    d["arms"][0]["home"] = [float(v) for v in in_the_table(checkers("rope"))[:7]]
+    with pytest.raises(CellConfigError, match="home configuration is not safe"):
+        SafetyChecker(cell_from_dict(d))

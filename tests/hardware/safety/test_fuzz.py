@@ -1,0 +1,122 @@
+"""Fuzz: 2000+ seeded random actions in and around every task's workspace. Every accepted
+plan is re-checked densely and independently of the certification (``recheck``'s cheap
+path: samples no link is seen to move more than 2 cm between, every clearance measured at
+each, joint limits, velocities): zero unsafe accepts. Reports the share of reachable
+in-workspace actions accepted (reachable: not refused for reach, IK, joint limits or the
+arms' boxes; the rest are refused only for clearances or planning).
+
+Runs in two worker processes (one PyBullet world each) to use both cores.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import multiprocessing as mp
+import time
+
+import numpy as np
+
+N_ACTIONS = 2010  # 670 per task
+UNREACHABLE = {"reach", "ik", "joint_limits", "workspace"}  # refusals that say "the arms cannot get there"
+
+
+def fuzz_actions(task_name: str, n: int, seed: int) -> list[np.ndarray]:
+    """Seeded point pairs: half inside the workspace at object heights, half in a 20 cm band
+    around it (off the workspace, off the table, too high or low)."""
+    from hardware.tasks import get_task
+
+    task = get_task(task_name)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(task.workspace.lo), np.array(task.workspace.hi)
+    out = []
+    for i in range(n):
+        if i % 2 == 0:
+            pts = rng.uniform(lo, hi, (2, 3))
+            pts[:, 2] = rng.uniform(0.0, 0.03, 2)
+        else:
+            pts = rng.uniform(lo - [0.2, 0.2, 0.05], hi + [0.2, 0.2, 0.1], (2, 3))
+        out.append(pts)
+    return out
+
+
+def run_slice(args: tuple[str, int, int, int]) -> dict:
+    task_name, n, seed, part = args
+    from hardware.cell import load_cell
+    from hardware.primitives import Action
+    from hardware.safety import SafetyChecker
+    from hardware.tasks import get_task
+
+    task = get_task(task_name)
+    checker = SafetyChecker(load_cell(), task=task)
+    stats = collections.Counter()
+    reasons = collections.Counter()
+    unsafe: list[str] = []
+    t_check = t_recheck = 0.0
+    for pts in fuzz_actions(task_name, n, seed)[part::2]:
+        a = Action(task.primitive, pts, task.params)
+        try:
+            task.validate_action(a)
+            in_ws = True
+        except ValueError:
+            in_ws = False
+        t0 = time.perf_counter()
+        v = checker.check(a)
+        t_check += time.perf_counter() - t0
+        stats["total"] += 1
+        stats["in_workspace"] += in_ws
+        if v.ok:
+            stats["accepted"] += 1
+            if not in_ws:
+                unsafe.append(f"accepted an action outside the workspace: {a.describe()}")
+            t0 = time.perf_counter()
+            report = checker.recheck(v.plan, max_motion=0.02, measured=True)
+            t_recheck += time.perf_counter() - t0
+            if report.violations or np.any(np.diff(v.plan.times) <= 0):
+                unsafe.append(f"{a.describe()}: {report.violations[:3]}")
+            if not (np.allclose(v.plan.start, checker.world.home) and np.allclose(v.plan.end, checker.world.home)):
+                unsafe.append(f"{a.describe()}: the plan does not start and end at home")
+            stats["planned"] += bool(v.planned)
+        else:
+            first = v.reasons[0].check
+            reasons[first] += 1
+            if in_ws and first not in UNREACHABLE:
+                stats["reachable_refused"] += 1
+    checker.close()
+    return {"task": task_name, "stats": dict(stats), "reasons": dict(reasons), "unsafe": unsafe,
+            "check_s": t_check, "recheck_s": t_recheck}
+
+
+def test_fuzz_zero_unsafe_accepts_and_most_reachable_actions_accepted(tmp_path):
+    tasks = ("granular", "rope", "tshirt")
+    per_task = N_ACTIONS // len(tasks)
+    jobs = [(t, per_task, 1000 + i, part) for i, t in enumerate(tasks) for part in (0, 1)]
+    t0 = time.perf_counter()
+    with mp.get_context("spawn").Pool(2) as pool:
+        results = pool.map(run_slice, jobs, chunksize=1)
+    wall = time.perf_counter() - t0
+    summary = {}
+    all_unsafe = []
+    for t in tasks:
+        rs = [r for r in results if r["task"] == t]
+        s = collections.Counter()
+        why = collections.Counter()
+        for r in rs:
+            s.update(r["stats"])
+            why.update(r["reasons"])
+            all_unsafe += r["unsafe"]
+        reachable = s["accepted"] + s["reachable_refused"]
+        summary[t] = {"actions": s["total"], "in_workspace": s["in_workspace"], "accepted": s["accepted"],
+                      "reachable_in_workspace": reachable,
+                      "accepted_share_of_reachable": round(s["accepted"] / max(reachable, 1), 4),
+                      "planned": s["planned"], "refusals": dict(why),
+                      "check_s": round(sum(r["check_s"] for r in rs), 1),
+                      "recheck_s": round(sum(r["recheck_s"] for r in rs), 1)}
+    total = sum(v["actions"] for v in summary.values())
+    print(json.dumps({"wall_s": round(wall, 1), "per_task": summary}, indent=1))
+    assert total >= 2000
+    assert all_unsafe == [], all_unsafe[:5]
+    for t, v in summary.items():
+        assert v["accepted"] > 0.3 * v["in_workspace"], (t, v)
+        assert v["accepted_share_of_reachable"] >= 0.85, (t, v)
+    (tmp_path / "fuzz.json").write_text(json.dumps(summary))

@@ -1,0 +1,148 @@
+"""Robot and Camera protocols, the factory, and the fake robot acting on the simulated cell."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hardware.cell import load_cell
+from hardware.errors import CellConfigError, MissingDriverError, RobotNotConnectedError
+from hardware.primitives import Action
+from hardware.robot import Camera, ExecutionStatus, Robot, make_camera, make_devices, make_robot
+from hardware.safety import SafetyChecker
+from hardware.sim.camera import FakeCamera
+from hardware.sim.fake_robot import FakeRobot, Fault, FaultKind
+from hardware.sim.registry import make_cell
+from hardware.tasks import ROPE
+
+PICK = [[0.15, -0.05, 0.01], [0.25, 0.15, 0.01]]
+
+
+@pytest.fixture(scope="module")
+def checker():
+    c = SafetyChecker(load_cell(), task="rope")
+    yield c
+    c.close()
+
+
+@pytest.fixture()
+def rope_rig(checker):
+    sim = make_cell("rope", 0)
+    robot, camera = make_devices(sim=sim, robot={"checker": checker})
+    with robot, camera:
+        yield robot, camera, sim
+
+
+def plan(checker):
+    v = checker.check(Action(ROPE.primitive, np.array(PICK), ROPE.params))
+    assert v.ok, v.summary()
+    return v.plan
+
+
+def test_the_factory_builds_the_fake_robot_and_camera_from_one_cell_file(tmp_path):
+    cell = load_cell()
+    sim = make_cell("rope", 1)
+    robot, camera = make_devices(cell, sim=sim)
+    assert isinstance(robot, FakeRobot) and isinstance(robot, Robot)
+    assert isinstance(camera, FakeCamera) and isinstance(camera, Camera)
+    assert robot.sim is sim and camera.spec == cell.camera.spec
+    p = tmp_path / "cell.toml"
+    p.write_text(cell.to_toml())
+    assert isinstance(make_robot(p), FakeRobot) and isinstance(make_camera(p, sim=sim), FakeCamera)
+    with pytest.raises(CellConfigError, match="unknown robot driver 'kuka'"):
+        make_robot(cell, driver="kuka")
+
+
+@pytest.mark.parametrize(("maker", "driver", "package"), [(make_robot, "flexiv", "flexivrdk"),
+                                                         (make_camera, "realsense", "pyrealsense2")])
+def test_real_drivers_say_which_extra_is_missing(maker, driver, package):
+    try:
+        __import__(package)
+    except ImportError:
+        with pytest.raises(MissingDriverError, match=rf"{package}.*deformpam\[{driver}\]"):
+            maker(load_cell(), driver=driver)
+    else:  # pragma: no cover - only where the extra is installed
+        pytest.skip(f"{package} is installed")
+
+
+def test_a_robot_must_be_connected(checker):
+    robot = make_robot(load_cell(), checker=checker)
+    assert not robot.is_connected
+    with pytest.raises(RobotNotConnectedError):
+        robot.joint_state()
+    with pytest.raises(RobotNotConnectedError):
+        robot.execute(plan(checker))
+    with robot:
+        assert robot.is_connected and robot.joint_state().positions.shape == (14,)
+    assert not robot.is_connected
+
+
+def test_executing_a_plan_runs_the_primitive_in_the_simulated_cell(rope_rig, checker):
+    robot, camera, sim = rope_rig
+    before = sim.obj.state_arrays()["positions"].copy()
+    frame0 = camera.capture()
+    result = robot.execute(plan(checker))
+    assert result.status is ExecutionStatus.COMPLETED and result.ok
+    assert result.segments_done == ("approach", "grasp", "lift", "transfer", "place", "retreat", "home")
+    assert sim.steps_taken == 1 and not np.array_equal(before, sim.obj.state_arrays()["positions"])
+    assert set(result.info["metrics"]) >= {"iou", "coverage"}
+    assert np.allclose(robot.joint_state().positions, checker.world.home)
+    assert not np.array_equal(camera.capture().depth, frame0.depth)  # the camera sees the same cell
+
+
+@pytest.mark.parametrize(("kind", "status"), [
+    (FaultKind.TIMEOUT, ExecutionStatus.TIMEOUT),
+    (FaultKind.EXECUTION_ERROR, ExecutionStatus.ERROR),
+    (FaultKind.STOP, ExecutionStatus.STOPPED),
+])
+def test_injected_faults_halt_mid_motion_and_the_arms_can_go_home(rope_rig, checker, kind, status):
+    robot, _, sim = rope_rig
+    robot.inject(Fault(kind, at=0.2))
+    result = robot.execute(plan(checker))
+    assert result.status is status and not result.ok and result.message
+    assert "home" not in result.segments_done
+    assert sim.steps_taken == 0  # halted before the rope was touched
+    q = robot.joint_state().positions
+    assert not np.allclose(q, checker.world.home)
+    back = robot.home()
+    assert back.ok, back.message
+    assert np.allclose(robot.joint_state().positions, checker.world.home)
+
+
+def test_a_lost_connection_needs_a_reconnect_before_anything_moves(rope_rig, checker):
+    robot, _, sim = rope_rig
+    robot.inject(Fault(FaultKind.CONNECTION_LOST, at=0.5))
+    result = robot.execute(plan(checker))
+    assert result.status is ExecutionStatus.CONNECTION_LOST and result.joint_state is None
+    assert not robot.is_connected
+    with pytest.raises(RobotNotConnectedError):
+        robot.home()
+    robot.connect()
+    assert robot.home().ok
+
+
+def test_timeout_applies_to_a_slow_execution(rope_rig, checker):
+    robot, _, _ = rope_rig
+    robot.time_scale = 0.05  # ~0.5 s for a 10 s plan
+    result = robot.execute(plan(checker), timeout_s=0.1)
+    assert result.status is ExecutionStatus.TIMEOUT and "exceeded" in result.message
+
+
+def test_stop_from_another_thread_interrupts_a_running_execute(rope_rig, checker):
+    robot, _, sim = rope_rig
+    robot.time_scale = 0.2  # a ~10 s plan takes ~2 s
+    p = plan(checker)
+    timer = threading.Timer(0.3, robot.stop)
+    t0 = time.monotonic()
+    timer.start()
+    result = robot.execute(p)
+    elapsed = time.monotonic() - t0
+    timer.join()
+    assert result.status is ExecutionStatus.STOPPED
+    assert elapsed < 1.0 and 0.0 < result.duration_s < p.duration
+    assert sim.steps_taken == 0
+    robot.time_scale = 0.0
+    assert robot.home().ok

@@ -1,0 +1,129 @@
+"""Segmentation of FakeCamera frames (distractors, depth noise) and its typed errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hardware.cloud import RGBDFrame
+from hardware.errors import (
+    AmbiguousObjectError,
+    EmptyFrameError,
+    ObjectNotFoundError,
+    ObjectOffTableError,
+    SegmentationError,
+)
+from hardware.segmentation import PRIORS, Open3DSegmenter, Segmenter
+from hardware.sim.camera import FakeCamera
+from hardware.sim.registry import make_cell, make_expert
+
+TASKS = ("granular", "rope", "tshirt")
+
+
+class Moved:
+    """A sim object's surface, transformed (shifted, scaled about its centre, recoloured) and
+    optionally repeated: staged scenes for the error cases."""
+
+    def __init__(self, obj, offsets=((0.0, 0.0, 0.0),), scale=1.0, color=None):
+        self.obj, self.offsets, self.scale, self.color = obj, offsets, scale, color
+
+    def surface_samples(self):
+        pts, cols = self.obj.surface_samples()
+        c = pts.mean(axis=0)
+        c[2] = 0.0
+        base = (pts - c) * self.scale + c
+        pts = np.concatenate([base + np.asarray(o, dtype=np.float32) for o in self.offsets])
+        cols = np.concatenate([cols] * len(self.offsets))
+        if self.color is not None:
+            cols = np.tile(np.asarray(self.color, dtype=np.uint8), (len(pts), 1))
+        return pts.astype(np.float32), cols
+
+
+def capture(source, seed=0):
+    with FakeCamera(source, seed=seed) as cam:
+        return cam.capture_with_truth()
+
+
+@pytest.fixture(scope="module")
+def segmenters():
+    return {t: Open3DSegmenter(t) for t in TASKS}
+
+
+def test_the_default_segmenter_fits_the_protocol(segmenters):
+    assert all(isinstance(s, Segmenter) for s in segmenters.values())
+
+
+def test_object_iou_is_at_least_95_percent_over_50_seeded_frames(segmenters):
+    # Two cameras (distractor layouts, noise streams) per task, each rendering whatever
+    # state ``current`` holds: building a camera renders its static scene, which is slow.
+    current: dict[str, object] = {}
+    cams = {t: [FakeCamera(lambda t=t: current[t], seed=10 * k + TASKS.index(t)) for k in range(2)] for t in TASKS}
+    ious = {t: [] for t in TASKS}
+    for i in range(50):  # 25 seeded states, each seen before and after an expert step
+        task = TASKS[(i // 2) % 3]
+        if i % 2 == 0:
+            sim = make_cell(task, 100 + i)
+        else:
+            ann = make_expert(task).annotate(sim, k=0, rng=np.random.default_rng(i))
+            sim.step(ann.a0, with_emd=False)
+        current[task] = sim.obj
+        cam = cams[task][(i // 6) % 2]
+        cam.connect()
+        frame, truth = cam.capture_with_truth()
+        seg = segmenters[task].segment(frame)
+        iou = (seg.mask & truth).sum() / (seg.mask | truth).sum()
+        ious[task].append(float(iou))
+        assert len(seg.cloud) == seg.mask.sum() and seg.cloud.colors is not None
+        assert seg.plane[2] > 0.99  # the table plane was found (or taken from the cell): horizontal
+    worst = {t: round(min(v), 4) for t, v in ious.items()}
+    print("segmentation IoU per task: min", worst, "mean", {t: round(float(np.mean(v)), 4) for t, v in ious.items()})
+    assert sum(len(v) for v in ious.values()) == 50
+    assert min(worst.values()) >= 0.95, worst
+
+
+def test_an_empty_frame_an_empty_table_or_an_unseen_object_are_empty_frame_errors(segmenters):
+    frame, _ = capture(None)
+    blank = RGBDFrame(frame.color, np.zeros_like(frame.depth), frame.intrinsics, frame.camera_to_world)
+    with pytest.raises(EmptyFrameError, match="no valid depth"):
+        segmenters["rope"].segment(blank)
+    with pytest.raises(EmptyFrameError, match="nothing stands on the table"):
+        segmenters["rope"].segment(frame)
+    rope = make_cell("rope", 3).obj
+    fallen, _ = capture(Moved(rope, offsets=((1.05, 0.0, -0.75),)))  # on the floor, hidden by the table
+    with pytest.raises(EmptyFrameError):
+        segmenters["rope"].segment(fallen)
+
+
+def test_an_object_off_the_workspace_part_of_the_table_is_reported_not_segmented(segmenters):
+    rope = make_cell("rope", 3).obj
+    frame, _ = capture(Moved(rope, offsets=((0.5, 0.0, 0.0),)))  # on the side strip by the right arm
+    with pytest.raises(ObjectOffTableError, match="outside the workspace"):
+        segmenters["rope"].segment(frame)
+
+
+@pytest.mark.parametrize(("task", "seed", "offset"), [("rope", 3, (0.0, -0.45, 0.0)), ("tshirt", 2, (0.5, 0.0, 0.0))])
+def test_an_object_sticking_out_of_the_workspace_is_an_error(segmenters, task, seed, offset):
+    obj = make_cell(task, seed).obj
+    frame, _ = capture(Moved(obj, offsets=(offset,)))
+    with pytest.raises(ObjectOffTableError, match="extends beyond the workspace"):
+        segmenters[task].segment(frame)
+
+
+def test_two_candidate_objects_are_ambiguous(segmenters):
+    rope = make_cell("rope", 4).obj
+    two = Moved(rope, offsets=((-0.17, 0.0, 0.0), (0.17, 0.0, 0.0)), scale=0.45)
+    frame, _ = capture(two)
+    with pytest.raises(AmbiguousObjectError, match="2 separate clusters"):
+        segmenters["rope"].segment(frame)
+
+
+def test_something_that_is_not_the_object_is_not_returned(segmenters):
+    rope = make_cell("rope", 5).obj
+    frame, _ = capture(Moved(rope, color=(40, 160, 70)))  # a green rope
+    with pytest.raises(ObjectNotFoundError, match="none looks like the rope"):
+        segmenters["rope"].segment(frame)
+
+
+def test_errors_are_value_errors_and_priors_exist_for_every_task():
+    assert issubclass(SegmentationError, ValueError)
+    assert set(PRIORS) == set(TASKS)
