@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from console import cmd_bench, cmd_demo, cmd_sessions, cmd_sim, cmd_train
+from console import cmd_bench, cmd_demo, cmd_run, cmd_sessions, cmd_sim, cmd_train
 
-COMMANDS = (cmd_demo, cmd_sim, cmd_bench, cmd_sessions, cmd_train)
+COMMANDS = (cmd_demo, cmd_run, cmd_sim, cmd_bench, cmd_sessions, cmd_train)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,6 +20,19 @@ def _check_finite(name: str, arr: np.ndarray) -> None:
         raise InvalidCloudError(f"{name} has a non-finite value {arr[idx]!r} at index {idx}")
 
 
+def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Sorted indices of the first point (in input order) of every occupied voxel of side ``voxel_size`` (m)."""
+    pts = np.asarray(points)
+    if len(pts) == 0 or voxel_size <= 0:
+        return np.arange(len(pts))
+    keys = np.floor(pts / voxel_size).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    _, first = np.unique(flat, return_index=True)
+    return np.sort(first)
+
+
 @dataclass(frozen=True, eq=False)
 class PointCloud:
     """A set of 3-D points, optionally coloured.
@@ -60,6 +73,10 @@ class PointCloud:
     def select(self, mask_or_index: np.ndarray) -> PointCloud:
         cols = None if self.colors is None else self.colors[mask_or_index]
         return PointCloud(self.points[mask_or_index], cols)
+
+    def voxel_downsample(self, voxel_size: float) -> PointCloud:
+        """One point per occupied voxel (the first in input order), colours kept."""
+        return self.select(voxel_first_indices(self.points, voxel_size))
 
     def subsample(self, n: int, rng: np.random.Generator) -> PointCloud:
         """At most ``n`` points, drawn without replacement."""

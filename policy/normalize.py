@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hardware.cloud import voxel_first_indices
 from hardware.errors import InvalidCloudError
 from hardware.tasks import TaskSpec
 
@@ -47,14 +48,7 @@ class Frame:
 def voxel_dedup(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Keep the first point (in input order) of every occupied voxel of side ``voxel_size`` (m)."""
     pts = np.asarray(points)
-    if len(pts) == 0 or voxel_size <= 0:
-        return pts
-    keys = np.floor(pts / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-    _, first = np.unique(flat, return_index=True)
-    return pts[np.sort(first)]
+    return pts[voxel_first_indices(pts, voxel_size)]
 
 
 def fixed_count(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

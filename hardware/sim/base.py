@@ -82,6 +82,13 @@ class SimCell:
         self.steps_taken += 1
         return SimStep(action, self.metrics(with_emd=with_emd), elapsed, info or {})
 
+    def reset(self, seed: int) -> None:
+        """A new seeded initial state of the same object, in place (the camera and the fake
+        robot hold this cell, as a person resets the object on a real table)."""
+        self.obj = type(self.obj).random(self.task, seed)
+        self.seed = seed
+        self.steps_taken = 0
+
     def clone(self) -> SimCell:
         c = SimCell(self.task, self.obj.clone(), self.seed)
         c.steps_taken = self.steps_taken

@@ -169,6 +169,6 @@ class FakeRobot(RobotBase):
     def _apply(self, plan: Plan) -> dict:
         if self.sim is None:
             return {}
-        st = self.sim.step(plan.action, with_emd=False)
+        st = self.sim.step(plan.action)  # full metrics (EMD too): they are recorded with the step
         self.sim_steps.append(st)
         return {"metrics": st.metrics.to_dict(), "sim_s": st.elapsed_s, "sim_info": st.info}

@@ -1,0 +1,94 @@
+"""``deformpam run``: the console's step loop on the cell (the simulated one by default)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from console.headless import run_headless
+from hardware.tasks import TASKS, get_task
+from sessions import ENV_VAR, open_store
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="run the step loop: guided collection, preference ranking or autonomous RAS",
+        description=(
+            "Run the console's step loop on the simulated cell: capture, segment, propose, decide, "
+            "check (PyBullet + OMPL), execute on the fake robot, record. Modes: guided (stage-1 "
+            "collection: a0 + K auxiliary actions), ranking (stage-2: the policy proposes N, the "
+            "operator ranks), autonomous (reward-guided action selection). With --headless the "
+            "simulated cell's expert (guided) or lookahead oracle (ranking) stands in for the operator. "
+            "Everything is recorded in the session store."),
+    )
+    p.add_argument("--task", required=True, choices=sorted(TASKS))
+    p.add_argument("--mode", required=True, choices=["guided", "ranking", "autonomous"])
+    p.add_argument("--headless", action="store_true",
+                   help="no TUI or browser: scripted operator decisions (required until the interactive console lands)")
+    p.add_argument("--steps", type=int, default=None, help="max steps per trial (default: the task's)")
+    p.add_argument("--trials", type=int, default=1, help="trials to run (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first trial's initial state (then +1 per trial)")
+    p.add_argument("--policy", type=Path, default=None, metavar="CKPT",
+                   help="SL policy checkpoint that proposes candidates (needed for ranking and autonomous)")
+    p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per step (default 8)")
+    p.add_argument("--k-aux", type=int, default=9, help="auxiliary actions annotated per state in guided mode")
+    p.add_argument("--sessions", type=Path, default=None, metavar="DIR",
+                   help=f"sessions root (default: ${ENV_VAR}, else ./data/sessions)")
+    p.add_argument("--no-stop-on-success", action="store_true", help="run every trial to its max steps")
+    p.add_argument("--json", action="store_true", help="print the run as JSON (session id and every step)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.headless import autonomous_choice, expert_choice, oracle_choice
+
+    if not args.headless:
+        raise ValueError("the interactive console (viewer + TUI) is not available yet: add --headless")
+    task = get_task(args.task)
+    if args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    proposer, ids = None, {}
+    if args.policy is not None:
+        from policy import DiffusionPolicy
+
+        proposer = DiffusionPolicy.load(args.policy, task=task)
+        ids["sl"] = proposer.model_id
+    if args.mode in ("ranking", "autonomous") and proposer is None:
+        raise ValueError(f"--mode {args.mode} needs --policy CKPT (a policy that proposes candidates)")
+    choose = {"guided": lambda: expert_choice(args.k_aux), "ranking": oracle_choice,
+              "autonomous": autonomous_choice}[args.mode]()
+    console = Console(stderr=args.json)
+    store = open_store(args.sessions)
+    steps = task.max_steps if args.steps is None else args.steps
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console, transient=args.json) as prog:
+        bar = prog.add_task(f"{task.name} {args.mode}", total=args.trials * steps, last="")
+
+        def on_step(trial: int, out) -> None:
+            m = out.metrics
+            last = f"trial {trial} step {out.index}: {task.success_metric} {m.get(task.success_metric):.3f}" if m else ""
+            prog.update(bar, advance=1, last=last)
+
+        report = run_headless(task.name, args.mode, store, steps=steps, trials=args.trials, seed=args.seed,
+                              proposer=proposer, n_candidates=args.candidates, choose=choose,
+                              stop_on_success=not args.no_stop_on_success, policy_ids=ids, on_step=on_step)
+    if args.json:
+        print(json.dumps(report.to_json()))
+        return 0
+    t = Table(title=f"session {report.session}: {task.name}, {args.mode}")
+    for c in ("trial", "steps", "outcome", "IoU", "coverage", "EMD (cm)"):
+        t.add_column(c, justify="right")
+    for i, (steps_, outcome) in enumerate(zip(report.trials, report.outcomes, strict=True)):
+        m = next((s.metrics for s in reversed(steps_) if s.metrics is not None), None)
+        cols = (f"{m.iou:.3f}", f"{m.coverage:.3f}", f"{m.emd * 100:.2f}") if m else ("-", "-", "-")
+        t.add_row(str(i), str(len(steps_)), outcome, *cols)
+    console.print(t)
+    console.print(f"recorded in {store.root} (deformpam sessions show {report.session})")
+    return 0

@@ -1,0 +1,161 @@
+"""Headless runs of the step loop on the simulated cell: for scripts, tests, data collection.
+
+The same ``CellLoop`` as the Textual app, with the decisions made by scripted stand-ins for
+the operator: the simulated cell's expert (guided mode: a0 and K auxiliary actions), its
+lookahead oracle (ranking mode: a0 and a ranking of the policy's candidates), or reward-guided
+action selection (autonomous mode).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from console.loop import (
+    CellLoop,
+    Choice,
+    Observed,
+    Proposal,
+    StepOutcome,
+    ranked_choice,
+    ras_choice,
+    session_mode,
+)
+from hardware.cell import CellConfig, load_cell
+from hardware.robot import make_devices
+from hardware.safety.checker import SafetyChecker
+from hardware.segmentation import Open3DSegmenter
+from hardware.sim.annotator import LookaheadAnnotator
+from hardware.sim.base import SimCell
+from hardware.sim.registry import make_cell, make_expert
+from hardware.tasks import TaskSpec, get_task
+from sessions import Decision, SessionMode, SessionStore, Stage1Annotation, TrialOutcome
+
+
+@dataclass
+class SimSetup:
+    """A simulated cell wired like a real one: the loop, and the SimCell behind the fake devices."""
+
+    loop: CellLoop
+    sim: SimCell
+
+    def close(self) -> None:
+        for dev in (self.loop.robot, self.loop.camera):
+            if dev.is_connected:
+                dev.disconnect()
+
+
+def build_sim_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode | str, *, seed: int = 0,
+                   proposer=None, scorer=None, n_candidates: int = 8, operator: str = "scripted",
+                   cell: CellConfig | None = None, policy_ids: dict[str, str] | None = None) -> SimSetup:
+    """Devices from the cell file (fake drivers on ``sim``), segmenter, checker and a new session."""
+    task = get_task(task) if isinstance(task, str) else task
+    cell = cell or load_cell()
+    sim = make_cell(task.name, seed)
+    checker = SafetyChecker(cell, task)
+    robot, camera = make_devices(cell, sim=sim, robot={"checker": checker}, camera={"seed": seed})
+    robot.connect()
+    camera.connect()
+    info = store.create_session(task, session_mode(str(mode)), operator, policy=policy_ids or {})
+    loop = CellLoop(task, store, info.id, robot, camera, Open3DSegmenter(task, cell), checker,
+                    proposer=proposer, scorer=scorer, n_candidates=n_candidates, seed=seed)
+    return SimSetup(loop, sim)
+
+
+ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
+
+
+def expert_choice(k_aux: int = 9) -> ChooseFn:
+    """Guided mode's stand-in operator: the expert's a0 is executed, a0 + K auxiliary are recorded."""
+    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
+        ann = make_expert(setup.sim.task.name).annotate(setup.sim, k=k_aux, rng=rng)
+        return Choice(Decision.overridden(ann.a0), ann.a0, stage1=Stage1Annotation(ann.a0, ann.auxiliary))
+    return choose
+
+
+def oracle_choice(k_expert: int = 9) -> ChooseFn:
+    """Ranking mode's stand-in operator: the lookahead oracle ranks the candidates and gives a0."""
+    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
+        if not proposal.candidates:
+            raise ValueError("ranking mode needs a policy that proposes candidates (--policy CKPT)")
+        oracle = LookaheadAnnotator(make_expert(setup.sim.task.name), k_expert=k_expert)
+        res = oracle.annotate(setup.sim, list(proposal.candidates), rng=rng)
+        return ranked_choice(proposal.candidates, res.annotation)
+    return choose
+
+
+def autonomous_choice() -> ChooseFn:
+    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
+        return ras_choice(proposal)
+    return choose
+
+
+CHOOSERS: dict[str, Callable[[], ChooseFn]] = {
+    "guided": expert_choice, "ranking": oracle_choice, "autonomous": autonomous_choice,
+}
+
+
+@dataclass
+class RunReport:
+    """What a headless run did: the session and every step, per trial."""
+
+    session: str
+    task: str
+    mode: str
+    trials: list[list[StepOutcome]] = field(default_factory=list)
+    outcomes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        steps = [s.to_json() | {"trial": t} for t, trial in enumerate(self.trials) for s in trial]
+        return {"session": self.session, "task": self.task, "mode": self.mode, "outcomes": self.outcomes,
+                "steps": steps}
+
+
+def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None = None, trials: int = 1,
+                 seed: int = 0, proposer=None, scorer=None, n_candidates: int = 8, choose: ChooseFn | None = None,
+                 stop_on_success: bool = True, policy_ids: dict[str, str] | None = None,
+                 on_step: Callable[[int, StepOutcome], None] | None = None) -> RunReport:
+    """Run ``trials`` trials of at most ``steps`` steps (default: the task's max) and record them."""
+    spec = get_task(task)
+    choose = choose or CHOOSERS[str(session_mode(mode))]()
+    setup = build_sim_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer,
+                           n_candidates=n_candidates, policy_ids=policy_ids)
+    loop = setup.loop
+    report = RunReport(loop.session_id, spec.name, str(mode))
+    rng = np.random.default_rng(seed + 7919)
+    try:
+        for t in range(trials):
+            trial_seed = seed + t
+            if t:
+                setup.sim.reset(trial_seed)
+            loop.start_trial(seed=trial_seed, initial_metrics=setup.sim.metrics())
+            outcome = TrialOutcome.MAX_STEPS
+            for _ in range(spec.max_steps if steps is None else steps):
+                observed = loop.observe()
+                proposal = loop.propose(observed.cloud, seed=int(rng.integers(2**31)))
+                choice = choose(setup, observed, proposal, rng)
+                result = loop.finish_step(observed, proposal, choice)
+                if on_step:
+                    on_step(t, result)
+                if result.stopped:
+                    outcome = TrialOutcome.STOPPED
+                    break
+                if choice.decision.kind.value == "done":
+                    outcome = TrialOutcome.DONE
+                    break
+                if stop_on_success and loop.is_success(result.metrics):
+                    outcome = TrialOutcome.SUCCESS
+                    break
+            loop.end_trial(outcome)
+            report.trials.append(list(loop.history))
+            report.outcomes.append(str(outcome))
+    finally:
+        setup.close()
+    return report
+
+
+def default_out(path: Path | None, name: str) -> Path:
+    return path if path is not None else Path("runs") / name

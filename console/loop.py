@@ -1,0 +1,296 @@
+"""The step loop: capture → segment → propose → score → decide → check → execute → record.
+
+One implementation for every front end. The Textual app calls the phases from workers and
+lets a person decide; ``run_headless`` calls the same phases and lets a scripted operator
+(the simulated cell's expert or lookahead oracle) or the autonomous selector decide. The
+only way an action reaches the robot is ``CellLoop.execute(verdict)`` with an ok verdict from
+``CellLoop.check`` (and the robot re-verifies the sealed plan itself).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from hardware.annotation import RankingAnnotation
+from hardware.cloud import PointCloud, RGBDFrame
+from hardware.metrics import Metrics
+from hardware.primitives import Action
+from hardware.robot import ExecutionResult, ExecutionStatus, Robot
+from hardware.safety.types import Verdict
+from hardware.segmentation import Segmenter
+from hardware.tasks import TaskSpec
+from sessions import (
+    Decision,
+    ExecutionRecord,
+    Observation,
+    SafetyRecord,
+    SessionMode,
+    SessionStore,
+    Stage1Annotation,
+    StepRecord,
+    TrialOutcome,
+)
+
+
+class Proposer(Protocol):
+    """Proposes N candidate actions for a cloud (the SL policy's ``propose``)."""
+
+    def propose(self, cloud: PointCloud, n: int = 8, seed: int | None = None) -> Any: ...
+
+
+class Scorer(Protocol):
+    """Scores candidates for a cloud; ``identity`` names the scorer in records."""
+
+    identity: str
+
+    def score(self, cloud: PointCloud, candidates: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Observed:
+    """One capture and its segmentation. cloud: the object's points (world frame)."""
+
+    frame: RGBDFrame
+    cloud: PointCloud
+    timings: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """The N candidates of a step and their rewards (None without a scorer), best first in ``order``."""
+
+    candidates: tuple[Action, ...]
+    rewards: tuple[float, ...] | None
+    scorer: str | None
+    order: tuple[int, ...]
+    timings: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What the operator (or the selector) decided for a step.
+
+    decision: approved / selected i / overridden / skipped / done.
+    action: the action to execute (None for skip and done).
+    stage1: a0 and auxiliary actions (guided mode); ranking: the stage-2 judgement (ranking mode).
+    fallbacks: candidate indices to try in order if ``action`` fails the safety check (RAS).
+    """
+
+    decision: Decision
+    action: Action | None = None
+    stage1: Stage1Annotation | None = None
+    ranking: RankingAnnotation | None = None
+    fallbacks: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one step did, as recorded."""
+
+    index: int
+    decision: Decision
+    chosen: int | None
+    action: Action | None
+    verdicts: tuple[SafetyRecord, ...]
+    execution: ExecutionResult | None
+    metrics: Metrics | None
+    timings: dict[str, float]
+    rewards: tuple[float, ...] | None = None
+
+    @property
+    def executed(self) -> bool:
+        return self.execution is not None and self.execution.ok
+
+    @property
+    def stopped(self) -> bool:
+        return self.execution is not None and self.execution.status is ExecutionStatus.STOPPED
+
+    def to_json(self) -> dict:
+        verdict = None
+        if self.verdicts:
+            v = self.verdicts[-1]
+            verdict = {"ok": v.ok, "reasons": list(v.reasons), "candidate": v.candidate}
+        return {
+            "index": self.index,
+            "decision": self.decision.kind.value,
+            "chosen": self.chosen,
+            "action": self.action.to_dict() if self.action is not None else None,
+            "rewards": list(self.rewards) if self.rewards is not None else None,
+            "verdict": verdict,
+            "execution": self.execution.status.value if self.execution is not None else None,
+            "metrics": self.metrics.to_dict() if self.metrics is not None else None,
+            "timings": self.timings,
+        }
+
+
+@dataclass
+class CellLoop:
+    """One session at the cell: devices, perception, policy, safety and the store.
+
+    metrics_fn: computes the state's metrics after an execution when the robot does not report
+    them (a real cell scores the new segmented cloud against its captured target).
+    """
+
+    task: TaskSpec
+    store: SessionStore
+    session_id: str
+    robot: Robot
+    camera: Any
+    segmenter: Segmenter
+    checker: Any
+    proposer: Proposer | None = None
+    scorer: Scorer | None = None
+    n_candidates: int = 8
+    seed: int = 0
+    metrics_fn: Callable[[PointCloud], Metrics] | None = None
+    trial: int | None = None
+    step_index: int = 0
+    history: list[StepOutcome] = field(default_factory=list)
+
+    # -- trial bookkeeping -------------------------------------------------------------------
+    def start_trial(self, seed: int | None = None, initial_metrics: Metrics | None = None) -> int:
+        info = self.store.start_trial(self.session_id, seed=seed, initial_metrics=initial_metrics)
+        self.trial, self.step_index, self.history = info.index, 0, []
+        return info.index
+
+    def end_trial(self, outcome: TrialOutcome | str) -> None:
+        if self.trial is not None:
+            self.store.end_trial(self.session_id, self.trial, outcome)
+
+    # -- phases --------------------------------------------------------------------------------
+    def observe(self) -> Observed:
+        """Capture and segment; a segmentation error propagates with its own clear message."""
+        t0 = time.perf_counter()
+        frame = self.camera.capture()
+        t1 = time.perf_counter()
+        seg = self.segmenter.segment(frame)
+        t2 = time.perf_counter()
+        return Observed(frame, seg.cloud, {"capture": t1 - t0, "segment": t2 - t1})
+
+    def propose(self, cloud: PointCloud, seed: int | None = None) -> Proposal:
+        """N candidates from the proposer, scored when a scorer is set (best first in ``order``)."""
+        if self.proposer is None:
+            return Proposal((), None, None, (), {})
+        t0 = time.perf_counter()
+        cands = self.proposer.propose(cloud, self.n_candidates, seed=seed)
+        actions = tuple(cands.actions()) if hasattr(cands, "actions") else tuple(cands)
+        t1 = time.perf_counter()
+        timings = {"propose": t1 - t0}
+        if self.scorer is None:
+            return Proposal(actions, None, None, tuple(range(len(actions))), timings)
+        pts = np.stack([a.points for a in actions])
+        rewards = tuple(float(r) for r in np.asarray(self.scorer.score(cloud, pts), dtype=float))
+        timings["score"] = time.perf_counter() - t1
+        order = tuple(int(i) for i in np.argsort(-np.asarray(rewards), kind="stable"))
+        return Proposal(actions, rewards, self.scorer.identity, order, timings)
+
+    def check(self, action: Action) -> Verdict:
+        """The safety verdict for ``action`` from where the arms are now."""
+        self.task.validate_action(action)
+        return self.checker.check(action, start=self.robot.joint_state().positions)
+
+    def execute(self, verdict: Verdict, timeout_s: float | None = None) -> ExecutionResult:
+        """Run an approved plan. Refuses anything but an ok verdict before the robot is touched."""
+        if not isinstance(verdict, Verdict) or not verdict.ok or verdict.plan is None:
+            raise ValueError("only an ok safety verdict can be executed")
+        return self.robot.execute(verdict.plan, timeout_s=timeout_s)
+
+    # -- one whole step ------------------------------------------------------------------------
+    def checked_choice(self, choice: Choice, proposal: Proposal) -> tuple[int | None, Action | None, Verdict | None,
+                                                                            tuple[SafetyRecord, ...]]:
+        """Check the chosen action, then each fallback candidate in order, until one is safe."""
+        records: list[SafetyRecord] = []
+        tries: list[tuple[int | None, Action]] = []
+        if choice.action is not None:
+            tries.append((choice.decision.candidate, choice.action))
+        tries += [(i, proposal.candidates[i]) for i in choice.fallbacks if i != choice.decision.candidate]
+        for idx, action in tries:
+            try:
+                verdict = self.check(action)
+            except ValueError as exc:  # off the table / wrong primitive: refused before any planning
+                records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=idx))
+                continue
+            records.append(SafetyRecord.from_verdict(verdict, candidate=idx))
+            if verdict.ok:
+                return idx, action, verdict, tuple(records)
+        return None, None, None, tuple(records)
+
+    def finish_step(self, observed: Observed, proposal: Proposal, choice: Choice,
+                    timeout_s: float | None = None) -> StepOutcome:
+        """Check (with fallbacks), execute, score and record one decided step."""
+        if self.trial is None:
+            self.start_trial(seed=self.seed)
+        timings = dict(observed.timings) | dict(proposal.timings)
+        chosen, action, verdict, records = None, None, None, ()
+        execution: ExecutionResult | None = None
+        metrics: Metrics | None = None
+        decision = choice.decision
+        if choice.action is not None:
+            t0 = time.perf_counter()
+            chosen, action, verdict, records = self.checked_choice(choice, proposal)
+            timings["check"] = time.perf_counter() - t0
+            if verdict is not None:
+                if chosen is not None and chosen != decision.candidate:
+                    decision = Decision(decision.kind, candidate=chosen)  # RAS fell back to the next one
+                t1 = time.perf_counter()
+                execution = self.execute(verdict, timeout_s=timeout_s)
+                timings["execute"] = time.perf_counter() - t1
+                metrics = self._metrics_after(execution)
+        step = StepRecord(
+            trial=self.trial, index=self.step_index, observation=Observation(observed.cloud, observed.frame),
+            decision=decision, candidates=proposal.candidates, rewards=proposal.rewards, scorer=proposal.scorer,
+            stage1=choice.stage1, ranking=choice.ranking, safety=records,
+            execution=ExecutionRecord.from_result(execution) if execution is not None else None,
+            metrics_after=metrics, timings=timings,
+        )
+        self.store.record_step(self.session_id, step)
+        outcome = StepOutcome(self.step_index, decision, chosen, action, records, execution, metrics, timings,
+                              proposal.rewards)
+        self.history.append(outcome)
+        self.step_index += 1
+        return outcome
+
+    def _metrics_after(self, result: ExecutionResult) -> Metrics | None:
+        m = result.info.get("metrics") if result.info else None
+        if m is not None:
+            return Metrics(**m)
+        if self.metrics_fn is not None and result.ok:
+            return self.metrics_fn(self.observe().cloud)
+        return None
+
+    def is_success(self, metrics: Metrics | None) -> bool:
+        if metrics is None:
+            return False
+        v = metrics.get(self.task.success_metric)
+        t = self.task.success_threshold
+        return v <= t if self.task.success_metric == "emd" else v >= t
+
+
+def ras_choice(proposal: Proposal) -> Choice:
+    """Autonomous RAS: the best-rewarded candidate, the others as fallbacks in reward order."""
+    if not proposal.candidates:
+        raise ValueError("autonomous mode needs a policy that proposes candidates")
+    best, *rest = proposal.order
+    return Choice(Decision.approved(best), proposal.candidates[best], fallbacks=tuple(rest))
+
+
+def session_mode(name: str) -> SessionMode:
+    try:
+        return SessionMode(name)
+    except ValueError:
+        raise ValueError(f"unknown mode {name!r}; known: {', '.join(m.value for m in SessionMode)}") from None
+
+
+def ranked_choice(candidates: Sequence[Action], annotation: RankingAnnotation) -> Choice:
+    """Ranking mode: execute the best-ranked candidate, or a0 when a0 beats them all (or none is rankable)."""
+    if annotation.ranking and not annotation.a0_better:
+        i = annotation.ranking[0]
+        return Choice(Decision.selected(i), candidates[i], ranking=annotation, fallbacks=annotation.ranking[1:])
+    if annotation.a0 is None:
+        return Choice(Decision.skipped(), ranking=annotation)
+    return Choice(Decision.overridden(annotation.a0), annotation.a0, ranking=annotation)

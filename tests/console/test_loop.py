@@ -1,0 +1,102 @@
+"""The step loop on the simulated cell: the same path the TUI drives, decided by scripted operators."""
+
+import json
+
+import numpy as np
+import pytest
+
+from console.cli import main
+from console.headless import build_sim_loop, run_headless
+from console.loop import Choice, Proposal
+from hardware.primitives import Action
+from policy import DiffusionPolicy
+from policy.config import ModelConfig
+from sessions import Decision, open_store
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = open_store(tmp_path / "sessions")
+    yield s
+    s.close()
+
+
+def test_guided_run_records_expert_annotations_and_safe_executions(store):
+    report = run_headless("rope", "guided", store, steps=2, seed=3)
+    steps = [s.record for s in store.steps(report.session)]
+    assert [s.index for s in steps] == [0, 1]
+    for st in steps:
+        assert st.decision.kind.value == "overridden"
+        assert st.stage1 is not None and st.stage1.a0 is not None and len(st.stage1.auxiliary) == 9
+        assert st.safety and st.safety[-1].ok
+        assert st.execution is not None and st.execution.ok
+        assert st.metrics_after is not None and np.isfinite(st.metrics_after.emd)
+    assert report.outcomes == ["max_steps"]
+
+
+def test_an_unsafe_choice_never_reaches_the_robot(store):
+    setup = build_sim_loop("rope", store, "guided", seed=0)
+    try:
+        loop = setup.loop
+        before = setup.sim.obj.state_arrays()
+        observed = loop.observe()
+        off = Action(loop.task.primitive, [[0.0, 0.0, 0.01], [0.7, 0.0, 0.01]], loop.task.params)
+        out = loop.finish_step(observed, Proposal((), None, None, (), {}), Choice(Decision.overridden(off), off))
+        assert out.execution is None and not out.verdicts[0].ok
+        assert "off the table" in out.verdicts[0].reasons[0]
+        assert setup.loop.robot.executed == []
+        after = setup.sim.obj.state_arrays()
+        assert all(np.array_equal(before[k], after[k]) for k in before)
+        stored = next(iter(store.steps(loop.session_id))).record
+        assert stored.execution is None and not stored.safety[0].ok
+        with pytest.raises(ValueError, match="only an ok safety verdict"):
+            loop.execute(object())
+    finally:
+        setup.close()
+
+
+def _untrained_policy(task: str) -> DiffusionPolicy:
+    from hardware.tasks import get_task
+
+    t = get_task(task)
+    return DiffusionPolicy(t, ModelConfig.tiny(n_points=256), seed=0)
+
+
+def test_autonomous_run_takes_the_best_rewarded_safe_candidate(store):
+    class ByX:
+        identity = "test:x"
+
+        def score(self, cloud, candidates):
+            return -np.asarray(candidates)[:, 0, 0]  # prefers picks with small x
+
+    report = run_headless("rope", "autonomous", store, steps=1, seed=2, proposer=_untrained_policy("rope"),
+                          scorer=ByX(), n_candidates=4)
+    step = report.trials[0][0]
+    assert step.rewards is not None and len(step.rewards) == 4
+    ok = [v for v in step.verdicts if v.ok]
+    assert ok and step.chosen == ok[0].candidate
+    refused = [v.candidate for v in step.verdicts if not v.ok]
+    order = list(np.argsort(-np.asarray(step.rewards), kind="stable"))
+    assert order[: len(refused) + 1] == [*refused, step.chosen]
+
+
+def test_ranking_run_records_the_oracles_ranking(store):
+    report = run_headless("rope", "ranking", store, steps=1, seed=5, proposer=_untrained_policy("rope"),
+                          n_candidates=4)
+    st = next(iter(store.steps(report.session))).record
+    assert st.ranking is not None and st.ranking.n_candidates == 4 and st.ranking.a0 is not None
+    assert len(st.candidates) == 4
+
+
+def test_run_cli_json_and_its_errors(tmp_path, capsys):
+    root = tmp_path / "s"
+    assert main(["run", "--task", "tshirt", "--mode", "guided", "--headless", "--steps", "1",
+                 "--sessions", str(root), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert set(data) >= {"session", "steps"}
+    assert set(data["steps"][0]) >= {"index", "decision", "chosen", "rewards", "verdict", "metrics"}
+    assert set(data["steps"][0]["metrics"]) == {"iou", "coverage", "emd"}
+    assert main(["run", "--task", "rope", "--mode", "ranking", "--headless", "--sessions", str(root)]) == 2
+    assert "needs --policy" in capsys.readouterr().err
+    assert main(["run", "--task", "rope", "--mode", "guided", "--sessions", str(root)]) == 2
+    assert "--headless" in capsys.readouterr().err
