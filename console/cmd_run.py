@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="no TUI or browser: scripted operator decisions (required until the interactive console lands)")
     p.add_argument("--steps", type=int, default=None, help="max steps per trial (default: the task's)")
     p.add_argument("--trials", type=int, default=1, help="trials to run (default 1)")
+    p.add_argument("--states", type=int, default=None,
+                   help="run trials (new seeds) until this many states are recorded; overrides --trials")
     p.add_argument("--seed", type=int, default=0, help="seed of the first trial's initial state (then +1 per trial)")
     p.add_argument("--policy", type=Path, default=None, metavar="CKPT",
                    help="SL policy checkpoint that proposes candidates (needed for ranking and autonomous)")
@@ -52,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
     task = get_task(args.task)
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if args.states is not None and args.states < 1:
+        raise ValueError(f"--states must be >= 1, got {args.states}")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     proposer, ids = None, {}
@@ -69,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
     steps = task.max_steps if args.steps is None else args.steps
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console, transient=args.json) as prog:
-        bar = prog.add_task(f"{task.name} {args.mode}", total=args.trials * steps, last="")
+        total = args.states if args.states is not None else args.trials * steps
+        bar = prog.add_task(f"{task.name} {args.mode}", total=total, last="")
 
         def on_step(trial: int, out) -> None:
             m = out.metrics
@@ -78,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
 
         report = run_headless(task.name, args.mode, store, steps=steps, trials=args.trials, seed=args.seed,
                               proposer=proposer, n_candidates=args.candidates, choose=choose,
-                              stop_on_success=not args.no_stop_on_success, policy_ids=ids, on_step=on_step)
+                              stop_on_success=not args.no_stop_on_success, policy_ids=ids, on_step=on_step,
+                              states=args.states)
     if args.json:
         print(json.dumps(report.to_json()))
         return 0

@@ -117,8 +117,11 @@ class RunReport:
 def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None = None, trials: int = 1,
                  seed: int = 0, proposer=None, scorer=None, n_candidates: int = 8, choose: ChooseFn | None = None,
                  stop_on_success: bool = True, policy_ids: dict[str, str] | None = None,
-                 on_step: Callable[[int, StepOutcome], None] | None = None) -> RunReport:
-    """Run ``trials`` trials of at most ``steps`` steps (default: the task's max) and record them."""
+                 on_step: Callable[[int, StepOutcome], None] | None = None, states: int | None = None) -> RunReport:
+    """Run ``trials`` trials of at most ``steps`` steps (default: the task's max) and record them.
+
+    With ``states``, trials go on (new seeds) until that many steps are recorded, the last trial
+    cut short if needed: data collection is sized in states, as in the paper."""
     spec = get_task(task)
     choose = choose or CHOOSERS[str(session_mode(mode))]()
     setup = build_sim_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer,
@@ -127,17 +130,21 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     report = RunReport(loop.session_id, spec.name, str(mode))
     rng = np.random.default_rng(seed + 7919)
     try:
-        for t in range(trials):
+        t, recorded = 0, 0
+        while (t < trials) if states is None else (recorded < states):
             trial_seed = seed + t
             if t:
                 setup.sim.reset(trial_seed)
             loop.start_trial(seed=trial_seed, initial_metrics=setup.sim.metrics())
             outcome = TrialOutcome.MAX_STEPS
             for _ in range(spec.max_steps if steps is None else steps):
+                if states is not None and recorded >= states:
+                    break
                 observed = loop.observe()
                 proposal = loop.propose(observed.cloud, seed=int(rng.integers(2**31)))
                 choice = choose(setup, observed, proposal, rng)
                 result = loop.finish_step(observed, proposal, choice)
+                recorded += 1
                 if on_step:
                     on_step(t, result)
                 if result.stopped:
@@ -152,6 +159,7 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
             loop.end_trial(outcome)
             report.trials.append(list(loop.history))
             report.outcomes.append(str(outcome))
+            t += 1
     finally:
         setup.close()
     return report

@@ -100,3 +100,10 @@ def test_run_cli_json_and_its_errors(tmp_path, capsys):
     assert "needs --policy" in capsys.readouterr().err
     assert main(["run", "--task", "rope", "--mode", "guided", "--sessions", str(root)]) == 2
     assert "--headless" in capsys.readouterr().err
+
+
+def test_collection_sized_in_states_spans_trials(store):
+    report = run_headless("tshirt", "guided", store, states=3, seed=0)  # the expert unfolds in one fling
+    assert sum(len(t) for t in report.trials) == 3 and len(report.trials) == 3
+    assert report.outcomes == ["success"] * 3
+    assert [t.seed for t in store.trials(report.session)] == [0, 1, 2]

@@ -1,0 +1,34 @@
+"""The operator's 3-D viewer (viser): one ``ViewerState`` rendered, clicks turned into events.
+
+    from console.viewer import Viewer, ViewerState
+    viewer = Viewer(ViewerState(cloud=cloud, task=task, candidates=cands, rewards=r), port=0)
+    viewer.on_select(lambda i: table.select(i))   # browser -> app
+    viewer.set_selected(3)                        # app -> browser (no event back)
+
+See docs/ARCHITECTURE.md ("Viewer") for the decisions.
+"""
+
+from console.viewer._events import (
+    CandidateSelected,
+    PickCancelled,
+    PointsPicked,
+    RankingChanged,
+    Refused,
+    ViewerEvent,
+)
+from console.viewer._state import ViewerInputError, ViewerState, nearest_point_to_ray
+from console.viewer._viewer import SceneHandles, Viewer
+
+__all__ = [
+    "CandidateSelected",
+    "PickCancelled",
+    "PointsPicked",
+    "RankingChanged",
+    "Refused",
+    "SceneHandles",
+    "Viewer",
+    "ViewerEvent",
+    "ViewerInputError",
+    "ViewerState",
+    "nearest_point_to_ray",
+]

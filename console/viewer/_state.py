@@ -1,0 +1,372 @@
+"""The viewer's scene description: one frozen value that the app and the browser share.
+
+Everything the viewer draws is derived from a ``ViewerState``; every operator action in
+the browser produces a new ``ViewerState`` through the pure transitions below (``select``,
+``rank``, ``undo_rank``, ``rest_unrankable``, ``add_pick`` ...). Keeping the transitions
+pure lets tests check the ranking and picking rules without a server or a browser, and lets
+the Textual app apply the same rules to its own key presses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from hardware.cloud import PointCloud
+from hardware.primitives import PrimitiveKind
+from hardware.tasks import TaskSpec
+
+ColorMode = Literal["true", "height"]
+PickPurpose = Literal["override", "a0"]
+METRIC_NAMES = ("iou", "coverage", "emd")
+
+
+class ViewerInputError(ValueError):
+    """An operator action the viewer refuses (a repeated ranking click, a third pick point).
+
+    The message is meant for the operator; the state is left unchanged."""
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+def _metrics_dict(m: Any) -> dict[str, float]:
+    """Accept ``hardware.metrics.Metrics`` (anything with ``to_dict``) or a mapping, without
+    importing ``hardware.metrics`` (it pulls in POT and torch, seconds of start-up)."""
+    d = m.to_dict() if hasattr(m, "to_dict") else dict(m)
+    out = {}
+    for k, v in d.items():
+        v = float(v)
+        if not np.isfinite(v):
+            raise ValueError(f"metrics_history has a non-finite {k}={v!r}")
+        out[str(k)] = v
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class ViewerState:
+    """What the viewer shows, as plain data (metres, world frame).
+
+    cloud: the segmented object cloud (points float32 (P, 3), colours uint8 (P, 3) or None).
+    color_mode: "true" = the cloud's own colours (grey when it has none); "height" = by z.
+    task: the task (workspace box, target, primitive, max steps); None draws no workspace.
+    target: the target overlay, float32 (M, 3); None = ``task.target_points()``, moved to the
+        cloud's xy centroid when the task's target floats (``task.align == "centroid"``).
+    show_target: whether the target overlay is drawn.
+    primitive: the candidates' primitive; None = the task's.
+    candidates: float32 (n, 2, 3), two points per candidate in ``primitive.roles`` order.
+    rewards: float (n,) or None (no scorer): colours the glyphs on a colour map.
+    ranks: 1 = best, per candidate; None = derived from rewards (highest first).
+    safety_ok: per candidate True (passed), False (failed, drawn grey) or None (not checked);
+        None for the whole field = nothing checked.
+    safety_reasons: per candidate, why it failed ("" when it did not); None = no reasons.
+    selected: index of the highlighted candidate, or None.
+    ranking_active: the operator is ranking: candidate clicks append to ``ranking``.
+    ranking: candidate indices ranked so far, best first. unrankable: indices set aside.
+    picking: "override" / "a0" while the operator picks two cloud points; None otherwise.
+    picked: float32 (k, 3), k <= 2, the points picked so far (first = first role).
+    step, max_steps: the step about to be taken (0-based count of steps done) and the
+        trial's limit (None = the task's).
+    mode: the console mode shown in the panel ("guided", "ranking", "autonomous", "review").
+    metrics_history: metrics of the state after 0, 1, 2 ... steps (``Metrics`` or mappings
+        with iou / coverage / emd); index 0 is the initial state.
+    notes: extra (label, text) lines for the side panel (session, trial, checkpoint ...).
+    message: one line for the operator (refusals, hints); "" for none.
+    """
+
+    cloud: PointCloud | None = None
+    color_mode: ColorMode = "true"
+    task: TaskSpec | None = None
+    target: np.ndarray | None = None
+    show_target: bool = True
+    primitive: PrimitiveKind | None = None
+    candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 3), np.float32))
+    rewards: np.ndarray | None = None
+    ranks: tuple[int, ...] | None = None
+    safety_ok: tuple[bool | None, ...] | None = None
+    safety_reasons: tuple[str, ...] | None = None
+    selected: int | None = None
+    ranking_active: bool = False
+    ranking: tuple[int, ...] = ()
+    unrankable: tuple[int, ...] = ()
+    picking: PickPurpose | None = None
+    picked: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    step: int = 0
+    max_steps: int | None = None
+    mode: str = "guided"
+    metrics_history: tuple[Mapping[str, float], ...] = ()
+    notes: tuple[tuple[str, str], ...] = ()
+    message: str = ""
+
+    def __post_init__(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        if self.cloud is not None and not isinstance(self.cloud, PointCloud):
+            raise ValueError(f"cloud must be a hardware.cloud.PointCloud or None, got {type(self.cloud).__name__}")
+        if self.color_mode not in ("true", "height"):
+            raise ValueError(f"color_mode must be 'true' or 'height', got {self.color_mode!r}")
+        if self.target is not None:
+            tgt = np.array(self.target, dtype=np.float32)
+            if tgt.ndim != 2 or tgt.shape[1] not in (2, 3):
+                raise ValueError(f"target must have shape (M, 3), got {tgt.shape}")
+            if tgt.shape[1] == 2:
+                tgt = np.concatenate([tgt, np.zeros((len(tgt), 1), np.float32)], axis=1)
+            set_("target", _readonly(tgt))
+        if self.primitive is not None:
+            set_("primitive", PrimitiveKind(self.primitive))
+
+        cands = np.array(self.candidates, dtype=np.float32)
+        if cands.size == 0:
+            cands = cands.reshape(0, 2, 3)
+        if cands.ndim != 3 or cands.shape[1:] != (2, 3):
+            raise ValueError(f"candidates must have shape (n, 2, 3), got {cands.shape}")
+        if not np.isfinite(cands).all():
+            raise ValueError("candidates has a non-finite coordinate")
+        set_("candidates", _readonly(cands))
+        n = len(cands)
+        if n and self.kind is None:
+            raise ValueError("candidates need a primitive: set primitive or task")
+
+        if self.rewards is not None:
+            r = np.array(self.rewards, dtype=np.float64).reshape(-1)
+            if r.shape != (n,):
+                raise ValueError(f"rewards must have shape ({n},), got {r.shape}")
+            if not np.isfinite(r).all():
+                raise ValueError("rewards has a non-finite value")
+            set_("rewards", _readonly(r))
+        if self.ranks is not None:
+            ranks = tuple(int(v) for v in self.ranks)
+            if len(ranks) != n:
+                raise ValueError(f"ranks must have {n} entries, got {len(ranks)}")
+            set_("ranks", ranks)
+        if self.safety_ok is not None:
+            ok = tuple(None if v is None else bool(v) for v in self.safety_ok)
+            if len(ok) != n:
+                raise ValueError(f"safety_ok must have {n} entries, got {len(ok)}")
+            set_("safety_ok", ok)
+        if self.safety_reasons is not None:
+            why = tuple(str(v) for v in self.safety_reasons)
+            if len(why) != n:
+                raise ValueError(f"safety_reasons must have {n} entries, got {len(why)}")
+            set_("safety_reasons", why)
+        if self.selected is not None:
+            sel = int(self.selected)
+            if not 0 <= sel < n:
+                raise ValueError(f"selected={sel} is outside 0..{n - 1}")
+            set_("selected", sel)
+
+        set_("ranking", tuple(int(i) for i in self.ranking))
+        set_("unrankable", tuple(int(i) for i in self.unrankable))
+        seen: dict[int, str] = {}
+        for where, idx in (("ranking", self.ranking), ("unrankable", self.unrankable)):
+            for i in idx:
+                if not 0 <= i < n:
+                    raise ValueError(f"{where} has candidate index {i}, outside 0..{n - 1}")
+                if i in seen:
+                    raise ValueError(f"candidate {i} appears twice (in {seen[i]} and {where})")
+                seen[i] = where
+
+        if self.picking not in (None, "override", "a0"):
+            raise ValueError(f"picking must be None, 'override' or 'a0', got {self.picking!r}")
+        picked = np.array(self.picked, dtype=np.float32).reshape(-1, 3)
+        if len(picked) > 2:
+            raise ValueError(f"picked holds at most 2 points, got {len(picked)}")
+        if not np.isfinite(picked).all():
+            raise ValueError("picked has a non-finite coordinate")
+        set_("picked", _readonly(picked))
+
+        if int(self.step) < 0:
+            raise ValueError(f"step must be >= 0, got {self.step}")
+        set_("step", int(self.step))
+        set_("metrics_history", tuple(_metrics_dict(m) for m in self.metrics_history))
+        set_("notes", tuple((str(k), str(v)) for k, v in self.notes))
+        set_("message", str(self.message))
+
+    # ----- derived values -------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        """Number of candidates."""
+        return int(self.candidates.shape[0])
+
+    @property
+    def kind(self) -> PrimitiveKind | None:
+        """The candidates' primitive (explicit, else the task's)."""
+        if self.primitive is not None:
+            return self.primitive
+        return self.task.primitive if self.task is not None else None
+
+    @property
+    def reward_ranks(self) -> tuple[int, ...] | None:
+        """``ranks`` if given, else 1 = highest reward (ties by index); None without rewards."""
+        if self.ranks is not None:
+            return self.ranks
+        if self.rewards is None:
+            return None
+        order = np.argsort(-self.rewards, kind="stable")
+        ranks = np.empty(self.n, dtype=int)
+        ranks[order] = np.arange(1, self.n + 1)
+        return tuple(int(v) for v in ranks)
+
+    def is_unsafe(self, i: int) -> bool:
+        """Whether candidate ``i`` failed its safety check (unchecked counts as not failed)."""
+        return self.safety_ok is not None and self.safety_ok[i] is False
+
+    def reason(self, i: int) -> str:
+        """Why candidate ``i`` failed its safety check ("" when it did not or none is known)."""
+        if self.safety_reasons is None:
+            return "failed the safety check" if self.is_unsafe(i) else ""
+        return self.safety_reasons[i] or ("failed the safety check" if self.is_unsafe(i) else "")
+
+    @property
+    def ranking_done(self) -> bool:
+        """Every candidate is either ranked or set aside."""
+        return self.n > 0 and len(self.ranking) + len(self.unrankable) == self.n
+
+    @property
+    def target_points(self) -> np.ndarray | None:
+        """The overlay's points (M, 3) float32, or None when there is no target to draw."""
+        if self.target is not None:
+            return self.target
+        if self.task is None:
+            return None
+        tgt = np.asarray(self.task.target_points(), dtype=np.float32).reshape(-1, 3).copy()
+        if len(tgt) == 0:
+            return None
+        # Same placement as hardware.metrics.aligned_targets: a floating target follows the
+        # object's xy centroid (duplicated here so the viewer does not import POT/torch).
+        if self.task.align == "centroid" and self.cloud is not None and len(self.cloud):
+            tgt[:, :2] += self.cloud.points[:, :2].mean(axis=0) - tgt[:, :2].mean(axis=0)
+        return tgt
+
+    @property
+    def step_limit(self) -> int | None:
+        if self.max_steps is not None:
+            return int(self.max_steps)
+        return self.task.max_steps if self.task is not None else None
+
+    # ----- transitions (pure: each returns a new state or raises ViewerInputError) ----------
+    def replace(self, **changes: Any) -> ViewerState:
+        """A copy with ``changes`` applied (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def select(self, i: int | None) -> ViewerState:
+        """Highlight candidate ``i`` (None clears the selection)."""
+        if i is not None and not 0 <= int(i) < self.n:
+            raise ViewerInputError(f"there is no candidate {i}: candidates are 0..{self.n - 1}")
+        return self.replace(selected=i, message="")
+
+    def start_ranking(self) -> ViewerState:
+        """Begin a fresh ranking: clicks on candidates now rank them, best first."""
+        if self.n == 0:
+            raise ViewerInputError("there are no candidates to rank")
+        return self.replace(
+            ranking_active=True, ranking=(), unrankable=(), message="click the candidates best first"
+        )
+
+    def rank(self, i: int) -> ViewerState:
+        """Append candidate ``i`` to the ranking; a repeat or an unknown index is refused."""
+        if not self.ranking_active:
+            raise ViewerInputError("not ranking now: start a ranking first")
+        if not 0 <= int(i) < self.n:
+            raise ViewerInputError(f"there is no candidate {i}: candidates are 0..{self.n - 1}")
+        i = int(i)
+        if i in self.ranking:
+            raise ViewerInputError(f"candidate {i} is already ranked #{self.ranking.index(i) + 1}")
+        if i in self.unrankable:
+            raise ViewerInputError(f"candidate {i} is set aside as unrankable; undo first")
+        ranking = (*self.ranking, i)
+        done = len(ranking) + len(self.unrankable) == self.n
+        return self.replace(
+            ranking=ranking,
+            ranking_active=not done,
+            message="ranking complete" if done else f"candidate {i} ranked #{len(ranking)}",
+        )
+
+    def rest_unrankable(self) -> ViewerState:
+        """Set every candidate not ranked yet aside as unrankable; this ends the ranking."""
+        if not self.ranking_active:
+            raise ViewerInputError("not ranking now: start a ranking first")
+        rest = tuple(i for i in range(self.n) if i not in self.ranking and i not in self.unrankable)
+        return self.replace(
+            unrankable=(*self.unrankable, *rest),
+            ranking_active=False,
+            message=f"ranking complete: {len(self.ranking)} ranked, {len(self.unrankable) + len(rest)} unrankable",
+        )
+
+    def undo_rank(self) -> ViewerState:
+        """Undo the last ranking action: the 'rest unrankable' step, else the last click."""
+        if self.unrankable and not self.ranking_active:
+            return self.replace(unrankable=(), ranking_active=True, message="unrankable set cleared")
+        if not self.ranking:
+            raise ViewerInputError("nothing to undo: no candidate is ranked yet")
+        last = self.ranking[-1]
+        return self.replace(ranking=self.ranking[:-1], ranking_active=True, message=f"candidate {last} unranked")
+
+    def start_pick(self, purpose: PickPurpose = "override") -> ViewerState:
+        """Begin picking two cloud points (an override action or the a0 annotation)."""
+        if self.cloud is None or len(self.cloud) == 0:
+            raise ViewerInputError("there is no cloud to pick points on")
+        roles = self.kind.roles if self.kind is not None else ("first", "second")
+        return self.replace(
+            picking=purpose, picked=np.zeros((0, 3), np.float32), message=f"click the {roles[0]} point on the cloud"
+        )
+
+    def add_pick(self, point: Sequence[float] | np.ndarray) -> ViewerState:
+        """Add one picked point; a third is refused (confirm, undo or cancel first)."""
+        if self.picking is None:
+            raise ViewerInputError("not picking points now")
+        if len(self.picked) >= 2:
+            raise ViewerInputError("two points are picked already: confirm, undo the last or cancel")
+        picked = np.concatenate([self.picked, np.asarray(point, np.float32).reshape(1, 3)])
+        roles = self.kind.roles if self.kind is not None else ("first", "second")
+        msg = f"click the {roles[1]} point on the cloud" if len(picked) == 1 else "confirm or cancel the two points"
+        return self.replace(picked=picked, message=msg)
+
+    def undo_pick(self) -> ViewerState:
+        if self.picking is None or len(self.picked) == 0:
+            raise ViewerInputError("no picked point to undo")
+        return self.replace(picked=self.picked[:-1], message="last point removed")
+
+    def end_pick(self, message: str = "") -> ViewerState:
+        """Leave picking mode (after confirm or cancel); the picked points are cleared."""
+        return self.replace(picking=None, picked=np.zeros((0, 3), np.float32), message=message)
+
+
+def nearest_point_to_ray(
+    points: np.ndarray,
+    origin: Sequence[float] | np.ndarray,
+    direction: Sequence[float] | np.ndarray,
+    max_distance: float = 0.02,
+    depth_band: float = 0.004,
+) -> int | None:
+    """Index of the cloud point a click ray hits, or None when the ray misses the cloud.
+
+    Points whose perpendicular distance to the ray is at most ``max_distance`` (m) and that lie
+    in front of the origin are candidates; of those within ``depth_band`` of the closest
+    perpendicular distance, the one nearest the camera wins, so a click picks the visible
+    surface rather than a point behind it.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return None
+    o = np.asarray(origin, dtype=np.float64).reshape(3)
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    norm = np.linalg.norm(d)
+    if not np.isfinite(norm) or norm == 0:
+        raise ValueError(f"ray direction must be a non-zero vector, got {tuple(d)}")
+    d = d / norm
+    v = pts - o
+    t = v @ d
+    perp = np.linalg.norm(v - t[:, None] * d, axis=1)
+    ok = (t > 0) & (perp <= max_distance)
+    if not ok.any():
+        return None
+    best = perp[ok].min()
+    near = ok & (perp <= best + depth_band)
+    idx = np.flatnonzero(near)
+    return int(idx[np.argmin(t[idx])])
