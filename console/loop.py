@@ -134,6 +134,8 @@ class CellLoop:
 
     metrics_fn: computes the state's metrics after an execution when the robot does not report
     them (a real cell scores the new segmented cloud against its captured target).
+    record_frames: also store the raw RGB-D frame with each step (about 1 MB a step at 640 x 480;
+    the segmented cloud, which training reads, is always stored).
     """
 
     task: TaskSpec
@@ -148,6 +150,7 @@ class CellLoop:
     n_candidates: int = 8
     seed: int = 0
     metrics_fn: Callable[[PointCloud], Metrics] | None = None
+    record_frames: bool = False
     trial: int | None = None
     step_index: int = 0
     history: list[StepOutcome] = field(default_factory=list)
@@ -241,8 +244,9 @@ class CellLoop:
                 execution = self.execute(verdict, timeout_s=timeout_s)
                 timings["execute"] = time.perf_counter() - t1
                 metrics = self._metrics_after(execution)
+        frame = observed.frame if self.record_frames else None
         step = StepRecord(
-            trial=self.trial, index=self.step_index, observation=Observation(observed.cloud, observed.frame),
+            trial=self.trial, index=self.step_index, observation=Observation(observed.cloud, frame),
             decision=decision, candidates=proposal.candidates, rewards=proposal.rewards, scorer=proposal.scorer,
             stage1=choice.stage1, ranking=choice.ranking, safety=records,
             execution=ExecutionRecord.from_result(execution) if execution is not None else None,
