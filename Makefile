@@ -11,7 +11,8 @@ venv:
 demo: venv
 	@$(PY) -m console.cli demo
 
-test: venv
+test:
+	@bash scripts/bootstrap.sh --test
 	@$(PY) -m ruff check --quiet .
 	@$(PY) -m pytest -q 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
 

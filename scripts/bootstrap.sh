@@ -20,6 +20,18 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   fi
 fi
 
+# The viewer's real-browser test drives Debian's headless chromium (tests/console/viewer/test_browser.py):
+# installed for `make test` (bootstrap.sh --test) only.
+if [ "${1:-}" = "--test" ] && ! command -v chromium >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "bootstrap: installing chromium (for the viewer's browser test; about a minute)"
+    { apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+      || echo "bootstrap: WARNING could not install chromium; the viewer's browser test will be skipped." >&2
+  else
+    echo "bootstrap: note: chromium is missing; the viewer's browser test will be skipped (sudo apt-get install chromium)." >&2
+  fi
+fi
+
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x "$VENV/bin/python" ]; then
   exit 0
 fi

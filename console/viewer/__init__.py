@@ -17,7 +17,7 @@ from console.viewer._events import (
     ViewerEvent,
 )
 from console.viewer._state import ViewerInputError, ViewerState, nearest_point_to_ray
-from console.viewer._viewer import SceneHandles, Viewer
+from console.viewer._viewer import PanelHandles, SceneHandles, Viewer
 
 __all__ = [
     "CandidateSelected",
@@ -25,6 +25,7 @@ __all__ = [
     "PointsPicked",
     "RankingChanged",
     "Refused",
+    "PanelHandles",
     "SceneHandles",
     "Viewer",
     "ViewerEvent",

@@ -52,7 +52,9 @@ def find_chromium() -> str | None:
 class HeadlessChromium:
     """One headless Chromium page at a fixed viewport size (CSS pixels = screenshot pixels)."""
 
-    def __init__(self, width: int = 1280, height: int = 800, executable: str | None = None, timeout: float = 20.0):
+    def __init__(
+        self, width: int = 1280, height: int = 800, executable: str | None = None, timeout: float = 20.0
+    ):
         exe = executable or find_chromium()
         if exe is None:
             raise FileNotFoundError("chromium not found (apt-get install chromium)")
@@ -71,7 +73,11 @@ class HeadlessChromium:
             port = self._devtools_port()
             self._ws = self._connect_page(port)
             self.call(
-                "Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False
+                "Emulation.setDeviceMetricsOverride",
+                width=width,
+                height=height,
+                deviceScaleFactor=1,
+                mobile=False,
             )
         except BaseException:
             self.close()
@@ -125,7 +131,11 @@ class HeadlessChromium:
         self.call("Page.navigate", url=url)
 
     def evaluate(self, expression: str):
-        return self.call("Runtime.evaluate", expression=expression, returnByValue=True).get("result", {}).get("value")
+        return (
+            self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+            .get("result", {})
+            .get("value")
+        )
 
     def screenshot_png(self) -> bytes:
         return base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
@@ -137,7 +147,9 @@ class HeadlessChromium:
         img = matplotlib.image.imread(io.BytesIO(self.screenshot_png()), format="png")
         return (img[..., :3] * 255 + 0.5).astype(np.uint8)
 
-    def stable_screenshot(self, max_s: float = 25.0, interval: float = 1.0, tol: float = 0.5) -> tuple[np.ndarray, bytes]:
+    def stable_screenshot(
+        self, max_s: float = 25.0, interval: float = 1.0, tol: float = 0.5
+    ) -> tuple[np.ndarray, bytes]:
         """Screenshots until two in a row agree (mean |difference| <= ``tol`` grey levels):
         viser fades new objects in and software WebGL is slow, so the first frames are pale.
         Returns the last image (RGB) and its PNG bytes."""
@@ -147,7 +159,9 @@ class HeadlessChromium:
         prev = None
         while True:
             png = self.screenshot_png()
-            img = (matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3] * 255 + 0.5).astype(np.uint8)
+            img = (matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3] * 255 + 0.5).astype(
+                np.uint8
+            )
             if prev is not None and np.abs(img.astype(np.int16) - prev).mean() <= tol:
                 return img, png
             if time.monotonic() > deadline:
@@ -158,8 +172,12 @@ class HeadlessChromium:
     def click(self, x: float, y: float) -> None:
         """A left click at CSS pixel (x, y): move, press, release."""
         self.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y)
-        self.call("Input.dispatchMouseEvent", type="mousePressed", x=x, y=y, button="left", buttons=1, clickCount=1)
-        self.call("Input.dispatchMouseEvent", type="mouseReleased", x=x, y=y, button="left", buttons=0, clickCount=1)
+        self.call(
+            "Input.dispatchMouseEvent", type="mousePressed", x=x, y=y, button="left", buttons=1, clickCount=1
+        )
+        self.call(
+            "Input.dispatchMouseEvent", type="mouseReleased", x=x, y=y, button="left", buttons=0, clickCount=1
+        )
 
     def close(self) -> None:
         """End the browser's whole process group and delete its profile (idempotent)."""

@@ -181,7 +181,11 @@ def unit_sphere(rings: int = 10, segments: int = 16) -> tuple[np.ndarray, np.nda
     th = np.linspace(0, np.pi, rings + 1)[1:-1]
     ph = np.linspace(0, 2 * np.pi, segments, endpoint=False)
     ring = np.stack(
-        [np.outer(np.sin(th), np.cos(ph)), np.outer(np.sin(th), np.sin(ph)), np.outer(np.cos(th), np.ones_like(ph))],
+        [
+            np.outer(np.sin(th), np.cos(ph)),
+            np.outer(np.sin(th), np.sin(ph)),
+            np.outer(np.cos(th), np.ones_like(ph)),
+        ],
         axis=-1,
     ).reshape(-1, 3)
     verts = np.concatenate([[[0, 0, 1]], ring, [[0, 0, -1]]])
@@ -214,7 +218,12 @@ def unit_cylinder(segments: int = 14) -> tuple[np.ndarray, np.ndarray]:
     faces = []
     for s in range(segments):
         t = (s + 1) % segments
-        faces += [(s, t, segments + s), (t, segments + t, segments + s), (c0, t, s), (c1, segments + s, segments + t)]
+        faces += [
+            (s, t, segments + s),
+            (t, segments + t, segments + s),
+            (c0, t, s),
+            (c1, segments + s, segments + t),
+        ]
     return verts.astype(np.float32), np.asarray(faces, np.uint32)
 
 

@@ -107,7 +107,9 @@ class ViewerState:
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         if self.cloud is not None and not isinstance(self.cloud, PointCloud):
-            raise ValueError(f"cloud must be a hardware.cloud.PointCloud or None, got {type(self.cloud).__name__}")
+            raise ValueError(
+                f"cloud must be a hardware.cloud.PointCloud or None, got {type(self.cloud).__name__}"
+            )
         if self.color_mode not in ("true", "height"):
             raise ValueError(f"color_mode must be 'true' or 'height', got {self.color_mode!r}")
         if self.target is not None:
@@ -305,7 +307,9 @@ class ViewerState:
         if not self.ranking:
             raise ViewerInputError("nothing to undo: no candidate is ranked yet")
         last = self.ranking[-1]
-        return self.replace(ranking=self.ranking[:-1], ranking_active=True, message=f"candidate {last} unranked")
+        return self.replace(
+            ranking=self.ranking[:-1], ranking_active=True, message=f"candidate {last} unranked"
+        )
 
     def start_pick(self, purpose: PickPurpose = "override") -> ViewerState:
         """Begin picking two cloud points (an override action or the a0 annotation)."""
@@ -313,7 +317,9 @@ class ViewerState:
             raise ViewerInputError("there is no cloud to pick points on")
         roles = self.kind.roles if self.kind is not None else ("first", "second")
         return self.replace(
-            picking=purpose, picked=np.zeros((0, 3), np.float32), message=f"click the {roles[0]} point on the cloud"
+            picking=purpose,
+            picked=np.zeros((0, 3), np.float32),
+            message=f"click the {roles[0]} point on the cloud",
         )
 
     def add_pick(self, point: Sequence[float] | np.ndarray) -> ViewerState:
@@ -324,7 +330,11 @@ class ViewerState:
             raise ViewerInputError("two points are picked already: confirm, undo the last or cancel")
         picked = np.concatenate([self.picked, np.asarray(point, np.float32).reshape(1, 3)])
         roles = self.kind.roles if self.kind is not None else ("first", "second")
-        msg = f"click the {roles[1]} point on the cloud" if len(picked) == 1 else "confirm or cancel the two points"
+        msg = (
+            f"click the {roles[1]} point on the cloud"
+            if len(picked) == 1
+            else "confirm or cancel the two points"
+        )
         return self.replace(picked=picked, message=msg)
 
     def undo_pick(self) -> ViewerState:

@@ -48,6 +48,7 @@ LOOPBACK = ("127.0.0.1", "localhost", "::1")
 CLOUD_FALLBACK = np.array([200, 80, 60], np.uint8)  # a cloud without colours
 TARGET_COLOR = (40, 190, 90)
 TARGET_MAX_POINTS = 1200
+PICK_BRIDGE = 0.04  # height (m) of the line joining two picked points
 WORKSPACE_COLOR = (60, 100, 200)
 TABLE_COLOR = (214, 210, 200)
 CLOUD_POINT_SIZE = 0.005
@@ -107,6 +108,32 @@ class SceneHandles:
     glyph_key: tuple = ()
 
 
+@dataclass
+class PanelHandles:
+    """The side panel's viser GUI handles (markdown ``.content``, buttons ``.disabled``,
+    folders ``.visible``, the metric plot ``.data``); tests and the app may read them."""
+
+    status: Any = None
+    message: Any = None
+    legend_bar: Any = None
+    legend: Any = None
+    selected: Any = None
+    safety: Any = None
+    ranking_folder: Any = None
+    ranking: Any = None
+    undo: Any = None
+    rest: Any = None
+    pick_folder: Any = None
+    pick: Any = None
+    confirm: Any = None
+    undo_pick: Any = None
+    cancel: Any = None
+    show_target: Any = None
+    colors: Any = None
+    metrics: Any = None
+    plot: Any = None
+
+
 class Viewer:
     """The operator's 3-D view of one step, served by viser at ``url``.
 
@@ -133,22 +160,26 @@ class Viewer:
         self._closed = False
         with _quiet(quiet):
             self._server = viser.ViserServer(host=host, port=port, label=label, verbose=not quiet)
-        # The share URL is the one feature that reaches the internet: hide its button and
-        # refuse the request a client could still send (the handler looks this up by name).
-        self._server.request_share_url = self._refuse_share_url  # type: ignore[method-assign]
-        self._server.gui.configure_theme(show_share_button=False, control_width="medium")
-        self.set_camera(*DEFAULT_CAMERA, fov_deg=DEFAULT_FOV_DEG)
-        # Dim image-based light so glyph colours stay true to the colour map (the default
-        # environment washes viridis out); shadows off, they only clutter a top-down view.
-        self._server.scene.configure_environment_map("warehouse", environment_intensity=0.3)
-        self._server.scene.configure_default_lights(enabled=True, cast_shadow=False)
-        self._h = SceneHandles()
-        self._scene_click_on = False
-        self._build_gui()
-        self._build_static_scene()
-        self._state = ViewerState()
-        self._rendered: ViewerState | None = None
-        self.update(state if state is not None else ViewerState())
+        try:
+            # The share URL is the one feature that reaches the internet: hide its button and
+            # refuse the request a client could still send (the handler looks it up by name).
+            self._server.request_share_url = self._refuse_share_url  # type: ignore[method-assign]
+            self._server.gui.configure_theme(show_share_button=False, control_width="medium")
+            self.set_camera(*DEFAULT_CAMERA, fov_deg=DEFAULT_FOV_DEG)
+            # Dimmer image-based light keeps shaded glyphs close to their colour-map colour;
+            # no shadows, they only clutter a table-top view.
+            self._server.scene.configure_environment_map("warehouse", environment_intensity=0.3)
+            self._server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+            self._h = SceneHandles()
+            self._scene_click_on = False
+            self._build_gui()
+            self._build_static_scene()
+            self._state = ViewerState()
+            self._rendered: ViewerState | None = None
+            self.update(state if state is not None else ViewerState())
+        except BaseException:
+            self.close()  # never leave a listening server behind a failed constructor
+            raise
 
     # ----- server -------------------------------------------------------------------------
     @property
@@ -183,7 +214,10 @@ class Viewer:
         return None
 
     def set_camera(
-        self, position: tuple[float, float, float], look_at: tuple[float, float, float], fov_deg: float | None = None
+        self,
+        position: tuple[float, float, float],
+        look_at: tuple[float, float, float],
+        fov_deg: float | None = None,
     ) -> None:
         """Camera pose for new browser tabs and every connected one (z is up)."""
         cam = self._server.initial_camera
@@ -238,7 +272,9 @@ class Viewer:
 
     def remove_listener(self, callback: Callable) -> None:
         self._listeners = [
-            f for f in self._listeners if f is not callback and getattr(f, "__wrapped__", None) is not callback
+            f
+            for f in self._listeners
+            if f is not callback and getattr(f, "__wrapped__", None) is not callback
         ]
 
     def _emit(self, events: list[ViewerEvent]) -> None:
@@ -256,7 +292,13 @@ class Viewer:
 
     @property
     def handles(self) -> SceneHandles:
+        """The scene's viser handles (read their props; do not assign)."""
         return self._h
+
+    @property
+    def panel(self) -> PanelHandles:
+        """The side panel's GUI handles."""
+        return self._p
 
     def update(self, state: ViewerState) -> None:
         """Show ``state`` (replaces the whole state; no events are emitted)."""
@@ -391,8 +433,6 @@ class Viewer:
             return int(h.markers_of[instance_index])
         if handle is h.shafts or handle is h.heads:
             return int(instance_index) if 0 <= instance_index < self._state.n else None
-        if handle is h.halo:
-            return self._state.selected
         return None
 
     # ----- viser callbacks -----------------------------------------------------------------
@@ -415,36 +455,37 @@ class Viewer:
     def _on_display(self, _event: Any) -> None:
         if getattr(_event, "client", None) is None:
             return
-        mode = "height" if self._gui_colors.value == "height" else "true"
-        self._operate(lambda s: (s.replace(show_target=bool(self._gui_target.value), color_mode=mode), []))
+        mode = "height" if self._p.colors.value == "height" else "true"
+        self._operate(lambda s: (s.replace(show_target=bool(self._p.show_target.value), color_mode=mode), []))
 
     # ----- building ------------------------------------------------------------------------
     def _build_gui(self) -> None:
         gui = self._server.gui
-        self._md_status = gui.add_markdown("")
-        self._md_message = gui.add_markdown("")
+        self._p = PanelHandles()
+        self._p.status = gui.add_markdown("")
+        self._p.message = gui.add_markdown("")
         with gui.add_folder("Candidates"):
-            self._legend = gui.add_image(g.colorbar(), label="reward", format="png")
-            self._md_legend = gui.add_markdown("")
-            self._md_selected = gui.add_markdown("")
-            self._md_safety = gui.add_markdown("")
-        self._f_ranking = gui.add_folder("Ranking", visible=False)
-        with self._f_ranking:
-            self._md_ranking = gui.add_markdown("")
-            self._b_undo = gui.add_button("Undo last", icon=viser.Icon.ARROW_BACK_UP)
-            self._b_rest = gui.add_button("Rest unrankable", icon=viser.Icon.CHECKS)
-        self._f_pick = gui.add_folder("Pick points", visible=False)
-        with self._f_pick:
-            self._md_pick = gui.add_markdown("")
-            self._b_confirm = gui.add_button("Confirm", icon=viser.Icon.CHECK, color="green")
-            self._b_undo_pick = gui.add_button("Undo point", icon=viser.Icon.ARROW_BACK_UP)
-            self._b_cancel = gui.add_button("Cancel", icon=viser.Icon.X, color="red")
+            self._p.legend_bar = gui.add_image(g.colorbar(), label="reward", format="png")
+            self._p.legend = gui.add_markdown("")
+            self._p.selected = gui.add_markdown("")
+            self._p.safety = gui.add_markdown("")
+        self._p.ranking_folder = gui.add_folder("Ranking", visible=False)
+        with self._p.ranking_folder:
+            self._p.ranking = gui.add_markdown("")
+            self._p.undo = gui.add_button("Undo last", icon=viser.Icon.ARROW_BACK_UP)
+            self._p.rest = gui.add_button("Rest unrankable", icon=viser.Icon.CHECKS)
+        self._p.pick_folder = gui.add_folder("Pick points", visible=False)
+        with self._p.pick_folder:
+            self._p.pick = gui.add_markdown("")
+            self._p.confirm = gui.add_button("Confirm", icon=viser.Icon.CHECK, color="green")
+            self._p.undo_pick = gui.add_button("Undo point", icon=viser.Icon.ARROW_BACK_UP)
+            self._p.cancel = gui.add_button("Cancel", icon=viser.Icon.X, color="red")
         with gui.add_folder("Display"):
-            self._gui_target = gui.add_checkbox("Target overlay", initial_value=True)
-            self._gui_colors = gui.add_dropdown("Cloud colours", ("true", "height"), initial_value="true")
+            self._p.show_target = gui.add_checkbox("Target overlay", initial_value=True)
+            self._p.colors = gui.add_dropdown("Cloud colours", ("true", "height"), initial_value="true")
         with gui.add_folder("Metrics"):
-            self._md_metrics = gui.add_markdown("")
-            self._plot = gui.add_uplot(
+            self._p.metrics = gui.add_markdown("")
+            self._p.plot = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1)),
                 series=(
                     viser.uplot.Series(label="step"),
@@ -452,18 +493,21 @@ class Viewer:
                     viser.uplot.Series(label="coverage", stroke="#ff7f0e", width=2),
                     viser.uplot.Series(label="success", stroke="#2ca02c", width=1, dash=[6, 4]),
                 ),
-                scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(range=(0.0, 1.0))},
+                scales={
+                    "x": viser.uplot.Scale(time=False, auto=True),
+                    "y": viser.uplot.Scale(range=(0.0, 1.0)),
+                },
                 legend=viser.uplot.Legend(show=True),
                 aspect=1.6,
                 visible=False,
             )
-        self._b_undo.on_click(self._on_gui(self.undo_rank))
-        self._b_rest.on_click(self._on_gui(self.rest_unrankable))
-        self._b_confirm.on_click(self._on_gui(self.confirm_pick))
-        self._b_undo_pick.on_click(self._on_gui(self.undo_pick))
-        self._b_cancel.on_click(self._on_gui(self.cancel_pick))
-        self._gui_target.on_update(self._on_display)
-        self._gui_colors.on_update(self._on_display)
+        self._p.undo.on_click(self._on_gui(self.undo_rank))
+        self._p.rest.on_click(self._on_gui(self.rest_unrankable))
+        self._p.confirm.on_click(self._on_gui(self.confirm_pick))
+        self._p.undo_pick.on_click(self._on_gui(self.undo_pick))
+        self._p.cancel.on_click(self._on_gui(self.cancel_pick))
+        self._p.show_target.on_update(self._on_display)
+        self._p.colors.on_update(self._on_display)
         self._gui_text: dict[str, str] = {}
 
     def _build_static_scene(self) -> None:
@@ -493,7 +537,8 @@ class Viewer:
             lod="off",
             visible=False,
         )
-        self._h.halo.on_click(self._on_glyph_click)
+        # Not clickable on purpose: the client raycasts only clickable nodes, so the halo never
+        # steals a click meant for a neighbouring candidate.
 
     # ----- rendering -----------------------------------------------------------------------
     def _render(self, s: ViewerState) -> None:
@@ -678,8 +723,11 @@ class Viewer:
             else:
                 labels.append(
                     self._server.scene.add_label(
-                        f"/candidates/label_{i}", text, position=tuple(float(v) for v in pos),
-                        anchor="bottom-center", font_screen_scale=0.85,
+                        f"/candidates/label_{i}",
+                        text,
+                        position=tuple(float(v) for v in pos),
+                        anchor="bottom-center",
+                        font_screen_scale=0.85,
                     )  # fmt: skip
                 )
 
@@ -699,7 +747,11 @@ class Viewer:
         elif k:
             h.picks.batched_positions = s.picked
         if k == 2:
-            seg = s.picked.reshape(1, 2, 3)
+            # A bridge over the object (up, across, down): a line at the points' own height
+            # would be hidden inside the cloud it was picked on.
+            a, b = s.picked
+            up = np.array([0.0, 0.0, PICK_BRIDGE], np.float32)
+            seg = np.stack([[a, a + up], [a + up, b + up], [b + up, b]]).astype(np.float32)
             if h.pick_line is None:
                 h.pick_line = self._server.scene.add_line_segments(
                     "/picks/line", seg, g.PICK, thickness=4.0, thickness_units="screen"
@@ -713,12 +765,14 @@ class Viewer:
         while len(h.pick_labels) > k:
             h.pick_labels.pop().remove()
         for i in range(k):
-            pos = tuple(float(v) for v in s.picked[i] + np.array([0, 0, g.LABEL_LIFT]))
+            pos = tuple(float(v) for v in s.picked[i] + np.array([0, 0, PICK_BRIDGE + 0.01]))
             if i < len(h.pick_labels):
                 h.pick_labels[i].position = pos
             else:
                 h.pick_labels.append(
-                    self._server.scene.add_label(f"/picks/label_{i}", roles[i], position=pos, anchor="bottom-center")
+                    self._server.scene.add_label(
+                        f"/picks/label_{i}", roles[i], position=pos, anchor="bottom-center"
+                    )
                 )
 
     def _sync_scene_click(self, s: ViewerState) -> None:
@@ -737,33 +791,35 @@ class Viewer:
             self._gui_text[key] = text
 
     def _render_panel(self, s: ViewerState) -> None:
-        self._set_md("status", self._md_status, _status_md(s))
-        self._set_md("message", self._md_message, f"> {s.message}" if s.message else "")
-        self._set_md("legend", self._md_legend, _legend_md(s))
-        self._set_md("selected", self._md_selected, _selected_md(s))
-        self._set_md("safety", self._md_safety, _safety_md(s))
+        self._set_md("status", self._p.status, _status_md(s))
+        self._set_md("message", self._p.message, f"> {s.message}" if s.message else "")
+        self._set_md("legend", self._p.legend, _legend_md(s))
+        self._set_md("selected", self._p.selected, _selected_md(s))
+        self._set_md("safety", self._p.safety, _safety_md(s))
         show_rank = s.ranking_active or bool(s.ranking or s.unrankable) or s.mode == "ranking"
-        self._f_ranking.visible = show_rank and s.n > 0
-        self._set_md("ranking", self._md_ranking, _ranking_md(s))
-        self._b_undo.disabled = not (s.ranking or s.unrankable)
-        self._b_rest.disabled = not s.ranking_active
-        self._f_pick.visible = s.picking is not None
-        self._set_md("pick", self._md_pick, _pick_md(s))
-        self._b_confirm.disabled = len(s.picked) != 2
-        self._b_undo_pick.disabled = len(s.picked) == 0
-        self._gui_target.value = bool(s.show_target)
-        self._gui_colors.value = s.color_mode
-        self._set_md("metrics", self._md_metrics, _metrics_md(s))
+        self._p.ranking_folder.visible = show_rank and s.n > 0
+        self._set_md("ranking", self._p.ranking, _ranking_md(s))
+        self._p.undo.disabled = not (s.ranking or s.unrankable)
+        self._p.rest.disabled = not s.ranking_active
+        self._p.pick_folder.visible = s.picking is not None
+        self._set_md("pick", self._p.pick, _pick_md(s))
+        self._p.confirm.disabled = len(s.picked) != 2
+        self._p.undo_pick.disabled = len(s.picked) == 0
+        self._p.show_target.value = bool(s.show_target)
+        self._p.colors.value = s.color_mode
+        self._set_md("metrics", self._p.metrics, _metrics_md(s))
         hist = s.metrics_history
         if hist:
             x = np.arange(len(hist), dtype=np.float64)
             col = lambda k: np.array([m.get(k, np.nan) for m in hist], np.float64)  # noqa: E731
-            thr = s.task.success_threshold if s.task is not None and s.task.success_metric != "emd" else np.nan
+            thr = (
+                s.task.success_threshold if s.task is not None and s.task.success_metric != "emd" else np.nan
+            )
             data = (x, col("iou"), col("coverage"), np.full(len(hist), thr))
             if self._gui_text.get("plot") != repr([d.tolist() for d in data]):
-                self._plot.data = data
+                self._p.plot.data = data
                 self._gui_text["plot"] = repr([d.tolist() for d in data])
-        self._plot.visible = bool(hist)
+        self._p.plot.visible = bool(hist)
 
 
 # ----- panel text -------------------------------------------------------------------------
@@ -831,7 +887,9 @@ def _ranking_md(s: ViewerState) -> str:
         lines.append("**Unrankable** " + ", ".join(f"[{i}]" for i in s.unrankable))
     left = [i for i in range(s.n) if i not in s.ranking and i not in s.unrankable]
     if s.ranking_active:
-        lines.append("Click candidates best first. " + ("Left: " + ", ".join(f"[{i}]" for i in left) if left else ""))
+        lines.append(
+            "Click candidates best first. " + ("Left: " + ", ".join(f"[{i}]" for i in left) if left else "")
+        )
     elif s.ranking_done:
         lines.append("Ranking complete.")
     return "  \n".join(lines)
@@ -867,5 +925,7 @@ def _metrics_md(s: ViewerState) -> str:
         thr = s.task.success_threshold
         v = last[s.task.success_metric]
         reached = v <= thr if s.task.success_metric == "emd" else v >= thr
-        succ = f"  \nsuccess at {s.task.success_metric} ≥ {thr:g}: " + ("**reached**" if reached else "not yet")
+        succ = f"  \nsuccess at {s.task.success_metric} ≥ {thr:g}: " + (
+            "**reached**" if reached else "not yet"
+        )
     return head + " · ".join(cells) + succ

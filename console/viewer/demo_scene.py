@@ -50,9 +50,15 @@ def demo_state(task_name: str = "rope", seed: int = 0, n: int = 8, mode: str = "
     rewards = rng.normal(0.0, 1.0, n)
     ok = [True] * n
     reasons = [""] * n
-    for i, why in zip(rng.choice(n, 2, replace=False), ("arm-table clearance 3.1 cm < 6 cm", "no IK solution for the right arm"), strict=True):
+    for i, why in zip(
+        rng.choice(n, 2, replace=False),
+        ("arm-table clearance 3.1 cm < 6 cm", "no IK solution for the right arm"),
+        strict=True,
+    ):
         ok[i], reasons[i] = False, why
-    hist = [{"iou": v, "coverage": min(1.0, v * 1.2), "emd": 0.08 - 0.05 * v} for v in (0.07, 0.15, 0.22, 0.31)]
+    hist = [
+        {"iou": v, "coverage": min(1.0, v * 1.2), "emd": 0.08 - 0.05 * v} for v in (0.07, 0.15, 0.22, 0.31)
+    ]
     state = ViewerState(
         cloud=cloud, task=task, candidates=cands, rewards=rewards, safety_ok=tuple(ok), safety_reasons=tuple(reasons),
         selected=int(np.argmax(np.where(ok, rewards, -np.inf))), step=len(hist) - 1, mode=mode,

@@ -1,0 +1,103 @@
+"""The one real-browser test: headless Chromium opens the viewer, the screenshot shows the cloud
+and the candidates, and a click on a candidate selects it (through viser's click path).
+
+Chromium is driven over the DevTools protocol (console/viewer/_browser.py); it is skipped only
+when no chromium is installed (scripts/bootstrap.sh installs Debian's as root).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from console.viewer import Viewer, ViewerState
+from console.viewer._browser import HeadlessChromium, find_chromium, project
+from console.viewer._viewer import TABLE_COLOR, TARGET_COLOR, WORKSPACE_COLOR
+from hardware.tasks import ROPE
+from tests.console.viewer.conftest import ring_candidates
+
+pytestmark = [
+    pytest.mark.skipif(
+        find_chromium() is None,
+        reason="chromium is not installed (scripts/bootstrap.sh installs it as root: apt-get install -y chromium)",
+    ),
+    pytest.mark.timeout(120),
+]
+
+
+def nearest_is(img: np.ndarray, refs: dict[str, np.ndarray], name: str) -> np.ndarray:
+    """Mask of pixels whose nearest reference colour is ``refs[name]`` (robust to shading)."""
+    keys = list(refs)
+    pal = np.stack([np.asarray(refs[k], float) for k in keys])
+    d = ((img[..., None, :].astype(float) - pal) ** 2).sum(-1)
+    return d.argmin(-1) == keys.index(name)
+
+
+def pinkish(img: np.ndarray) -> np.ndarray:
+    """Pixels of the selection halo: magenta blended with what is behind it."""
+    r, gr, b = (img[..., k].astype(int) for k in range(3))
+    return (r > 150) & (r - gr > 50) & (b - gr > 40)
+
+
+def window(mask: np.ndarray, xy: tuple[float, float], r: int = 14) -> int:
+    x, y = int(round(xy[0])), int(round(xy[1]))
+    return int(mask[max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1].sum())
+
+
+def wait_for(pred, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.1)
+    return pred()
+
+
+def test_chromium_shows_cloud_and_candidates_and_a_click_selects(rope_cloud):
+    cands = ring_candidates(8)
+    state = ViewerState(cloud=rope_cloud, task=ROPE, candidates=cands, rewards=np.linspace(0.0, 1.0, 8))
+    viewer = Viewer(state, port=0)
+    selected: list[int] = []
+    viewer.on_select(selected.append)
+    browser = None
+    try:
+        browser = HeadlessChromium(1280, 800, timeout=20)
+        browser.navigate(viewer.url)
+        assert wait_for(lambda: viewer.server.get_clients(), 20), "the page never connected to the viewer"
+        client = next(iter(viewer.server.get_clients().values()))
+        img, _ = browser.stable_screenshot(max_s=25)
+        cam = client.camera
+        assert (cam.image_width, cam.image_height) == (1280, 800)
+
+        cols = viewer.handles.candidate_colors
+        refs = {
+            "white": (255, 255, 255),
+            "table": TABLE_COLOR,
+            "target": TARGET_COLOR,
+            "workspace": WORKSPACE_COLOR,
+            "cloud": np.median(rope_cloud.colors, axis=0),
+            **{f"c{i}": cols[i] for i in range(len(cols))},
+        }
+        # The cloud is on screen ...
+        assert nearest_is(img, refs, "cloud").sum() > 1000
+        # ... and so are the candidates, in their reward colours, where the camera puts them.
+        starts = {i: project(cam, cands[i, 0]) for i in range(len(cands))}
+        for i in (0, 4, 7):
+            assert window(nearest_is(img, refs, f"c{i}"), starts[i]) > 20, (
+                f"candidate {i} not drawn at {starts[i]}"
+            )
+
+        # A click on candidate 5's start marker selects it in the viewer and reaches on_select.
+        browser.click(*starts[5])
+        assert wait_for(lambda: selected == [5], 10), f"the click did not reach on_select: {selected}"
+        assert viewer.state.selected == 5
+        img2, _ = browser.stable_screenshot(max_s=15)
+        # The magenta halo (translucent, so pink on screen) now surrounds candidate 5.
+        before, after = window(pinkish(img), starts[5], r=30), window(pinkish(img2), starts[5], r=30)
+        assert after > before + 50, (before, after)
+    finally:
+        if browser is not None:
+            browser.close()
+        viewer.close()
