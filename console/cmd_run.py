@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--mode", required=True, choices=["guided", "ranking", "autonomous"])
     p.add_argument("--headless", action="store_true",
-                   help="no TUI or browser: scripted operator decisions (required until the interactive console lands)")
+                   help="no TUI or browser: scripted operator decisions (the expert in guided mode, the lookahead oracle in ranking mode, RAS in autonomous mode)")
     p.add_argument("--steps", type=int, default=None, help="max steps per trial (default: the task's)")
     p.add_argument("--trials", type=int, default=1, help="trials to run (default 1)")
     p.add_argument("--states", type=int, default=None,
@@ -50,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
     from console.headless import autonomous_choice, expert_choice, oracle_choice
 
     if not args.headless:
-        raise ValueError("the interactive console (viewer + TUI) is not available yet: add --headless")
+        from console.app_run import run_interactive
+
+        return run_interactive(args)
     task = get_task(args.task)
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")

@@ -1,0 +1,234 @@
+"""The Textual console driven with Pilot on the simulated cell and the fake robot."""
+
+import time
+
+import numpy as np
+import pytest
+
+from console.app import ConsoleApp
+from console.headless import build_sim_loop
+from hardware.primitives import Action
+from hardware.sim.registry import make_expert
+from sessions import open_store
+
+
+class ExpertProposer:
+    """Proposes the simulated cell's expert actions: safe, fast candidates for the UI tests."""
+
+    def __init__(self, sim, n: int = 4):
+        self.sim, self.n = sim, n
+
+    def propose(self, cloud, n=8, seed=None):
+        ann = make_expert(self.sim.task.name).annotate(self.sim, k=self.n - 1, rng=np.random.default_rng(seed))
+        return [ann.a0, *ann.auxiliary][: self.n]
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = open_store(tmp_path / "sessions")
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def setup(store):
+    st = build_sim_loop("rope", store, "guided", seed=1)
+    st.loop.proposer = ExpertProposer(st.sim)
+    yield st
+    st.close()
+
+
+async def wait_until(pilot, cond, timeout=20.0):
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out waiting for the app")
+        await pilot.pause(0.02)
+
+
+def ready(app):
+    return lambda: app.busy is None and app.proposal is not None
+
+
+def steps(store, app):
+    return [s.record for s in store.steps(app.loop.session_id)]
+
+
+@pytest.mark.asyncio
+async def test_approve_records_an_executed_step(setup, store):
+    app = ConsoleApp(setup.loop)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        assert app.query_one("#candidates").row_count == 4
+        await pilot.press("k", "down")  # candidate 0 marked auxiliary
+        assert app.selected == 1
+        await pilot.press("a")
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        rec = steps(store, app)
+        assert len(rec) == 1 and rec[0].decision.kind.value == "approved" and rec[0].decision.candidate == 1
+        assert rec[0].execution is not None and rec[0].execution.ok and rec[0].metrics_after is not None
+        assert np.allclose(rec[0].stage1.a0.points, app.loop.history[0].action.points)
+        assert len(rec[0].stage1.auxiliary) == 1
+        assert "step 1/" in str(app.query_one("#status").render())
+
+
+@pytest.mark.asyncio
+async def test_skip_and_done_are_recorded(setup, store):
+    app = ConsoleApp(setup.loop)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        await pilot.press("s")
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        await pilot.press("d")
+        await wait_until(pilot, lambda: len(steps(store, app)) == 2 and ready(app)())
+        kinds = [r.decision.kind.value for r in steps(store, app)]
+        assert kinds == ["skipped", "done"]
+        assert all(r.execution is None for r in steps(store, app))
+        assert setup.loop.robot.executed == []
+        assert [t.outcome for t in store.trials(app.loop.session_id)][0] == "done"
+
+
+@pytest.mark.asyncio
+async def test_override_off_the_table_is_refused_and_changes_nothing(setup, store):
+    app = ConsoleApp(setup.loop)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        off = Action(setup.loop.task.primitive, [[0.0, 0.0, 0.01], [0.7, 0.0, 0.01]], setup.loop.task.params)
+        app.override(off)
+        await pilot.pause()
+        assert any(m.startswith("refused: override") for m in app.messages)
+        assert app.busy is None and app.proposal is not None
+        assert steps(store, app) == [] and setup.loop.robot.executed == []
+        good = app.proposal.candidates[0]
+        app.override(good)
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        rec = steps(store, app)[0]
+        assert rec.decision.kind.value == "overridden" and rec.execution.ok
+
+
+@pytest.mark.asyncio
+async def test_ranking_keys_are_stored_and_a_repeat_is_refused(setup, store):
+    app = ConsoleApp(setup.loop, mode="ranking")
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        await pilot.press("down", "down", "r")  # 2
+        await pilot.press("up", "r")  # 1
+        await pilot.press("r")  # 1 again: refused
+        assert app.ranking == [2, 1] and any("already ranked" in m for m in app.messages)
+        await pilot.press("down", "down", "r", "backspace")  # 3, undone
+        assert app.ranking == [2, 1]
+        await pilot.press("up", "up", "up", "r")  # 0
+        await pilot.press("u")
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        rec = steps(store, app)[0]
+        assert rec.ranking.ranking == (2, 1, 0) and rec.ranking.unrankable == (3,)
+        assert rec.decision.kind.value == "selected" and rec.decision.candidate == 2
+
+
+@pytest.mark.asyncio
+async def test_emergency_stop_during_execution_is_recorded_and_the_app_stays_up(setup, store):
+    robot = setup.loop.robot
+    robot.time_scale = 2.0  # long enough to press stop
+    app = ConsoleApp(setup.loop)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        await pilot.press("a")
+        await wait_until(pilot, lambda: len(robot.executed) == 1 and app.busy == "executing")
+        t0 = time.monotonic()
+        await pilot.press("escape")
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and app.busy is None)
+        assert time.monotonic() - t0 < 5
+        out = setup.loop.history[0]
+        assert out.stopped
+        rec = steps(store, app)[0]
+        assert rec.execution is not None and not rec.execution.ok
+        assert app.is_running and any("EMERGENCY STOP" in m for m in app.messages)
+        robot.time_scale = 0.0
+        await pilot.press("n")
+        await wait_until(pilot, ready(app))
+        assert app.is_running
+
+
+@pytest.mark.asyncio
+async def test_autonomous_mode_runs_ras_on_a_tiny_policy(store):
+    from hardware.tasks import get_task
+    from policy import DiffusionPolicy
+    from policy.config import ModelConfig
+
+    class ByX:
+        identity = "test:x"
+
+        def score(self, cloud, candidates):
+            return -np.asarray(candidates)[:, 0, 0]
+
+    st = build_sim_loop("rope", store, "autonomous", seed=2,
+                        proposer=DiffusionPolicy(get_task("rope"), ModelConfig.tiny(n_points=256), seed=0),
+                        scorer=ByX(), n_candidates=4)
+    try:
+        app = ConsoleApp(st.loop, mode="autonomous")
+        async with app.run_test() as pilot:
+            await wait_until(pilot, ready(app), timeout=40)
+            assert st.loop.history == []  # nothing runs before the operator confirms
+            await pilot.press("g")
+            await wait_until(pilot, lambda: len(st.loop.history) >= 1, timeout=40)
+            await pilot.press("escape")
+            await wait_until(pilot, lambda: app.busy is None, timeout=40)
+            assert not app.auto_running
+            rec = steps(store, app)[0]
+            assert rec.rewards is not None and len(rec.rewards) == 4
+    finally:
+        st.close()
+
+
+def test_bad_mode_is_refused(setup):
+    with pytest.raises(ValueError, match="unknown mode"):
+        ConsoleApp(setup.loop, mode="nope")
+
+
+
+@pytest.mark.asyncio
+async def test_selection_is_shared_with_the_viewer(setup):
+    import asyncio
+
+    from console.viewer import Viewer
+
+    viewer = Viewer(port=0)
+    try:
+        app = ConsoleApp(setup.loop, viewer=viewer)
+        async with app.run_test() as pilot:
+            await wait_until(pilot, ready(app))
+            assert viewer.state.n == 4
+            await pilot.press("down", "down")
+            assert viewer.state.selected == 2
+            await asyncio.to_thread(viewer.click_candidate, 3)  # viser's thread in real use
+            await wait_until(pilot, lambda: app.selected == 3)
+            assert viewer.state.selected == 3
+    finally:
+        viewer.close()
+
+
+def test_run_without_headless_needs_a_terminal(tmp_path, capsys):
+    from console.cli import main
+
+    assert main(["run", "--task", "rope", "--mode", "guided", "--sessions", str(tmp_path / "s")]) == 2
+    assert "--headless" in capsys.readouterr().err
+
+
+def test_run_without_headless_starts_the_viewer_and_the_app(tmp_path, monkeypatch):
+    import io
+    import sys
+
+    from console.cli import main
+
+    class TTY(io.StringIO):
+        def isatty(self):
+            return True
+
+    started = []
+    monkeypatch.setattr(ConsoleApp, "run", lambda self: started.append((self.mode, self.viewer.url)))
+    out = TTY()
+    monkeypatch.setattr(sys, "stdin", TTY())
+    monkeypatch.setattr(sys, "stdout", out)
+    assert main(["run", "--task", "rope", "--mode", "guided", "--sessions", str(tmp_path / "s")]) == 0
+    assert len(started) == 1 and started[0][0] == "guided"
+    assert started[0][1].startswith("http://127.0.0.1:") and started[0][1] in out.getvalue()
