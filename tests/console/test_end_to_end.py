@@ -1,0 +1,26 @@
+"""The README's path at toy scale: collect with the expert, train SL, run the policy autonomously."""
+
+import json
+
+from console.cli import main
+from sessions import open_store
+
+
+def test_collect_train_and_run(tmp_path, capsys):
+    root, ck = str(tmp_path / "s"), tmp_path / "ck"
+    assert main(["run", "--task", "rope", "--mode", "guided", "--headless", "--states", "4",
+                 "--sessions", root, "--json"]) == 0
+    collected = json.loads(capsys.readouterr().out)
+    assert len(collected["steps"]) == 4
+    assert main(["train", "sl", "--task", "rope", "--data", root, "--out", str(ck), "--epochs", "1", "--json"]) == 0
+    capsys.readouterr()
+    meta = json.loads((ck / "policy.json").read_text())
+    assert meta["task"] == "rope" and (ck / "model.safetensors").stat().st_size > 0
+    assert main(["run", "--task", "rope", "--mode", "autonomous", "--policy", str(ck), "--headless", "--steps", "1",
+                 "--sessions", root, "--json"]) == 0
+    run = json.loads(capsys.readouterr().out)
+    store = open_store(root)
+    info = store.get_session(run["session"])
+    assert info.mode.value == "autonomous" and info.policy["sl"] == meta["model_id"]
+    step = next(iter(store.steps(run["session"]))).record
+    assert len(step.candidates) == 8 and step.safety
