@@ -10,6 +10,18 @@ Public API (imported lazily, so ``import policy`` does not pull in torch and dif
   DDP under torchrun); ``TrainConfig`` is re-exported here.
 - ``load_policy``, ``CheckpointError``: checkpoints (safetensors + JSON, never unpickled).
 - ``bench_propose``, ``bench_train``, ``bench_policy``: benchmark figures as dicts.
+
+Stage 2 (docs/ARCHITECTURE.md, "Policy, stage 2"):
+
+- ``PreferenceState`` (Protocol) / ``PreferenceSample``, ``preference_pairs``, ``Pair``, ``PairConfig``,
+  ``PreferenceError``, ``A0``: ranking annotation -> ordered (winner, loser) pairs, most distant first.
+- ``train_dpo(sl_checkpoint_or_policy, pref_states, out_dir, DPOConfig) -> summary``, ``evaluate_dpo``.
+- ``Scorer`` (Protocol): ``ImplicitScorer`` (DPO vs SL), ``ExplicitScorer``, ``NullScorer``, ``RandomScorer``;
+  ``train_reward(sl, pref_states, out_dir, RewardConfig) -> summary``, ``ExplicitRewardModel``.
+- ``select(candidates, rewards, rule, check=...) -> SelectionResult`` (argmax / softmax / random / first,
+  trying the next candidate when the safety check refuses one).
+- ``METHODS``, ``MethodSpec``, ``build_method(name, checkpoints) -> Method`` with
+  ``propose_and_select(cloud, n, seed, check) -> Decision``; ``bench_score``.
 """
 
 from __future__ import annotations
@@ -33,12 +45,45 @@ _EXPORTS = {
     "bench_propose": "policy.bench",
     "bench_train": "policy.bench",
     "bench_policy": "policy.bench",
+    "A0": "policy.pairs",
+    "Pair": "policy.pairs",
+    "PairConfig": "policy.pairs",
+    "PreferenceError": "policy.pairs",
+    "PreferenceSample": "policy.pairs",
+    "PreferenceState": "policy.pairs",
+    "preference_pairs": "policy.pairs",
+    "DPOConfig": "policy.dpo",
+    "train_dpo": "policy.dpo",
+    "evaluate_dpo": "policy.dpo",
+    "Scorer": "policy.rewards",
+    "ImplicitScorer": "policy.rewards",
+    "NullScorer": "policy.rewards",
+    "RandomScorer": "policy.rewards",
+    "ranking_auc": "policy.rewards",
+    "ExplicitRewardModel": "policy.explicit",
+    "ExplicitScorer": "policy.explicit",
+    "RewardConfig": "policy.explicit",
+    "train_reward": "policy.explicit",
+    "Attempt": "policy.selection",
+    "SelectionResult": "policy.selection",
+    "select": "policy.selection",
+    "METHODS": "policy.methods",
+    "Decision": "policy.methods",
+    "Method": "policy.methods",
+    "MethodSpec": "policy.methods",
+    "build_method": "policy.methods",
+    "bench_score": "policy.bench_score",
 }
 
 __all__ = [
     "AugmentConfig", "Candidates", "CheckpointError", "DiffusionConfig", "DiffusionPolicy", "EncodedState",
     "ModelConfig", "Normalizer", "SLSample", "SLState", "TrainConfig", "bench_policy", "bench_propose",
     "bench_train", "load_policy",
+    # stage 2
+    "A0", "METHODS", "Attempt", "DPOConfig", "Decision", "ExplicitRewardModel", "ExplicitScorer", "ImplicitScorer",
+    "Method", "MethodSpec", "NullScorer", "Pair", "PairConfig", "PreferenceError", "PreferenceSample",
+    "PreferenceState", "RandomScorer", "RewardConfig", "Scorer", "SelectionResult", "bench_score", "build_method",
+    "evaluate_dpo", "preference_pairs", "ranking_auc", "select", "train_dpo", "train_reward",
 ]
 
 
@@ -50,9 +95,24 @@ def __getattr__(name: str):
 
 if TYPE_CHECKING:
     from policy.bench import bench_policy, bench_propose, bench_train
+    from policy.bench_score import bench_score
     from policy.checkpoint import CheckpointError, load_policy
     from policy.config import DiffusionConfig, ModelConfig
     from policy.data import AugmentConfig, SLSample, SLState
+    from policy.dpo import DPOConfig, evaluate_dpo, train_dpo
+    from policy.explicit import ExplicitRewardModel, ExplicitScorer, RewardConfig, train_reward
+    from policy.methods import METHODS, Decision, Method, MethodSpec, build_method
     from policy.model import Candidates, DiffusionPolicy, EncodedState
     from policy.normalize import Normalizer
+    from policy.pairs import (
+        A0,
+        Pair,
+        PairConfig,
+        PreferenceError,
+        PreferenceSample,
+        PreferenceState,
+        preference_pairs,
+    )
+    from policy.rewards import ImplicitScorer, NullScorer, RandomScorer, Scorer, ranking_auc
+    from policy.selection import Attempt, SelectionResult, select
     from policy.train_sl import TrainConfig

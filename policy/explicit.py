@@ -1,0 +1,386 @@
+"""The explicit-reward baseline: a Bradley–Terry reward head on the SL network (``sl+explicit-ras``).
+
+As in the paper, a head "similar to the action diffusion head" sits on the stage-1 encoder: the
+action's two point tokens (Fourier features + role embedding) run through AdaLN blocks conditioned
+on the pooled cloud, self-attend within the action and cross-attend to the cloud tokens, and their
+mean gives one scalar. Trained with −log σ(r_w − r_l) on the same pairs as DPO. By default the SL
+encoder stays frozen (the head learns from the features the SL model already has, and the scorer's
+encoder is exactly the proposer's); ``train_encoder=True`` finetunes a copy.
+
+Checkpoint: ``reward.json`` + ``reward.safetensors`` (encoder and head), recording the SL model_id.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import dataclass, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+from torch import nn
+
+from hardware.tasks import TaskSpec, get_task
+from policy.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    check_compatible,
+    code_version,
+    load_policy,
+    load_state_checked,
+)
+from policy.config import ModelConfig, from_dict, to_dict
+from policy.data import AugmentConfig
+from policy.model import DiffusionPolicy, digest, resolve_device
+from policy.network import Context, DenoiserBlock, PointCloudEncoder, fourier
+from policy.normalize import Normalizer
+from policy.pairs import PairConfig, count_pairs
+from policy.prefdata import (
+    PairBatch,
+    collate_pairs,
+    plot_history,
+    prepare_preference_states,
+    progress_bar,
+    split_states,
+)
+from policy.rewards import candidate_points, cloud_points, default_seed
+from policy.train_sl import lr_at
+
+FORMAT = "deformpam-reward"
+FORMAT_VERSION = 1
+META_FILE = "reward.json"
+WEIGHTS_FILE = "reward.safetensors"
+
+
+class RewardHead(nn.Module):
+    """Clean action (B, A, 2, 3) + encoded cloud -> reward (B, A); actions never see each other."""
+
+    def __init__(self, cfg: ModelConfig, layers: int = 2):
+        super().__init__()
+        d = cfg.d_model
+        self.cfg = cfg
+        self.inp = nn.Linear(3 + 6 * cfg.fourier_bands, d)
+        self.role = nn.Parameter(torch.randn(2, d) * 0.02)
+        self.cond = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.centre_proj = nn.Linear(2, d) if cfg.condition_on_centre else None
+        self.blocks = nn.ModuleList(DenoiserBlock(d, cfg.n_heads, cfg.ff_mult) for _ in range(layers))
+        self.ada = nn.Linear(d, 9 * layers * d)
+        nn.init.zeros_(self.ada.weight)
+        nn.init.zeros_(self.ada.bias)
+        self.out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
+
+    def forward(self, ctx: Context, x: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
+        h = self.inp(fourier(x, self.cfg.fourier_bands)) + self.role
+        c = self.cond(ctx.pooled)[:, None, :]
+        if self.centre_proj is not None:
+            if centre is None:
+                raise ValueError("this model conditions on the cloud centre: pass centre (B, 2)")
+            c = c + self.centre_proj(centre)[:, None, :]
+        mods = self.ada(F.silu(c))[:, :, None, :].chunk(9 * len(self.blocks), dim=-1)
+        for i, blk in enumerate(self.blocks):
+            h = blk(h, mods[9 * i:9 * i + 9], blk.context_kv(ctx.tokens))
+        return self.out(h.mean(dim=2))[..., 0]
+
+
+class RewardNet(nn.Module):
+    """Encoder (a copy of the SL encoder) + reward head."""
+
+    def __init__(self, cfg: ModelConfig, layers: int = 2):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = PointCloudEncoder(cfg)
+        self.head = RewardHead(cfg, layers)
+
+    def forward(self, xyz: torch.Tensor, x: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
+        return self.head(self.encoder(xyz), x, centre)
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Explicit reward training settings (saved in ``reward.json``).
+
+    epochs / batch_size / lr / weight_decay: AdamW with warm-up then cosine (batch = states, all their pairs).
+    head_layers: AdaLN blocks of the head. train_encoder: finetune the encoder copy too (default frozen).
+    pairs / augment / val_fraction / seed / device / progress: as for DPO.
+    """
+
+    epochs: int = 40
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    warmup_steps: int = 20
+    grad_clip: float | None = 1.0
+    head_layers: int = 2
+    train_encoder: bool = False
+    val_fraction: float = 0.1
+    pairs: PairConfig | None = None
+    augment: AugmentConfig | None = None
+    seed: int = 0
+    device: str = "auto"
+    progress: bool = True
+
+
+class ExplicitRewardModel:
+    """A trained reward network for one task, with its identity (``model_id``) and its SL model's."""
+
+    def __init__(self, task: TaskSpec | str, model: ModelConfig, net: RewardNet, *, sl_model_id: str | None,
+                 head_layers: int = 2, device="auto", meta: dict | None = None, encoder_of: str | None = None):
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.model_config = model
+        self.head_layers = head_layers
+        self.normalizer = Normalizer.for_task(self.task, model.n_points)
+        self.device = resolve_device(device)
+        self.net = net.to(self.device).eval()
+        self.sl_model_id = sl_model_id
+        self.encoder_of = encoder_of  # model_id of the policy whose encoder ours equals bit for bit (frozen training)
+        self.meta = meta
+        self._model_id: str | None = None
+
+    @property
+    def model_id(self) -> str:
+        if self._model_id is None:
+            self._model_id = digest(_weights(self.net))[:16]
+        return self._model_id
+
+    @classmethod
+    def from_sl(cls, sl: DiffusionPolicy, head_layers: int = 2, seed: int = 0) -> ExplicitRewardModel:
+        """A fresh head on a copy of the SL encoder (seeded initialisation, global RNG untouched)."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = RewardNet(sl.model_config, head_layers)
+        net.encoder.load_state_dict(copy.deepcopy(sl.net.encoder.state_dict()))
+        return cls(sl.task, sl.model_config, net, sl_model_id=sl.model_id, head_layers=head_layers, device=sl.device,
+                   encoder_of=sl.model_id)
+
+    @torch.no_grad()
+    def score(self, cloud, candidates, *, seed: int | None = None, encoded: dict | None = None) -> np.ndarray:
+        """float32 (n,) rewards; the seed fixes the cloud's subsample. ``encoded`` (by model_id) may hold
+        the proposer's encoding, reused when this head sits on that very encoder (``encoder_of``)."""
+        cands = candidate_points(candidates)
+        s = default_seed(candidates, seed)
+        self.net.eval()
+        given = (encoded or {}).get(self.encoder_of) if self.encoder_of else None
+        if given is not None:  # the proposer's encoding, by an encoder bitwise equal to ours
+            frame, ctx, centre = given.frame, Context(given.ctx.tokens, given.ctx.token_xyz, given.ctx.pooled), given.centre
+        else:  # subsampled exactly as propose(cloud, seed=s) does
+            xyz_np, frame = self.normalizer.prepare(cloud_points(cloud), np.random.default_rng(s))
+            ctx = self.net.encoder(torch.from_numpy(xyz_np)[None].to(self.device))
+            centre = (torch.from_numpy(frame.centre_feature())[None].to(self.device)
+                      if self.model_config.condition_on_centre else None)
+        x = torch.from_numpy(frame.to_norm(cands).astype(np.float32))[None].to(self.device)
+        return self.net.head(ctx, x, centre)[0].cpu().numpy().astype(np.float32)
+
+    def save(self, directory, training: dict | None = None) -> str:
+        d = Path(directory)
+        blob = _weights(self.net)
+        h = digest(blob)
+        meta = {
+            "format": FORMAT, "format_version": FORMAT_VERSION, "task": self.task.name,
+            "primitive": self.task.primitive.value, "model": to_dict(self.model_config),
+            "head_layers": self.head_layers, "normalization": to_dict(self.normalizer), "model_id": h[:16],
+            "sl_model_id": self.sl_model_id, "encoder_of": self.encoder_of,
+            "weights": {"file": WEIGHTS_FILE, "bytes": len(blob), "sha256": h,
+                        "n_params": sum(p.numel() for p in self.net.parameters())},
+            "training": training or {}, "code_version": code_version(),
+            "saved_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+        atomic_write(d / WEIGHTS_FILE, blob)
+        atomic_write(d / META_FILE, (json.dumps(meta, indent=2) + "\n").encode())
+        self._model_id = h[:16]
+        return h[:16]
+
+    @classmethod
+    def load(cls, directory, task: TaskSpec | str | None = None, *, device="auto") -> ExplicitRewardModel:
+        """Load a reward checkpoint (JSON + safetensors only; size and sha256 checked first)."""
+        where = f"reward checkpoint {directory}"
+        path = Path(directory) / META_FILE
+        if not path.is_file():
+            raise CheckpointError(f"{path} does not exist: {directory} is not a reward checkpoint folder")
+        try:
+            meta = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CheckpointError(f"{path} is corrupt or truncated (not valid JSON: {exc})") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(f"{path} is not a {FORMAT} v{FORMAT_VERSION} file")
+        want = get_task(task) if isinstance(task, str) else task
+        try:
+            task_spec = want or get_task(meta["task"])
+            check_compatible(meta, task_spec, None, where)
+            mcfg = from_dict(ModelConfig, meta["model"])
+        except (KeyError, ValueError, TypeError) as exc:
+            if isinstance(exc, CheckpointError):
+                raise
+            raise CheckpointError(f"{where}: {exc}") from None
+        net = RewardNet(mcfg, int(meta.get("head_layers", 2)))
+        load_state_checked(net, _read_weights(directory, meta), where)
+        model = cls(task_spec, mcfg, net, sl_model_id=meta.get("sl_model_id"), head_layers=int(meta.get("head_layers", 2)),
+                    device=device, meta=meta, encoder_of=meta.get("encoder_of"))
+        model._model_id = meta["weights"]["sha256"][:16]
+        return model
+
+
+def _read_weights(directory, meta: dict) -> dict[str, torch.Tensor]:
+    """The head's tensors after size and sha256 checks against reward.json (safetensors: no code runs)."""
+    w = meta.get("weights") or {}
+    path = Path(directory) / w.get("file", WEIGHTS_FILE)
+    if not path.is_file():
+        raise CheckpointError(f"weights file {path} is missing")
+    blob = path.read_bytes()
+    if len(blob) != w.get("bytes") or digest(blob) != w.get("sha256"):
+        raise CheckpointError(f"weights file {path} is truncated or corrupt: {len(blob)} bytes and its sha256 do "
+                              f"not match {META_FILE}")
+    try:
+        return st_load(blob)
+    except (SafetensorError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"weights file {path} cannot be read as safetensors: {exc}") from None
+
+
+def _weights(net: nn.Module) -> bytes:
+    return st_save({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()})
+
+
+class ExplicitScorer:
+    """``Scorer`` over an ``ExplicitRewardModel`` (the ``sl+explicit-ras`` baseline)."""
+
+    def __init__(self, model: ExplicitRewardModel):
+        self.model = model
+
+    @classmethod
+    def from_checkpoint(cls, directory, *, device="auto") -> ExplicitScorer:
+        return cls(ExplicitRewardModel.load(directory, device=device))
+
+    @property
+    def identity(self) -> str:
+        return f"explicit(reward={self.model.model_id},sl={self.model.sl_model_id})"
+
+    def score(self, cloud, candidates, *, seed: int | None = None, encoded: dict | None = None) -> np.ndarray:
+        return self.model.score(cloud, candidates, seed=seed, encoded=encoded)
+
+
+def bt_loss(r_w: torch.Tensor, r_l: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Bradley–Terry: masked mean of −log σ(r_w − r_l)."""
+    return (-F.logsigmoid(r_w - r_l) * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def _pair_rewards(net: RewardNet, batch: PairBatch, frozen_encoder: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    q = batch.win.shape[1]
+    if frozen_encoder:
+        with torch.no_grad():
+            ctx = net.encoder(batch.xyz)
+    else:
+        ctx = net.encoder(batch.xyz)
+    r = net.head(ctx, torch.cat([batch.win, batch.lose], dim=1), batch.centre if net.cfg.condition_on_centre else None)
+    return r[:, :q], r[:, q:]
+
+
+def _accuracy(r_w, r_l, mask) -> float:
+    return float((((r_w - r_l) > 0).float() * mask).sum() / mask.sum().clamp(min=1.0))
+
+
+def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardConfig | None = None) -> dict[str, Any]:
+    """Train the explicit reward head on ``pref_states``' pairs; write ``reward.json`` +
+    ``reward.safetensors`` + ``reward.png`` into ``out_dir``; return the summary."""
+    states = list(getattr(pref_states, "states", pref_states))
+    if not states:
+        raise ValueError("no preference states given")
+    cfg = config or RewardConfig()
+    dev = resolve_device(cfg.device)
+    sl = sl_checkpoint_or_policy if isinstance(sl_checkpoint_or_policy, DiffusionPolicy) else load_policy(
+        sl_checkpoint_or_policy, device=dev)
+    cfg = replace(cfg, pairs=cfg.pairs or PairConfig(), augment=cfg.augment or AugmentConfig.for_task(sl.task))
+    model = ExplicitRewardModel.from_sl(sl, cfg.head_layers, cfg.seed)
+    model.device = dev
+    net = model.net.to(dev)
+    net.encoder.requires_grad_(cfg.train_encoder)
+    if cfg.train_encoder:
+        model.encoder_of = None
+    params = [p for p in net.parameters() if p.requires_grad]
+    scale, ordered = sl.normalizer.xy_scale, sl.task.primitive.ordered
+    prepared, kept = prepare_preference_states(states, sl.normalizer, cfg.pairs)
+    train_idx, val_idx = split_states(states, kept, cfg.val_fraction, cfg.seed)
+    if not train_idx:
+        raise ValueError("every preference state is in the validation split: nothing to train on")
+    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
+    n_batches = max(1, math.ceil(len(train_idx) / cfg.batch_size))
+    total = cfg.epochs * n_batches
+    history: list[dict] = []
+    step, wall = 0, 0.0
+    frozen = not cfg.train_encoder
+    with progress_bar(cfg.progress, "acc") as bar:
+        job = bar.add_task(f"train reward {sl.task.name}", total=total, loss=float("nan"), acc=0.0, val="-", its=0.0)
+        for epoch in range(cfg.epochs):
+            net.train()
+            perm = np.random.default_rng([cfg.seed, epoch]).permutation(train_idx)
+            loss_sum = acc_sum = n_sum = 0.0
+            for it in range(n_batches):
+                t0 = time.perf_counter()
+                part = perm[it * cfg.batch_size:(it + 1) * cfg.batch_size]
+                rng = np.random.default_rng([cfg.seed, epoch, it])
+                batch = collate_pairs([prepared[i] for i in part], sl.model_config.n_points, rng, cfg.augment, scale,
+                                      ordered).to(dev)
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(step, total, cfg)
+                r_w, r_l = _pair_rewards(net, batch, frozen)
+                loss = bt_loss(r_w, r_l, batch.mask)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                opt.step()
+                step += 1
+                lv, acc, n = float(loss.detach()), _accuracy(r_w.detach(), r_l.detach(), batch.mask), float(batch.mask.sum())
+                wall += time.perf_counter() - t0
+                loss_sum, acc_sum, n_sum = loss_sum + lv * n, acc_sum + acc * n, n_sum + n
+                bar.update(job, advance=1, loss=lv, acc=acc, its=step / max(wall, 1e-9))
+            val = None
+            if val_idx:
+                net.eval()
+                with torch.no_grad():
+                    rng = np.random.default_rng([cfg.seed, 9_000_001])
+                    vl = va = vn = 0.0
+                    for s in range(0, len(val_idx), cfg.batch_size):
+                        batch = collate_pairs([prepared[i] for i in val_idx[s:s + cfg.batch_size]], sl.model_config.n_points,
+                                              rng, None, scale, ordered).to(dev)
+                        r_w, r_l = _pair_rewards(net, batch, True)
+                        n = float(batch.mask.sum())
+                        vl, va, vn = vl + float(bt_loss(r_w, r_l, batch.mask)) * n, va + _accuracy(r_w, r_l, batch.mask) * n, vn + n
+                val = {"loss": vl / vn, "acc": va / vn}
+            history.append({"epoch": epoch + 1, "step": step, "train_loss": loss_sum / n_sum, "train_acc": acc_sum / n_sum,
+                            "val_loss": val and val["loss"], "val_acc": val and val["acc"],
+                            "lr": lr_at(max(step - 1, 0), total, cfg)})
+            bar.update(job, val="-" if val is None else f"{val['loss']:.4f}/{val['acc']:.2f}")
+    net.eval()
+    net.requires_grad_(False)
+    summary = {
+        "stage": "reward", "task": sl.task.name, "sl_model_id": sl.model_id,
+        "sl_checkpoint": None if isinstance(sl_checkpoint_or_policy, DiffusionPolicy) else str(sl_checkpoint_or_policy),
+        "epochs": cfg.epochs, "steps": step, "states_train": len(train_idx), "states_val": len(val_idx),
+        "states_without_pairs": len(states) - len(kept),
+        "pair_groups": count_pairs([states[kept[i]] for i in train_idx], cfg.pairs),
+        "final_train_loss": history[-1]["train_loss"], "final_train_acc": history[-1]["train_acc"],
+        "final_val_loss": history[-1]["val_loss"], "final_val_acc": history[-1]["val_acc"],
+        "train_wall_s": wall, "device": str(dev),
+        "config": {**to_dict(cfg), "pairs": to_dict(cfg.pairs), "augment": to_dict(cfg.augment)},
+        "history": history,
+    }
+    out = Path(out_dir)
+    model_id = model.save(out, training=summary)
+    plot_history(history, out / "reward.png", f"explicit reward (Bradley–Terry), {sl.task.name}", "pair accuracy")
+    return {**summary, "checkpoint": str(out), "model_id": model_id, "loss_plot": str(out / "reward.png")}
+
+
+def reward_describe(model: ExplicitRewardModel) -> dict[str, Any]:
+    """Identity fields, as ``describe`` gives them for policies (for the CLI's info output)."""
+    return {"task": model.task.name, "model": to_dict(model.model_config), "normalization": to_dict(model.normalizer),
+            "head_layers": model.head_layers, "sl_model_id": model.sl_model_id, "model_id": model.model_id}
+

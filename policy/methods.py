@@ -1,0 +1,207 @@
+"""The paper's methods by name, for runs and evaluation: who proposes, who scores, how one is chosen.
+
+==================  ==========  =====================  =======  =================================================
+name                proposes    scores                 rule     checkpoints (roles)
+==================  ==========  =====================  =======  =================================================
+sl                  SL          -                      first    sl
+sl+sl               SL+SL       -                      first    sl+sl (SL retrained with the stage-2 a0s)
+dpo+implicit-ras    DPO         implicit (DPO vs SL)   argmax   dpo, sl
+sl+explicit-ras     SL          explicit BT head       argmax   sl, reward
+deformpam           SL          implicit (DPO vs SL)   argmax   sl, dpo
+random              SL          -                      random   sl
+==================  ==========  =====================  =======  =================================================
+
+``sl`` tries its samples in proposal order, which is a random choice in distribution; ``random``
+records an explicit seeded draw. Any RAS method can take ``rule="softmax"`` with a temperature.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from hardware.primitives import Action
+from policy.checkpoint import CheckpointError, load_policy
+from policy.model import Candidates, DiffusionPolicy, EncodedState
+from policy.rewards import DEFAULT_DRAWS, ImplicitScorer, Scorer
+from policy.selection import RULES, SafetyCheck, SelectionResult, select
+
+ROLES = ("sl", "dpo", "sl+sl", "reward")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """What a method name means: the proposing role, the scorer kind and the default selection rule."""
+
+    name: str
+    proposer: str
+    scorer: str
+    rule: str
+    description: str
+
+    @property
+    def requires(self) -> tuple[str, ...]:
+        """The checkpoint roles ``build_method`` needs for this method."""
+        need = {self.proposer}
+        if self.scorer == "implicit":
+            need |= {"dpo", "sl"}
+        elif self.scorer == "explicit":
+            need |= {"reward"}
+        return tuple(r for r in ROLES if r in need)
+
+
+METHODS: dict[str, MethodSpec] = {m.name: m for m in (
+    MethodSpec("sl", "sl", "none", "first", "stage-1 SL policy alone (its samples in proposal order)"),
+    MethodSpec("sl+sl", "sl+sl", "none", "first", "SL retrained with the stage-2 optimal actions, alone"),
+    MethodSpec("dpo+implicit-ras", "dpo", "implicit", "argmax", "DPO model proposes, implicit reward selects"),
+    MethodSpec("sl+explicit-ras", "sl", "explicit", "argmax", "SL proposes, Bradley-Terry reward head selects"),
+    MethodSpec("deformpam", "sl", "implicit", "argmax", "SL proposes, implicit reward (DPO vs SL) selects"),
+    MethodSpec("random", "sl", "none", "random", "SL proposes, one candidate chosen at random"),
+)}
+
+
+@dataclass(frozen=True, eq=False)
+class Decision:
+    """One step's decision: candidates, their rewards (None without a scorer), the selection and timings.
+
+    scorer: the scorer's identity string (None without one). identities: model_id per checkpoint role.
+    timings_ms: propose, score, select (the safety checks included) and total.
+    """
+
+    method: str
+    candidates: Candidates
+    rewards: np.ndarray | None
+    scorer: str | None
+    selection: SelectionResult
+    seed: int
+    identities: dict[str, str] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def index(self) -> int | None:
+        return self.selection.index
+
+    @property
+    def ok(self) -> bool:
+        return self.selection.ok
+
+    @property
+    def action(self) -> Action | None:
+        return None if self.index is None else self.candidates.action(self.index)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record (candidates as nested lists)."""
+        return {"method": self.method, "seed": self.seed, "candidates": self.candidates.points.tolist(),
+                "proposer_model_id": self.candidates.model_id,
+                "rewards": None if self.rewards is None else [float(r) for r in self.rewards],
+                "scorer": self.scorer, "selection": self.selection.to_dict(), "identities": dict(self.identities),
+                "timings_ms": dict(self.timings_ms)}
+
+
+class Method:
+    """A proposer, an optional scorer and a selection rule; ``propose_and_select`` is one decision."""
+
+    def __init__(self, spec: MethodSpec, proposer: DiffusionPolicy, scorer: Scorer | None = None, *,
+                 rule: str | None = None, temperature: float = 1.0, steps: int | None = None,
+                 eta: float | None = None, identities: dict[str, str] | None = None):
+        rule = rule or spec.rule
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        if rule in ("argmax", "softmax") and scorer is None:
+            raise ValueError(f"rule {rule!r} needs a scorer; method {spec.name!r} has none")
+        self.spec, self.proposer, self.scorer = spec, proposer, scorer
+        self.rule, self.temperature, self.steps, self.eta = rule, float(temperature), steps, eta
+        self.identities = dict(identities or {})
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def propose_and_select(self, cloud, n: int = 8, seed: int | None = None,
+                           check: SafetyCheck | None = None, *, max_tries: int | None = None) -> Decision:
+        """Propose ``n`` candidates, score them (if the method scores), and pick the first of the rule's
+        order that passes ``check``. One seed drives proposal, scoring and selection (drawn and
+        recorded when None)."""
+        seed = secrets.randbits(63) if seed is None else int(seed)
+        t0 = time.perf_counter()
+        state = self.proposer.encode(cloud, seed)
+        cands = propose_encoded(self.proposer, state, n, seed, steps=self.steps, eta=self.eta)
+        t1 = time.perf_counter()
+        rewards = None
+        if self.scorer is not None:
+            rewards = np.asarray(self.scorer.score(cloud, cands, seed=seed, encoded={self.proposer.model_id: state}))
+        t2 = time.perf_counter()
+        sel = select(cands, rewards, self.rule, check=check, temperature=self.temperature, seed=seed,
+                     max_tries=max_tries)
+        t3 = time.perf_counter()
+        ms = {"propose": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3, "select": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3}
+        return Decision(self.name, cands, rewards, None if self.scorer is None else self.scorer.identity, sel, seed,
+                        self.identities, ms)
+
+
+def propose_encoded(policy: DiffusionPolicy, state: EncodedState, n: int, seed: int, *, steps: int | None = None,
+                    eta: float | None = None) -> Candidates:
+    """``policy.propose(cloud, n, seed)`` from ``state = policy.encode(cloud, seed)`` (bit for bit the
+    same candidates; tested), so the scorer can reuse the proposer's encoding of the cloud."""
+    if n < 1:
+        raise ValueError(f"n must be at least 1, got {n}")
+    steps = policy.diffusion_config.inference_steps if steps is None else int(steps)
+    eta = policy.diffusion_config.eta if eta is None else float(eta)
+    gen = torch.Generator().manual_seed(int(seed))
+    noise = torch.randn((n, 2, 3), generator=gen)
+    norm = policy.sample(state, noise, steps=steps, eta=eta, generator=gen)
+    world = policy.task.clip_to_workspace(state.frame.to_world(norm.cpu().numpy()))
+    return Candidates(points=world, primitive=policy.task.primitive, task=policy.task.name, model_id=policy.model_id,
+                      seed=int(seed), steps=steps, eta=eta)
+
+
+def method_spec(name: str) -> MethodSpec:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}; choose one of {sorted(METHODS)}") from None
+
+
+def _load(role: str, value, device):
+    if role == "reward":
+        from policy.explicit import ExplicitRewardModel
+
+        return value if isinstance(value, ExplicitRewardModel) else ExplicitRewardModel.load(value, device=device)
+    return value if isinstance(value, DiffusionPolicy) else load_policy(value, device=device)
+
+
+def build_method(name: str, checkpoints: Mapping[str, Any], *, device="auto", draws: int = DEFAULT_DRAWS,
+                 rule: str | None = None, temperature: float = 1.0, steps: int | None = None,
+                 eta: float | None = None, check_reference: bool = True) -> Method:
+    """Build method ``name`` from ``checkpoints``: role ("sl", "dpo", "sl+sl", "reward") -> checkpoint
+    folder or loaded model. Only the roles the method needs are loaded; a missing one is named.
+    ``check_reference``: refuse a DPO model or reward head made from another SL model than the given one.
+    """
+    spec = method_spec(name)
+    unknown = sorted(set(checkpoints) - set(ROLES))
+    if unknown:
+        raise ValueError(f"unknown checkpoint role(s) {unknown}; roles are {list(ROLES)}")
+    missing = [r for r in spec.requires if checkpoints.get(r) is None]
+    if missing:
+        raise ValueError(f"method {name!r} needs checkpoints for roles {list(spec.requires)}; missing: {missing}")
+    models = {r: _load(r, checkpoints[r], device) for r in spec.requires}
+    scorer: Scorer | None = None
+    if spec.scorer == "implicit":
+        scorer = ImplicitScorer(models["dpo"], models["sl"], draws=draws, check_reference=check_reference)
+    elif spec.scorer == "explicit":
+        from policy.explicit import ExplicitScorer
+
+        reward = models["reward"]
+        if check_reference and reward.sl_model_id is not None and reward.sl_model_id != models["sl"].model_id:
+            raise CheckpointError(f"the reward head was trained on SL model {reward.sl_model_id}, not "
+                                  f"{models['sl'].model_id} (or pass check_reference=False)")
+        scorer = ExplicitScorer(reward)
+    identities = {r: m.model_id for r, m in models.items()}
+    return Method(spec, models[spec.proposer], scorer, rule=rule, temperature=temperature, steps=steps, eta=eta,
+                  identities=identities)
