@@ -27,6 +27,7 @@ from policy.checkpoint import load_policy
 from policy.config import ModelConfig
 from policy.data import collate, prepare_states
 from policy.dpo import DPOConfig, evaluate_dpo, train_dpo
+from policy.pairs import preference_pairs
 from policy.rewards import DEFAULT_DRAWS, ImplicitScorer, ranking_auc
 from policy.toy import assign_modes
 from policy.toy_prefs import toy_preference_states, toy_sl_states
@@ -37,10 +38,11 @@ def model_cfg(size: str) -> ModelConfig:
     return ModelConfig.tiny() if size == "tiny" else ModelConfig()
 
 
-def toy_data(a):
+def toy_data(a, sl=None):
+    """SL states, preference states (candidates near the modes, or the SL model's own with ``sl``), held-out."""
     pts = 400 if a.size == "tiny" else 1500
     return (toy_sl_states(n_states=a.sl_states, n_points=pts, seed=0),
-            toy_preference_states(n_states=a.pref_states, n_points=pts, seed=1),
+            toy_preference_states(n_states=a.pref_states, n_points=pts, seed=1, policy=sl),
             toy_preference_states(n_states=a.eval_states, n_points=pts, seed=2, split="validation"))
 
 
@@ -65,32 +67,38 @@ def sl_mse(policy, states, seed: int = 0) -> float:
         return float(sl_loss(policy.net.eval(), policy.diffusion, batch, noise, t))
 
 
+def good(points, modes, tolerance: float = 0.04):
+    """Candidates the toy judge would rank: the knob end, within ``tolerance`` of its mode."""
+    idx, dist = assign_modes(points, modes)
+    return (idx == 0) & (dist < tolerance)
+
+
 def held_out(dpo, sl, held, sl_states, base_mse: float, seeds: int = 4) -> dict:
     """Held-out figures of one DPO model: reward AUC (mean over states and seeds, default M), how often RAS
-    picks the knob end among the SL model's 8 proposals (vs the SL model's first sample and vs the DPO
-    model's own proposals), DPO loss/accuracy, and forgetting (SL ε-MSE relative to the SL model's)."""
+    picks a good candidate (knob end, within 4 cm) among the SL model's 8 proposals (vs the SL model's
+    first sample, and for the DPO model's own proposals), DPO loss/accuracy, and forgetting (SL ε-MSE relative to the SL model's)."""
     sc = ImplicitScorer(dpo, sl, draws=DEFAULT_DRAWS)
     aucs = [ranking_auc(sc.score(s.points, s.candidates, seed=k), s.preferred) for s in held for k in range(seeds)]
     ras, first, dpo_first, dpo_ras = [], [], [], []
     for i, s in enumerate(held):
         for k in range(seeds):
             c = sl.propose(s.points, 8, seed=100 * i + k)
-            modes = assign_modes(c.points, s.modes)[0] == 0
+            modes = good(c.points, s.modes)
             ras.append(modes[int(np.argmax(sc.score(s.points, c)))])
             first.append(modes[0])
             cd = dpo.propose(s.points, 8, seed=100 * i + k)
-            dm = assign_modes(cd.points, s.modes)[0] == 0
+            dm = good(cd.points, s.modes)
             dpo_first.append(dm[0])
             dpo_ras.append(dm[int(np.argmax(sc.score(s.points, cd)))])
     ev = evaluate_dpo(dpo, sl, held)
-    return {"held_auc": float(np.mean(aucs)), "knob_pick_deformpam": float(np.mean(ras)),
-            "knob_pick_sl_first": float(np.mean(first)), "knob_pick_dpo_first": float(np.mean(dpo_first)),
-            "knob_pick_dpo_ras": float(np.mean(dpo_ras)), "held_dpo_loss": ev["loss"], "held_implicit_acc": ev["acc"],
+    return {"held_auc": float(np.mean(aucs)), "good_pick_deformpam": float(np.mean(ras)),
+            "good_pick_sl_first": float(np.mean(first)), "good_pick_dpo_first": float(np.mean(dpo_first)),
+            "good_pick_dpo_ras": float(np.mean(dpo_ras)), "held_dpo_loss": ev["loss"], "held_implicit_acc": ev["acc"],
             "sl_mse_ratio": sl_mse(dpo, sl_states) / base_mse}
 
 
 def run_dpo(a, sl_dir, pref, lr, beta, tag):
-    out = Path(a.out) / f"dpo-{a.size}-{tag}"
+    out = Path(a.out) / f"dpo-{a.size}{'-onpolicy' if a.on_policy else ''}-{tag}"
     cfg = DPOConfig(epochs=a.dpo_epochs, lr=lr, beta=beta, batch_size=8, progress=a.progress, device="cpu",
                     val_fraction=0.0)
     t0 = time.perf_counter()
@@ -123,6 +131,8 @@ def main() -> None:
     p.add_argument("--beta", type=float, nargs="+", default=[1.0])
     p.add_argument("--draws-list", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64, 100])
     p.add_argument("--seeds", type=int, default=8)
+    p.add_argument("--on-policy", action="store_true",
+                   help="preference candidates = the SL model's own proposals, judged by the toy rule (the method)")
     p.add_argument("--progress", action="store_true")
     a = p.parse_args()
     if a.threads:
@@ -134,7 +144,10 @@ def main() -> None:
     sl_states, pref, held = toy_data(a)
     sl_dir, sl_summary = ensure_sl(a, sl_states)
     sl = load_policy(sl_dir, device="cpu")
-    result = {"size": a.size, "sl": sl_summary, "threads": torch.get_num_threads()}
+    if a.on_policy:
+        pref = toy_data(a, sl)[1]
+    result = {"size": a.size, "sl": sl_summary, "threads": torch.get_num_threads(), "on_policy": a.on_policy,
+              "pref_pairs": sum(len(preference_pairs(s.annotation)) for s in pref)}
     if a.mode == "draws":
         if a.checkpoints:
             dpo_dir, info = a.checkpoints[0], {"checkpoint": a.checkpoints[0]}

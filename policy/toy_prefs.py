@@ -62,10 +62,12 @@ def toy_sl_states(task: TaskSpec | str = "rope", n_states: int = 12, k_aux: int 
 
 def toy_preference_states(task: TaskSpec | str = "rope", n_states: int = 16, n_candidates: int = 8,
                           n_points: int = 600, noise: float = 0.01, seed: int = 0, policy=None,
-                          split: str | None = None, session: str = "toy-pref") -> list[ToyPreferenceState]:
-    """Stage-2 data: candidates near either end (or ``policy``'s proposals), judged by the toy rule:
-    knob-end candidates ranked by their distance to the knob mode (closest first), the others
-    unrankable; a0 = the exact knob-end action, better than every candidate."""
+                          tolerance: float = 0.04, split: str | None = None,
+                          session: str = "toy-pref") -> list[ToyPreferenceState]:
+    """Stage-2 data: candidates near either end, or ``policy``'s own proposals (on-policy, as in the
+    method), judged by the toy rule: knob-end candidates within ``tolerance`` (mean point distance, m)
+    ranked by their distance to the knob mode (closest first), all others unrankable; a0 = the exact
+    knob-end action, better than every candidate."""
     task = get_task(task) if isinstance(task, str) else task
     rng = np.random.default_rng([seed, 202])
     out = []
@@ -79,7 +81,7 @@ def toy_preference_states(task: TaskSpec | str = "rope", n_states: int = 16, n_c
             cands[..., 2] = np.clip(cands[..., 2], 0.0, 0.03)
             cands = task.clip_to_workspace(cands)
         idx, dist = assign_modes(cands, modes)
-        preferred = idx == 0
+        preferred = (idx == 0) & (dist < tolerance)
         ranking = tuple(sorted(np.flatnonzero(preferred).tolist(), key=lambda j: (dist[j], j)))
         unrankable = tuple(np.flatnonzero(~preferred).tolist())
         ann = RankingAnnotation(n_candidates, ranking, unrankable, a0=task.make_action(modes[0]), a0_better=True)
