@@ -1,29 +1,42 @@
-"""The operator's Textual console: candidates table, status bar, log pane, on ``CellLoop``.
+"""The operator's Textual console: candidates table, metric plot, status bar, log pane, on ``CellLoop``.
 
-Blocking work (capture, segmentation, inference, planning, execution) runs in thread workers;
-their results come back to the UI with ``call_from_thread``. The emergency stop is a priority
-binding, so it works while a step executes; the step is recorded as stopped and the app stays up.
-An optional ``Viewer`` shares the selection with the table (its listeners run on viser's thread,
-so they hand events over with ``call_from_thread`` too).
+Blocking work (capture, segmentation, inference, safety checks, planning, execution) runs in thread
+workers; their results come back to the UI with ``call_from_thread``. The emergency stop is a
+priority binding, so it works on every screen and while a step executes; the step is recorded as
+stopped and the app stays up. An optional ``Viewer`` shares the selection, the ranking and the a0
+annotation with the table (its listeners run on viser's thread, so they hand events over with
+``call_from_thread`` too). See docs/ARCHITECTURE.md, "Console: the Textual app".
 """
 
 from __future__ import annotations
 
 import contextlib
 import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding
+from textual.containers import Horizontal
+from textual.coordinate import Coordinate
+from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, RichLog, Static
 
 from console.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
 from hardware.annotation import RankingAnnotation
 from hardware.primitives import Action
-from sessions import Decision, Stage1Annotation, TrialOutcome
+from sessions import Decision, SafetyRecord, Stage1Annotation, StoredStep, TargetInfo, TrialOutcome
 
-MODES = ("guided", "ranking", "autonomous")
+MODES = ("guided", "ranking", "autonomous")  # the cycle of ``m``; "review" is a screen, not a session mode
+NEEDS_PROPOSER = ("ranking", "autonomous")
+SORT_KEYS = ("index", "reward", "ranked", "safety")  # the cycle of ``c``
+COLUMN_SORT = {"index": "index", "reward": "reward", "rank": "reward", "ranked": "ranked", "safety": "safety"}
+GREY = "grey50"  # candidates that failed their safety check (or are off the table)
+BLOCKS = " ▁▂▃▄▅▆▇█"
 
 
 def _fmt_params(action: Action) -> str:
@@ -31,14 +44,259 @@ def _fmt_params(action: Action) -> str:
     return " → ".join("(" + ", ".join(f"{v:+.3f}" for v in row) + ")" for row in p)
 
 
+def metric_plot(values: Sequence[float], lo: float, hi: float, height: int = 4,
+                threshold: float | None = None) -> list[str]:
+    """A column chart of ``values`` (one column per step) as ``height`` text rows, top row first.
+
+    Each row is 8 sub-levels high (eighth blocks), so 4 rows resolve 1/32 of ``hi - lo``. The row
+    holding ``threshold`` ends with "◀" (the success level); values outside [lo, hi] are clipped."""
+    if height < 1:
+        raise ValueError(f"height must be at least 1, got {height}")
+    if not hi > lo:
+        raise ValueError(f"the plot needs hi > lo, got lo={lo} hi={hi}")
+    levels = [int(round(min(max((float(v) - lo) / (hi - lo), 0.0), 1.0) * height * 8)) for v in values]
+    thr_row = None
+    if threshold is not None and lo <= threshold <= hi:
+        thr_row = min(int((threshold - lo) / (hi - lo) * height), height - 1)
+    rows = []
+    for r in range(height - 1, -1, -1):
+        line = "".join(BLOCKS[min(max(lv - 8 * r, 0), 8)] for lv in levels)
+        rows.append(line + (" ◀" if r == thr_row else ""))
+    return rows
+
+
+def choice_needs_action(kind: str) -> bool:
+    return kind in ("approved", "selected", "overridden")
+
+
+@dataclass(frozen=True)
+class ModeSwitch:
+    """One mode change in the console: a new session, since a session records a single mode.
+
+    from_session / to_session: session ids; ended_trial: the trial of the old session that the
+    switch ended (as "done"), None when none was open; started_trial: the trial opened in the new one."""
+
+    from_mode: str
+    to_mode: str
+    from_session: str
+    to_session: str
+    ended_trial: int | None
+    started_trial: int | None
+
+
+class ConfirmScreen(ModalScreen[bool]):
+    """A yes/no question (entering autonomous RAS); the emergency stop still works on it."""
+
+    DEFAULT_CSS = """
+    ConfirmScreen { align: center middle; }
+    #question { width: 70; height: auto; border: thick $warning; padding: 1 2; background: $surface; }
+    """
+    BINDINGS = [Binding("y", "answer(True)", "yes"), Binding("n", "answer(False)", "no")]
+
+    def __init__(self, question: str):
+        super().__init__()
+        self.question = question
+
+    def compose(self) -> ComposeResult:
+        yield Static(self.question + "\n\n[y] yes   [n] no", id="question")
+
+    def action_answer(self, yes: bool) -> None:
+        self.dismiss(yes)
+
+
+class ReviewScreen(ModalScreen[None]):
+    """Read-only browser of past sessions: sessions → steps → candidates, shown in the viewer too.
+
+    Modal so the app's decision keys (approve, rank ...) cannot act while reviewing; the
+    emergency stop is a priority binding and still works."""
+
+    DEFAULT_CSS = """
+    ReviewScreen { background: $background; }
+    #review-head { height: 1; padding: 0 1; background: $panel; }
+    #review-sessions { height: 8; }
+    #review-steps { height: 1fr; }
+    #review-cands { height: 1fr; }
+    #review-detail { height: 6; padding: 0 1; border-top: solid $accent; }
+    """
+    BINDINGS = [Binding("v,q", "close", "back to the cell")]
+
+    def __init__(self, app_: ConsoleApp):
+        super().__init__()
+        self.cell_app = app_
+        self.store = app_.loop.store
+        self.session_id: str | None = None
+        self.stored: dict[str, StoredStep] = {}
+        self.shown: StoredStep | None = None
+
+    def compose(self) -> ComposeResult:
+        yield Static("review (read-only): tab moves between tables · v or q: back to the cell", id="review-head")
+        yield DataTable(id="review-sessions", cursor_type="row", zebra_stripes=True)
+        yield DataTable(id="review-steps", cursor_type="row", zebra_stripes=True)
+        yield DataTable(id="review-cands", cursor_type="row", zebra_stripes=True)
+        yield Static("", id="review-detail")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.query_one("#review-sessions", DataTable).add_columns("session", "task", "mode", "operator", "created")
+        self.query_one("#review-steps", DataTable).add_columns(
+            "trial", "step", "decision", "chosen", "cands", "execution", "iou", "coverage", "emd", "labels")
+        self.query_one("#review-cands", DataTable).add_columns("#", "reward", "ranked", "safety", "parameters")
+        table = self.query_one("#review-sessions", DataTable)
+        for info in reversed(self.store.list_sessions()):  # newest first
+            created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.created))
+            table.add_row(info.id, info.task, info.mode.value, info.operator, created, key=info.id)
+        table.focus()
+        if table.row_count:
+            self.show_session(str(table.coordinate_to_cell_key(Coordinate(0, 0)).row_key.value))
+
+    def action_close(self) -> None:
+        self.dismiss(None)
+
+    def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
+        event.stop()  # the app's own table handler must not see the review's tables
+        key = event.row_key.value
+        if key is None:
+            return
+        which = event.data_table.id
+        if which == "review-sessions":
+            self.show_session(key)
+        elif which == "review-steps":
+            self.show_step(key)
+        elif which == "review-cands" and self.cell_app.viewer is not None:
+            with contextlib.suppress(Exception):
+                self.cell_app.viewer.set_selected(int(key))
+
+    @property
+    def selected_candidate(self) -> int | None:
+        table = self.query_one("#review-cands", DataTable)
+        if not table.row_count:
+            return None
+        return int(table.coordinate_to_cell_key(Coordinate(table.cursor_row, 0)).row_key.value)
+
+    def select_candidate(self, index: int) -> None:
+        """A viewer click selects the candidate in the review's table."""
+        table = self.query_one("#review-cands", DataTable)
+        with contextlib.suppress(Exception):
+            table.move_cursor(row=table.get_row_index(str(index)))
+
+    def show_session(self, session_id: str) -> None:
+        if session_id == self.session_id:
+            return
+        self.session_id = session_id
+        table = self.query_one("#review-steps", DataTable)
+        table.clear()
+        problems: list = []
+        self.stored = {}
+        for st in self.store.steps(session_id, problems=problems):
+            r = st.record
+            key = f"{st.key.trial}:{st.key.index}"
+            self.stored[key] = st
+            m = r.metrics_after
+            labels = ",".join(x for x, on in (("stage1", r.stage1 is not None), ("ranking", r.ranking is not None)) if on)
+            table.add_row(
+                str(st.key.trial), str(st.key.index), r.decision.kind.value,
+                "-" if r.decision.candidate is None else str(r.decision.candidate), str(len(r.candidates)),
+                "-" if r.execution is None else ("ok" if r.execution.ok else "failed"),
+                *(("-",) * 3 if m is None else (f"{m.iou:.3f}", f"{m.coverage:.3f}", f"{m.emd * 100:.2f} cm")),
+                labels or "-", key=key,
+            )  # fmt: skip
+        self.query_one("#review-cands", DataTable).clear()
+        self.shown = None
+        head = f"session {session_id}: {len(self.stored)} steps"
+        if problems:
+            head += f" ({len(problems)} unreadable)"
+        self.query_one("#review-detail", Static).update(head)
+        if self.stored:
+            self.show_step(next(iter(self.stored)))
+
+    def show_step(self, key: str) -> None:
+        st = self.stored.get(key)
+        if st is None or st is self.shown:
+            return
+        self.shown = st
+        r = st.record
+        safety = {v.candidate: v for v in r.safety if v.candidate is not None}
+        ann = r.ranking
+        table = self.query_one("#review-cands", DataTable)
+        table.clear()
+        for i, a in enumerate(r.candidates):
+            v = safety.get(i)
+            ranked = "-"
+            if ann is not None:
+                ranked = (str(ann.ranking.index(i) + 1) if i in ann.ranking
+                          else "unrankable" if i in ann.unrankable else "-")
+            cells = [str(i), "-" if r.rewards is None else f"{r.rewards[i]:.3f}", ranked,
+                     "-" if v is None else ("ok" if v.ok else "✗ " + "; ".join(v.reasons))[:60], _fmt_params(a)]
+            style = GREY if v is not None and not v.ok else ""
+            table.add_row(*(Text(c, style=style) for c in cells), key=str(i))
+        lines = [f"trial {st.key.trial} step {st.key.index}: {r.decision.kind.value}"
+                 + (f" candidate {r.decision.candidate}" if r.decision.candidate is not None else "")]
+        if r.execution is not None:
+            lines.append("execution " + ("ok" if r.execution.ok else "failed: " + "; ".join(r.execution.reasons)))
+        for v in r.safety:
+            if not v.ok:
+                who = "override" if v.candidate is None else f"candidate {v.candidate}"
+                lines.append(f"safety refused {who}: {'; '.join(v.reasons)}")
+        if ann is not None:
+            lines.append(f"ranking {list(ann.ranking)} unrankable {list(ann.unrankable)}"
+                         f" a0 {'annotated' if ann.a0 is not None else 'none'}"
+                         + (" (better than all)" if ann.a0_better else ""))
+        self.query_one("#review-detail", Static).update("\n".join(lines))
+        self._show_in_viewer(st)
+
+    def _show_in_viewer(self, st: StoredStep) -> None:
+        viewer = self.cell_app.viewer
+        if viewer is None:
+            return
+        from hardware.tasks import get_task
+
+        info = self.store.get_session(st.key.session_id)
+        r = st.record
+        try:
+            cloud = self.store.load_observation(st).cloud
+        except ValueError as exc:  # a missing or damaged blob: show the candidates without the cloud
+            cloud = None
+            self.query_one("#review-detail", Static).update(f"{st.key}: {exc}")
+        try:
+            task = get_task(info.task)
+        except (KeyError, ValueError):
+            task = None
+        safety = {v.candidate: v for v in r.safety if v.candidate is not None}
+        n = len(r.candidates)
+        ann = r.ranking
+        a0 = ann.a0 if ann is not None and ann.a0 is not None else (r.stage1.a0 if r.stage1 is not None else None)
+        try:
+            viewer.update(viewer.state.replace(
+                cloud=cloud, task=task, primitive=info.primitive,
+                candidates=(np.stack([a.points for a in r.candidates]) if n else np.zeros((0, 2, 3), np.float32)),
+                rewards=None if r.rewards is None else np.asarray(r.rewards), ranks=None,
+                safety_ok=tuple(safety[i].ok if i in safety else None for i in range(n)) if safety else None,
+                safety_reasons=tuple("; ".join(safety[i].reasons) if i in safety else "" for i in range(n)) if safety else None,
+                selected=r.decision.candidate if r.decision.candidate is not None and r.decision.candidate < n else None,
+                ranking_active=False, ranking=ann.ranking if ann is not None else (),
+                unrankable=ann.unrankable if ann is not None else (), picking=None,
+                picked=np.zeros((0, 3), np.float32), a0=None if a0 is None else a0.points,
+                a0_better=bool(ann is not None and ann.a0_better and a0 is not None), step=st.key.index,
+                mode="review", metrics_history=(), notes=(("Session", info.id), ("Trial", str(st.key.trial))),
+                message=f"review: {r.decision.kind.value}",
+            ))  # fmt: skip
+        except Exception as exc:  # the viewer refuses what it cannot show; the review keeps going
+            self.cell_app.log_line(f"viewer: {exc}")
+
+
 class ConsoleApp(App):
-    """One session at the cell, driven by a person (or by RAS in autonomous mode)."""
+    """One session at the cell, driven by a person (or by RAS in autonomous mode).
+
+    object_name: the object whose target ``t`` captures (default: the task's name).
+    """
 
     TITLE = "deformpam console"
     CSS = """
-    #status { height: 3; padding: 0 1; background: $panel; }
-    #candidates { height: 1fr; }
-    #log { height: 12; border-top: solid $accent; }
+    #status { height: 4; padding: 0 1; background: $panel; }
+    #main { height: 1fr; }
+    #candidates { width: 1fr; }
+    #plot { width: 30; padding: 0 1; border-left: solid $accent; }
+    #log { height: 10; border-top: solid $accent; }
     """
     BINDINGS = [
         Binding("escape", "estop", "E-STOP", priority=True),
@@ -50,14 +308,21 @@ class ConsoleApp(App):
         Binding("r", "rank", "rank"),
         Binding("u", "unrankable", "rest unrankable"),
         Binding("x,backspace", "undo_rank", "undo rank"),
+        Binding("z", "annotate_a0", "a0"),
+        Binding("b", "toggle_a0_better", "a0 better"),
         Binding("k", "toggle_aux", "auxiliary"),
+        Binding("h", "check_all", "check all"),
+        Binding("c", "cycle_sort", "sort"),
+        Binding("t", "capture_target", "target"),
+        Binding("m", "cycle_mode", "mode"),
+        Binding("v", "review", "review"),
         Binding("g", "autonomous", "go (RAS)"),
         Binding("n", "new_step", "new step"),
         Binding("q", "quit", "quit"),
     ]
 
     def __init__(self, loop: CellLoop, viewer: Any | None = None, mode: str = "guided",
-                 timeout_s: float | None = None, auto_first_step: bool = True):
+                 timeout_s: float | None = None, auto_first_step: bool = True, object_name: str | None = None):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
@@ -66,33 +331,56 @@ class ConsoleApp(App):
         self.mode = mode
         self.timeout_s = timeout_s
         self.auto_first_step = auto_first_step
+        self.object_name = object_name or loop.task.name
         self.observed: Observed | None = None
         self.proposal: Proposal | None = None
         self.ranking: list[int] = []
         self.aux: list[int] = []  # guided mode: candidates marked as auxiliary good actions
-        self.busy: str | None = None  # "observing" / "executing" while a worker runs
+        self.a0: Action | None = None  # ranking mode: the operator's optimal action
+        self.a0_better = False  # ranking mode: a0 judged better than every candidate
+        self.safety: dict[int, SafetyRecord] = {}  # this proposal's checks, by candidate
+        self.sort_key = "index"
+        self.busy: str | None = None  # "observing" / "checking" / "executing" while a worker runs
         self.auto_running = False
         self.last: StepOutcome | None = None
+        self.target: TargetInfo | None = None  # the latest captured target of (task, object_name)
+        self.switches: list[ModeSwitch] = []
         self.messages: list[str] = []  # everything written to the log pane (tests read it)
         self._viewer_listeners: list = []
+        self._review: ReviewScreen | None = None
+        self._init_key: tuple[str, int] | None = None
+        self._init_metrics: Any = None
 
     # -- layout --------------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
         yield Static("", id="status")
-        yield DataTable(id="candidates", cursor_type="row", zebra_stripes=True)
+        with Horizontal(id="main"):
+            yield DataTable(id="candidates", cursor_type="row", zebra_stripes=True)
+            yield Static("", id="plot")
         yield RichLog(id="log", wrap=True, markup=False)
         yield Footer()
 
     def on_mount(self) -> None:
-        table = self.query_one("#candidates", DataTable)
-        table.add_columns("#", "reward", "rank", "safety", "ranked", "parameters")
+        # Kept as references: App.query_one looks in the active screen, which may be a modal.
+        self.table = self.query_one("#candidates", DataTable)
+        self.status_bar = self.query_one("#status", Static)
+        self.plot = self.query_one("#plot", Static)
+        self.log_pane = self.query_one("#log", RichLog)
+        for label, key in (("#", "index"), ("reward", "reward"), ("rank", "rank"), ("safety", "safety"),
+                           ("ranked", "ranked"), ("parameters", "parameters")):
+            self.table.add_column(label, key=key)
+        self.table.focus()
         if self.viewer is not None:
             self._viewer_listeners = [self.viewer.on_select(self._viewer_selected),
-                                      self.viewer.on_pick(self._viewer_picked)]
+                                      self.viewer.on_pick(self._viewer_picked),
+                                      self.viewer.on_ranking(self._viewer_ranked)]
+        with contextlib.suppress(ValueError):
+            self.target = self.loop.store.latest_target(self.loop.task, self.object_name, load=False)
         self.log_line(f"session {self.loop.session_id}: {self.loop.task.name}, mode {self.mode}")
         if self.mode == "autonomous":
             self.log_line("autonomous RAS: press g to confirm and start, escape to stop")
         self._update_status()
+        self._update_plot()
         if self.auto_first_step:
             self.action_new_step()
 
@@ -105,7 +393,7 @@ class ConsoleApp(App):
     def log_line(self, text: str) -> None:
         self.messages.append(text)
         with contextlib.suppress(Exception):  # not mounted (yet / any more)
-            self.query_one("#log", RichLog).write(text)
+            self.log_pane.write(text)
 
     def refuse(self, text: str) -> None:
         self.log_line(f"refused: {text}")
@@ -113,33 +401,86 @@ class ConsoleApp(App):
 
     @property
     def selected(self) -> int | None:
-        if self.proposal is None or not self.proposal.candidates:
+        """The candidate under the table cursor (rows may be sorted: this is the candidate index)."""
+        if self.proposal is None or not self.proposal.candidates or not self.table.row_count:
             return None
-        row = self.query_one("#candidates", DataTable).cursor_row
-        return row if 0 <= row < len(self.proposal.candidates) else None
+        key = self.table.coordinate_to_cell_key(Coordinate(self.table.cursor_row, 0)).row_key.value
+        return int(key) if key is not None else None
 
     def select(self, index: int) -> None:
         """Move the table cursor to candidate ``index`` (the viewer follows)."""
         if self.proposal is None or not 0 <= index < len(self.proposal.candidates):
             self.refuse(f"no candidate {index}")
             return
-        self.query_one("#candidates", DataTable).move_cursor(row=index)
+        self.table.move_cursor(row=self.table.get_row_index(str(index)))
+
+    def _safety_of(self, i: int) -> tuple[bool | None, str]:
+        """(False, why) when candidate ``i`` is off the table or failed a check; (True, "") when it
+        passed one; (None, "") when unchecked."""
+        try:
+            self.loop.task.validate_action(self.proposal.candidates[i])
+        except ValueError as exc:
+            return False, f"invalid: {exc}"
+        rec = self.safety.get(i)
+        if rec is None:
+            return None, ""
+        return rec.ok, "" if rec.ok else "; ".join(rec.reasons) or "failed the safety check"
+
+    def _metric_series(self) -> list[Any]:
+        """The trial's metrics: the initial state's (when recorded), then after each executed step."""
+        if self.loop.trial is not None and self._init_key != (self.loop.session_id, self.loop.trial):
+            self._init_key = (self.loop.session_id, self.loop.trial)
+            trials = self.loop.store.trials(self.loop.session_id)
+            self._init_metrics = next((t.initial_metrics for t in trials if t.index == self.loop.trial), None)
+        out = [self._init_metrics] if self._init_metrics is not None else []
+        return out + [h.metrics for h in self.loop.history if h.metrics is not None]
+
+    def _last_metrics(self) -> Any:
+        series = self._metric_series()
+        return series[-1] if series else None
 
     def _update_status(self) -> None:
         loop = self.loop
-        parts = [f"task {loop.task.name}", f"trial {loop.trial if loop.trial is not None else '-'}",
+        parts = [f"task {loop.task.name}", f"session {loop.session_id}",
+                 f"trial {loop.trial if loop.trial is not None else '-'}",
                  f"step {loop.step_index}/{loop.task.max_steps}", f"mode {self.mode}"]
+        if self.mode == "autonomous":
+            parts.append("RAS running" if self.auto_running else "RAS paused (g)")
         if self.busy:
             parts.append(self.busy + "…")
-        if self.mode == "ranking" and self.proposal is not None:
-            parts.append("ranking " + (",".join(map(str, self.ranking)) or "-"))
-        line2 = ""
-        if self.last is not None and self.last.metrics is not None:
-            m = self.last.metrics
-            line2 = f"last: IoU {m.iou:.3f}  coverage {m.coverage:.3f}  EMD {m.emd * 100:.2f} cm"
+        line2 = "metrics: none yet"
+        m = self._last_metrics()
+        if m is not None:
+            thr, metric = loop.task.success_threshold, loop.task.success_metric
+            line2 = (f"metrics: IoU {m.iou:.3f}  coverage {m.coverage:.3f}  EMD {m.emd * 100:.2f} cm  "
+                     f"(success: {metric} {'≤' if metric == 'emd' else '≥'} {thr:g}"
+                     f"{', reached' if loop.is_success(m) else ''})")
         elif self.last is not None:
             line2 = f"last: {self.last.decision.kind.value}"
-        self.query_one("#status", Static).update("  |  ".join(parts) + ("\n" + line2 if line2 else ""))
+        line3 = f"sort {self.sort_key}  |  target " + (
+            f"{self.target.object} #{self.target.id} ({self.target.n_points} points)" if self.target else "none captured")
+        if self.mode == "ranking" and self.proposal is not None:
+            line3 += ("  |  ranking " + (",".join(map(str, self.ranking)) or "-") + "  a0 "
+                      + ("set" if self.a0 is not None else "-") + (" (better than all)" if self.a0_better else ""))
+        self.status_bar.update("  |  ".join(parts) + "\n" + line2 + "\n" + line3)
+
+    def _update_plot(self) -> None:
+        task = self.loop.task
+        metric = task.success_metric
+        values = [m.get(metric) for m in self._metric_series()]
+        head = f"{metric} over trial {self.loop.trial if self.loop.trial is not None else '-'}"
+        if not values:
+            self.plot.update(head + "\n(no metrics yet)")
+            return
+        if metric == "emd":
+            lo, hi = 0.0, max(max(values), task.success_threshold) * 1.1 or 1.0
+        else:
+            lo, hi = 0.0, max(1.0, max(values))
+        rows = metric_plot(values[-24:], lo, hi, height=4, threshold=task.success_threshold)
+        lines = [head, f"{hi:5.2f}┤" + rows[0], *("     │" + r for r in rows[1:-1]), f"{lo:5.2f}┤" + rows[-1]]
+        delta = f" ({values[-1] - values[-2]:+.3f})" if len(values) > 1 else ""
+        lines.append(f"latest {values[-1]:.3f}{delta}; ◀ = {task.success_threshold:g}")
+        self.plot.update("\n".join(lines))
 
     def _require_ready(self, what: str) -> bool:
         if self.busy:
@@ -157,9 +498,12 @@ class ConsoleApp(App):
             return
         self.busy = "observing"
         self.observed = self.proposal = None
-        self.ranking, self.aux = [], []
+        self._reset_judgement()
         self._update_status()
         self.run_worker(self._observe_work, thread=True, group="cell", exit_on_error=False)
+
+    def _reset_judgement(self) -> None:
+        self.ranking, self.aux, self.a0, self.a0_better, self.safety = [], [], None, False, {}
 
     def _observe_work(self) -> None:
         try:
@@ -179,60 +523,115 @@ class ConsoleApp(App):
 
     def _show_proposal(self, observed: Observed, proposal: Proposal) -> None:
         self.busy = None
-        self.observed, self.proposal, self.ranking, self.aux = observed, proposal, [], []
+        self.observed, self.proposal = observed, proposal
+        self._reset_judgement()
         self._fill_table()
         n = len(proposal.candidates)
         self.log_line(f"step {self.loop.step_index}: {observed.cloud.points.shape[0]} points, {n} candidates"
                       + ("" if n else " (none: override with o)"))
-        if self.viewer is not None:
-            self._push_viewer()
+        self._push_viewer()
         self._update_status()
+        self._update_plot()
         if self.mode == "autonomous" and self.auto_running:
             self._auto_step()
 
-    def _fill_table(self) -> None:
-        table = self.query_one("#candidates", DataTable)
+    # -- the candidates table ----------------------------------------------------------------------
+    def _row_order(self) -> list[int]:
+        p = self.proposal
+        n = len(p.candidates)
+        idx = list(range(n))
+        if self.sort_key == "reward" and p.rewards is not None:
+            return sorted(idx, key=lambda i: (-p.rewards[i], i))
+        if self.sort_key == "ranked":
+            return sorted(idx, key=lambda i: (self.ranking.index(i) if i in self.ranking
+                                              else n + (0 if i in self.aux else 1), i))
+        if self.sort_key == "safety":
+            return sorted(idx, key=lambda i: ({True: 0, None: 1, False: 2}[self._safety_of(i)[0]], i))
+        return idx
+
+    def _fill_table(self, keep: int | None = None) -> None:
+        """Rebuild the rows in the current sort order; the cursor stays on candidate ``keep``."""
+        table = self.table
         table.clear()
         p = self.proposal
         if p is None:
             return
         rank = {i: r + 1 for r, i in enumerate(p.order)} if p.rewards is not None else {}
-        for i, a in enumerate(p.candidates):
-            try:
-                self.loop.task.validate_action(a)
-                safety = "-"
-            except ValueError as exc:
-                safety = f"invalid: {exc}"[:40]
+        for i in self._row_order():
+            ok, why = self._safety_of(i)
+            safety = "-" if ok is None else "ok" if ok else ("✗ " + why)[:60]
             ranked = str(self.ranking.index(i) + 1) if i in self.ranking else ("aux" if i in self.aux else "")
-            table.add_row(str(i), f"{p.rewards[i]:.3f}" if p.rewards is not None else "-",
-                          str(rank.get(i, "-")), safety, ranked, _fmt_params(a), key=str(i))
+            cells = [str(i), f"{p.rewards[i]:.3f}" if p.rewards is not None else "-", str(rank.get(i, "-")),
+                     safety, ranked, _fmt_params(p.candidates[i])]
+            style = GREY if ok is False else ""
+            table.add_row(*(Text(c, style=style) for c in cells), key=str(i))
+        if keep is not None and 0 <= keep < len(p.candidates):
+            table.move_cursor(row=table.get_row_index(str(keep)))
 
-    def _refresh_ranked_column(self) -> None:
-        table = self.query_one("#candidates", DataTable)
-        cur = table.cursor_row
-        self._fill_table()
-        if self.proposal is not None and self.proposal.candidates:
-            table.move_cursor(row=min(max(cur, 0), len(self.proposal.candidates) - 1))
-        if self.viewer is not None:
-            try:
-                self.viewer.set_state(ranking=tuple(self.ranking))
-            except Exception as exc:  # the viewer refuses what it cannot show; the app keeps going
-                self.log_line(f"viewer: {exc}")
+    def _refresh(self) -> None:
+        """Show changed judgements (ranking, a0, safety, sort) without moving the selection."""
+        self._fill_table(keep=self.selected)
+        self._sync_viewer()
         self._update_status()
 
-    def _push_viewer(self) -> None:
-        from console.viewer import ViewerState
+    def action_cycle_sort(self) -> None:
+        self.sort_by(SORT_KEYS[(SORT_KEYS.index(self.sort_key) + 1) % len(SORT_KEYS)])
 
+    def sort_by(self, key: str) -> None:
+        """Order the rows by ``key`` (index, reward high first, ranked, safety failed last)."""
+        if key not in SORT_KEYS:
+            self.refuse(f"sort: unknown key {key!r}; known: {', '.join(SORT_KEYS)}")
+            return
+        self.sort_key = key
+        if key == "reward" and self.proposal is not None and self.proposal.rewards is None:
+            self.log_line("sort by reward: no rewards at this step (no scorer); rows stay in index order")
+        self._refresh()
+
+    def on_data_table_header_selected(self, event: DataTable.HeaderSelected) -> None:
+        if event.data_table is not self.table:
+            return
+        key = COLUMN_SORT.get(str(event.column_key.value))
+        if key is not None:
+            self.sort_by(key)
+
+    # -- the viewer ------------------------------------------------------------------------------
+    def _viewer_fields(self) -> dict[str, Any]:
+        """The part of the viewer's state the app owns (display choices stay the operator's)."""
+        p, n = self.proposal, len(self.proposal.candidates)
+        checks = [self._safety_of(i) for i in range(n)]
+        known = any(ok is not None for ok, _ in checks)
+        return dict(
+            rewards=np.asarray(p.rewards) if p.rewards is not None else None,
+            safety_ok=tuple(ok for ok, _ in checks) if known else None,
+            safety_reasons=tuple(why for _, why in checks) if known else None,
+            ranking_active=self.mode == "ranking" and len(self.ranking) < n, ranking=tuple(self.ranking),
+            unrankable=(), a0=None if self.a0 is None else self.a0.points, a0_better=self.a0_better,
+            step=self.loop.step_index, mode=self.mode, metrics_history=tuple(self._metric_series()),
+            notes=(("Session", self.loop.session_id),
+                   ("Trial", str(self.loop.trial) if self.loop.trial is not None else "-")),
+        )
+
+    def _push_viewer(self) -> None:
+        """A new step: the whole scene (cloud, candidates) plus the app's fields."""
+        if self.viewer is None or self.proposal is None:
+            return
         p, o = self.proposal, self.observed
         try:
             cands = (np.stack([a.points for a in p.candidates]).astype(np.float32) if p.candidates
                      else np.zeros((0, 2, 3), np.float32))
-            self.viewer.update(ViewerState(
-                cloud=o.cloud, task=self.loop.task, candidates=cands,
-                rewards=np.asarray(p.rewards) if p.rewards is not None else None,
-                selected=0 if p.candidates else None, step=self.loop.step_index, mode=self.mode,
-                ranking_active=self.mode == "ranking"))
+            self.viewer.update(self.viewer.state.replace(
+                cloud=o.cloud, task=self.loop.task, target=None, primitive=None, candidates=cands, ranks=None,
+                selected=self.selected, picking=None, picked=np.zeros((0, 3), np.float32), message="",
+                **self._viewer_fields()))
         except Exception as exc:
+            self.log_line(f"viewer: {exc}")
+
+    def _sync_viewer(self) -> None:
+        if self.viewer is None or self.proposal is None:
+            return
+        try:
+            self.viewer.set_state(**self._viewer_fields())
+        except Exception as exc:  # the viewer refuses what it cannot show; the app keeps going
             self.log_line(f"viewer: {exc}")
 
     # -- viewer → app (viser's thread) ---------------------------------------------------------
@@ -243,16 +642,45 @@ class ConsoleApp(App):
             self.call_from_thread(fn, *args)
 
     def _viewer_selected(self, index: int) -> None:
-        self._from_viewer(self.select, index)
+        self._from_viewer(self._select_from_viewer, index)
+
+    def _select_from_viewer(self, index: int) -> None:
+        if self._review is not None:
+            self._review.select_candidate(index)
+        else:
+            self.select(index)
 
     def _viewer_picked(self, event: Any) -> None:
-        if getattr(event, "purpose", None) == "override" and event.action is not None:
+        if event.action is None:
+            return
+        if event.purpose == "override":
             self._from_viewer(self.override, event.action)
+        elif event.purpose == "a0":
+            self._from_viewer(self.annotate_a0, event.action)
+
+    def _viewer_ranked(self, event: Any) -> None:
+        self._from_viewer(self._ranking_from_viewer, tuple(event.ranking), tuple(event.unrankable))
+
+    def _ranking_from_viewer(self, ranking: tuple[int, ...], unrankable: tuple[int, ...]) -> None:
+        """Clicks in the viewer rank as the keys do; its 'Rest unrankable' finishes like ``u``."""
+        if self.mode != "ranking" or self.proposal is None or self.busy or self._review is not None:
+            return
+        self.ranking = list(ranking)
+        self.log_line(f"viewer ranking {list(ranking)}")
+        if unrankable:
+            self.action_unrankable()
+        else:
+            self._refresh()
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
-        if self.viewer is not None and self.proposal is not None and 0 <= event.cursor_row < len(self.proposal.candidates):
+        if event.data_table is not self.table or self.viewer is None or self.proposal is None:
+            return
+        if self._review is not None or event.row_key.value is None:
+            return
+        i = int(event.row_key.value)
+        if 0 <= i < len(self.proposal.candidates) and self.viewer.state.n == len(self.proposal.candidates):
             try:
-                self.viewer.set_selected(event.cursor_row)
+                self.viewer.set_selected(i)
             except Exception as exc:
                 self.log_line(f"viewer: {exc}")
 
@@ -263,6 +691,10 @@ class ConsoleApp(App):
         i = self.selected
         if i is None:
             self.refuse("approve: no candidate selected (override with o, or skip with s)")
+            return
+        ok, why = self._safety_of(i)
+        if ok is False:
+            self.refuse(f"approve: candidate {i} failed the safety check ({why}); choose another or override")
             return
         action = self.proposal.candidates[i]
         self._decide(Choice(Decision.approved(i), action, stage1=self._stage1(action, exclude=i)))
@@ -281,7 +713,11 @@ class ConsoleApp(App):
         if self.viewer is None:
             self.refuse("override: no viewer attached to pick points in")
             return
-        self.viewer.start_pick("override")
+        try:
+            self.viewer.start_pick("override")
+        except ValueError as exc:
+            self.refuse(f"override: {exc}")
+            return
         self.log_line("override: pick two points on the cloud in the viewer, then confirm")
 
     def override(self, action: Action) -> None:
@@ -318,7 +754,7 @@ class ConsoleApp(App):
         else:
             self.aux.append(i)
             self.log_line(f"candidate {i} marked auxiliary")
-        self._refresh_ranked_column()
+        self._refresh()
 
     def action_rank(self) -> None:
         if not self._require_ready("rank"):
@@ -334,7 +770,12 @@ class ConsoleApp(App):
 
     def rank(self, index: int) -> None:
         """Append candidate ``index`` to the ranking (best first); a repeat is refused."""
-        n = len(self.proposal.candidates) if self.proposal is not None else 0
+        if not self._require_ready("rank"):
+            return
+        if self.mode != "ranking":
+            self.refuse("rank: only in ranking mode")
+            return
+        n = len(self.proposal.candidates)
         if not 0 <= index < n:
             self.refuse(f"rank: no candidate {index}")
             return
@@ -343,7 +784,7 @@ class ConsoleApp(App):
             return
         self.ranking.append(index)
         self.log_line(f"ranked {index} as {len(self.ranking)}")
-        self._refresh_ranked_column()
+        self._refresh()
 
     def action_undo_rank(self) -> None:
         if not self.ranking:
@@ -351,7 +792,54 @@ class ConsoleApp(App):
             return
         i = self.ranking.pop()
         self.log_line(f"unranked {i}")
-        self._refresh_ranked_column()
+        self._refresh()
+
+    def action_annotate_a0(self) -> None:
+        """Ranking mode: pick a0's two points on the cloud in the viewer (like an override)."""
+        if not self._require_ready("a0"):
+            return
+        if self.mode != "ranking":
+            self.refuse("a0: annotated in ranking mode (in guided mode the executed action is a0)")
+            return
+        if self.viewer is None:
+            self.refuse("a0: no viewer attached to pick points in")
+            return
+        try:
+            self.viewer.start_pick("a0")
+        except ValueError as exc:
+            self.refuse(f"a0: {exc}")
+            return
+        self.log_line("a0: pick its two points on the cloud in the viewer, then confirm")
+
+    def annotate_a0(self, action: Action) -> None:
+        """Set the optimal action a0 of this state (ranking mode); an invalid one is refused."""
+        if not self._require_ready("a0"):
+            return
+        if self.mode != "ranking":
+            self.refuse("a0: annotated in ranking mode (in guided mode the executed action is a0)")
+            return
+        try:
+            self.loop.task.validate_action(action)
+        except ValueError as exc:
+            self.refuse(f"a0: {exc}")
+            return
+        self.a0 = action
+        self.log_line(f"a0 annotated: {_fmt_params(action)}" + ("; press b if it beats every candidate"
+                                                              if not self.a0_better else ""))
+        self._refresh()
+
+    def action_toggle_a0_better(self) -> None:
+        if not self._require_ready("a0 better"):
+            return
+        if self.mode != "ranking":
+            self.refuse("a0 better: only in ranking mode")
+            return
+        if self.a0 is None:
+            self.refuse("a0 better: annotate a0 first (z)")
+            return
+        self.a0_better = not self.a0_better
+        self.log_line("a0 judged better than every candidate" if self.a0_better else "a0 no longer judged better")
+        self._refresh()
 
     def action_unrankable(self) -> None:
         if not self._require_ready("finish ranking"):
@@ -362,12 +850,50 @@ class ConsoleApp(App):
         n = len(self.proposal.candidates)
         rest = tuple(i for i in range(n) if i not in self.ranking)
         try:
-            ann = RankingAnnotation(n, tuple(self.ranking), rest)
+            ann = RankingAnnotation(n, tuple(self.ranking), rest, a0=self.a0, a0_better=self.a0_better)
         except ValueError as exc:
             self.refuse(f"ranking: {exc}")
             return
-        self.log_line(f"ranking {list(ann.ranking)}, unrankable {list(ann.unrankable)}")
+        self.log_line(f"ranking {list(ann.ranking)}, unrankable {list(ann.unrankable)}, a0 "
+                      + ("annotated" if ann.a0 is not None else "none") + (" (better)" if ann.a0_better else ""))
         self._decide(ranked_choice(self.proposal.candidates, ann))
+
+    def action_check_all(self) -> None:
+        """Run the full safety check on every candidate (a worker) and grey out the failures."""
+        if not self._require_ready("check"):
+            return
+        if not self.proposal.candidates:
+            self.refuse("check: no candidates to check")
+            return
+        self.busy = "checking"
+        self._update_status()
+        proposal = self.proposal
+        self.run_worker(lambda: self._check_work(proposal), thread=True, group="cell", exit_on_error=False)
+
+    def _check_work(self, proposal: Proposal) -> None:
+        records = []
+        try:
+            for i, action in enumerate(proposal.candidates):
+                try:
+                    records.append(SafetyRecord.from_verdict(self.loop.check(action), candidate=i))
+                except ValueError as exc:  # off the table / wrong primitive
+                    records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=i))
+        except Exception as exc:
+            self.call_from_thread(self._work_failed, "check", exc)
+            return
+        self.call_from_thread(self._show_checks, proposal, records)
+
+    def _show_checks(self, proposal: Proposal, records: list[SafetyRecord]) -> None:
+        self.busy = None
+        if proposal is not self.proposal:
+            return
+        for rec in records:
+            self.safety[rec.candidate] = rec
+        bad = [r for r in records if not r.ok]
+        self.log_line(f"safety check: {len(records) - len(bad)} passed, {len(bad)} failed")
+        for r in bad:
+            self.log_line(f"  candidate {r.candidate}: {'; '.join(r.reasons)}")
+        self._refresh()
 
     def action_autonomous(self) -> None:
         if self.mode != "autonomous":
@@ -376,9 +902,14 @@ class ConsoleApp(App):
         if self.auto_running:
             self.auto_running = False
             self.log_line("autonomous RAS paused")
+            self._update_status()
             return
+        self._start_ras()
+
+    def _start_ras(self) -> None:
         self.auto_running = True
         self.log_line("autonomous RAS started")
+        self._update_status()
         if not self.busy and self.proposal is not None:
             self._auto_step()
         elif not self.busy:
@@ -393,6 +924,111 @@ class ConsoleApp(App):
             return
         self._decide(choice)
 
+    # -- modes ------------------------------------------------------------------------------------
+    def action_cycle_mode(self) -> None:
+        self.request_mode(MODES[(MODES.index(self.mode) + 1) % len(MODES)])
+
+    def request_mode(self, mode: str) -> None:
+        """Switch to ``mode`` (autonomous asks first); refused while busy or without a proposer."""
+        if mode not in MODES:
+            self.refuse(f"mode: unknown mode {mode!r}; known: {', '.join(MODES)}")
+            return
+        if mode == self.mode:
+            self.refuse(f"mode: already in {mode} mode")
+            return
+        if self.busy:
+            self.refuse(f"mode: busy ({self.busy}); switch between steps")
+            return
+        if self.auto_running:
+            self.refuse("mode: autonomous RAS is running; pause it first (g)")
+            return
+        if mode in NEEDS_PROPOSER and not self.loop.proposes:
+            self.refuse(f"mode: {mode} mode needs a policy that proposes candidates (start with --policy CKPT)")
+            return
+        if mode == "autonomous":
+            def answered(yes: bool | None) -> None:
+                if not yes:
+                    self.log_line(f"staying in {self.mode} mode")
+                    return
+                if self.change_mode("autonomous") is not None:
+                    self._start_ras()
+
+            self.push_screen(ConfirmScreen(
+                "Enter autonomous RAS? The robot executes the best-rewarded safe candidate, step after "
+                "step, until success, the step limit or a stop (escape)."), answered)
+            return
+        self.change_mode(mode)
+
+    def change_mode(self, mode: str) -> ModeSwitch | None:
+        """Record a mode switch: end the open trial ("done"), start a session in ``mode`` that
+        continues from the same state, and log the switch in both sessions."""
+        if self.busy:
+            self.refuse(f"mode: busy ({self.busy}); switch between steps")
+            return None
+        loop, store = self.loop, self.loop.store
+        old_mode, old_id = self.mode, loop.session_id
+        old = store.get_session(old_id)
+        last = self._last_metrics()
+        ended = loop.trial
+        try:
+            new = store.create_session(loop.task, mode, old.operator, cell_hash=old.cell_hash, policy=old.policy,
+                                       notes=f"switched from {old_id} ({old_mode}) in the console")
+        except ValueError as exc:
+            self.refuse(f"mode: {exc}")
+            return None
+        if ended is not None:
+            loop.end_trial(TrialOutcome.DONE)
+            loop.trial = None
+        store.log_event(old_id, "mode_switched", {"to_mode": mode, "to_session": new.id}, trial=ended)
+        store.log_event(new.id, "mode_switched", {"from_mode": old_mode, "from_session": old_id})
+        loop.session_id = new.id
+        started = loop.start_trial(seed=loop.seed, initial_metrics=last) if ended is not None else None
+        switch = ModeSwitch(old_mode, mode, old_id, new.id, ended, started)
+        self.switches.append(switch)
+        self.mode = mode
+        self._reset_judgement()
+        self.log_line(f"mode {old_mode} → {mode}: new session {new.id}"
+                      + (f" (trial {ended} of {old_id} ended as done)" if ended is not None else ""))
+        if self.proposal is not None:
+            self._fill_table(keep=self.selected)
+            self._push_viewer()
+        self._update_status()
+        self._update_plot()
+        return switch
+
+    # -- target capture + review ---------------------------------------------------------------------
+    def action_capture_target(self) -> None:
+        """Record the current segmented cloud as the target of this task's object."""
+        if self.busy:
+            self.refuse(f"target: busy ({self.busy}); capture between steps")
+            return
+        if self.observed is None:
+            self.refuse("target: no segmented cloud yet (press n)")
+            return
+        try:
+            info = self.loop.store.save_target(
+                self.loop.task, self.object_name, self.observed.cloud, session_id=self.loop.session_id,
+                note=f"captured in the console, session {self.loop.session_id} step {self.loop.step_index}")
+        except ValueError as exc:
+            self.refuse(f"target: {exc}")
+            return
+        self.target = info
+        self.log_line(f"target #{info.id} captured for {info.task}/{info.object}: {info.n_points} points "
+                      "(a real cell's metrics use the latest capture; the simulated cell keeps its own)")
+        self._update_status()
+
+    def action_review(self) -> None:
+        if self.busy or self.auto_running:
+            self.refuse(f"review: busy ({self.busy or 'RAS running'}); review between steps")
+            return
+        self._review = ReviewScreen(self)
+
+        def closed(_: None) -> None:
+            self._review = None
+            self._push_viewer()
+
+        self.push_screen(self._review, closed)
+
     # -- check + execute + record ----------------------------------------------------------------
     def _decide(self, choice: Choice) -> None:
         self.busy = "executing" if choice.action is not None else "recording"
@@ -403,25 +1039,29 @@ class ConsoleApp(App):
 
     def _finish_work(self, observed: Observed, proposal: Proposal, choice: Choice) -> None:
         try:
+            if self.loop.trial is None:  # the previous trial ended: the next one starts from here
+                self.loop.start_trial(seed=self.loop.seed, initial_metrics=self._last_metrics())
             out = self.loop.finish_step(observed, proposal, choice, timeout_s=self.timeout_s)
         except Exception as exc:
             self.call_from_thread(self._work_failed, "step", exc)
             return
-        self.call_from_thread(self._after_step, out)
+        self.call_from_thread(self._after_step, observed, proposal, out)
 
-    def _after_step(self, out: StepOutcome) -> None:
+    def _after_step(self, observed: Observed, proposal: Proposal, out: StepOutcome) -> None:
         self.busy = None
         self.last = out
         self.observed = self.proposal = None
         kind = out.decision.kind.value
-        refused = [v for v in out.verdicts if not v.ok]
-        for v in refused:
-            self.log_line(f"safety refused candidate {v.candidate}: {'; '.join(v.reasons)}")
+        for v in out.verdicts:
+            if not v.ok:
+                who = "override" if v.candidate is None else f"candidate {v.candidate}"
+                self.log_line(f"safety refused {who}: {'; '.join(v.reasons)}")
+        nothing_safe = out.action is None and choice_needs_action(kind)
         if out.execution is not None:
             ex = out.execution
             self.log_line(f"step {out.index}: {kind} {out.chosen if out.chosen is not None else ''} → "
                           f"{ex.status.value}{': ' + ex.message if ex.message else ''}")
-        elif out.action is None and choice_needs_action(kind):
+        elif nothing_safe:
             self.log_line(f"step {out.index}: {kind}: nothing safe to execute")
         else:
             self.log_line(f"step {out.index}: {kind}")
@@ -438,13 +1078,24 @@ class ConsoleApp(App):
             ended = TrialOutcome.SUCCESS
         elif self.loop.step_index >= self.loop.task.max_steps:
             ended = TrialOutcome.MAX_STEPS
-        if out.execution is not None and not out.execution.ok and not out.stopped:
+        if (out.execution is not None and not out.execution.ok and not out.stopped) or nothing_safe:
             self.auto_running = False
         if ended is not None:
             self.loop.end_trial(ended)
             self.log_line(f"trial {self.loop.trial} ended: {ended}")
             self.loop.trial = None
             self.auto_running = False
+        self._update_plot()
+        if nothing_safe and ended is None:
+            # Nothing moved: the same state and candidates stay, the refused ones greyed out.
+            self.observed, self.proposal = observed, proposal
+            self._reset_judgement()
+            self.safety = {v.candidate: v for v in out.verdicts if v.candidate is not None}
+            self.log_line("the state is unchanged: choose another candidate, override (o), or observe again (n)")
+            self._fill_table(keep=out.decision.candidate)  # stay on the refused one: its reason shows
+            self._push_viewer()
+            self._update_status()
+            return
         self._fill_table()
         self._update_status()
         if not out.stopped:
@@ -465,7 +1116,3 @@ class ConsoleApp(App):
             self.log_line(f"EMERGENCY STOP failed: {exc}")
             return
         self.log_line("EMERGENCY STOP sent to the robot" + (" (it was idle)" if self.busy != "executing" else ""))
-
-
-def choice_needs_action(kind: str) -> bool:
-    return kind in ("approved", "selected", "overridden")

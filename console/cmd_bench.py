@@ -12,49 +12,91 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from console import cmd_pipeline
 from hardware.sim.rollout import run_expert, time_primitives
 from hardware.tasks import TASKS, get_task
 from hardware.topdown import padded_metric, save_metric_bands
+
+
+def _bench(bsub: argparse._SubParsersAction, name: str, func, help: str, description: str,
+           raw: bool = False) -> argparse.ArgumentParser:
+    """One ``bench`` sub-command: its help, the ``--json`` flag every bench has, and its handler."""
+    kw = {"formatter_class": argparse.RawDescriptionHelpFormatter} if raw else {}
+    p = bsub.add_parser(name, help=help, description=description, **kw)
+    p.add_argument("--json", action="store_true", help="print JSON only")
+    p.set_defaults(func=func)
+    return p
+
+
+def _tasks_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", action="append", choices=sorted(TASKS), help="only these tasks (repeatable)")
+
+
+PERF_DESCRIPTION = """\
+The performance summary: one run gathering the figures the other benches measure, each a median with
+its unit, from the bench that owns it: sim step (hardware.sim.rollout), propose and score
+(policy.bench_score), safety check and segmentation (hardware.bench), session record
+(benchmarks/sessions_record.py), viewer update (benchmarks/viewer_update.py). Then the decision latency
+of whole steps on the simulated cell, from capture to a checked plan (capture, segmentation, propose +
+score with the deformpam method, safety check until a candidate passes), median over --steps steps.
+Without --policy/--dpo the models are untrained (latency only; the output says so)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="measure speed figures (see docs/BENCHMARKS.md)",
                        description="Benchmarks. Medians over repeated runs, measured side by side in one process.")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
-    s = bsub.add_parser("sim", help="median seconds of physics per primitive, per task, at default sizes",
-                        description="Times the physics of expert primitives from seeded states (default sizes).")
+    s = _bench(bsub, "sim", bench_sim, "median seconds of physics per primitive, per task, at default sizes",
+               "Times the physics of expert primitives from seeded states (default sizes).")
     s.add_argument("--steps", type=int, default=10, help="primitives timed per seed (default 10)")
     s.add_argument("--seeds", type=int, default=2, help="initial states per task (default 2)")
-    s.add_argument("--task", action="append", choices=sorted(TASKS), help="only these tasks (repeatable)")
-    s.add_argument("--json", action="store_true", help="print JSON only")
-    s.set_defaults(func=bench_sim)
-    e = bsub.add_parser("expert", help="the scripted experts' metric curves from many seeded initial states",
-                        description="Runs each task's scripted expert from --seeds initial states for the task's "
-                                    "max steps; writes OUT/expert_<task>.png (mean ± std per step) and "
-                                    "OUT/expert.json, and prints the first and last step's levels.")
+    _tasks_option(s)
+    e = _bench(bsub, "expert", bench_expert, "the scripted experts' metric curves from many seeded initial states",
+               "Runs each task's scripted expert from --seeds initial states for the task's max steps; writes "
+               "OUT/expert_<task>.png (mean ± std per step) and OUT/expert.json, and prints the first and last "
+               "step's levels.")
     e.add_argument("--seeds", type=int, default=20, help="initial states per task (default 20)")
-    e.add_argument("--task", action="append", choices=sorted(TASKS), help="only these tasks (repeatable)")
+    _tasks_option(e)
     e.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default runs/bench)")
-    e.add_argument("--json", action="store_true", help="print JSON only")
-    e.set_defaults(func=bench_expert)
-    pol = bsub.add_parser("policy", help="propose latency (one pass vs N passes) and training throughput",
-                          description="Median latency of propose(cloud, N) on a 3000-point cloud in one pass "
-                                      "and as N single-candidate passes, and training states/s with all "
-                                      "auxiliary actions in one pass against a loop over them.")
-    pol.add_argument("--checkpoint", type=Path, default=None, help="a policy checkpoint (default: untrained default model)")
+    pol = _bench(bsub, "policy", bench_policy, "propose, score and decision latency, and training throughput",
+                 "Median latency of propose(cloud, N) on a 3000-point cloud in one pass and as N single-candidate "
+                 "passes; of scoring the N candidates with the implicit reward (M draws in one batched pass: "
+                 "score_ms; one forward per candidate, draw and model: score_unbatched_ms); of the whole "
+                 "decision, propose + score (decision_ms); the same with the paper code's settings (100 DDIM "
+                 "steps, 100 draws); and training states/s with all auxiliary actions in one pass against a "
+                 "loop over them.")
+    pol.add_argument("--checkpoint", type=Path, default=None, help="an SL policy checkpoint (default: untrained model)")
+    pol.add_argument("--dpo", type=Path, default=None, metavar="CKPT",
+                     help="its DPO checkpoint for the scoring figures (default: a perturbed copy; latency only)")
     pol.add_argument("--task", default="tshirt", choices=sorted(TASKS), help="task of the untrained default model")
+    pol.add_argument("--size", default="default", choices=["default", "tiny"],
+                     help="untrained models' size: the task's real network, or a tiny smoke-test one")
     pol.add_argument("--n", type=int, default=8, help="candidates per proposal (default 8)")
-    pol.add_argument("--skip-train", action="store_true", help="only the propose figures")
-    pol.add_argument("--json", action="store_true", help="print JSON only")
-    pol.set_defaults(func=bench_policy)
-    saf = bsub.add_parser("safety", help="safety check, planned check and segmentation latency",
-                          description="Median ms to check one action whose straight move is safe (check_ms), "
-                                      "one that needs OMPL planning (check_planned_ms), and to segment one "
-                                      "FakeCamera frame (segment_ms).")
+    pol.add_argument("--repeats", type=int, default=15, help="timed repeats per figure (default 15)")
+    pol.add_argument("--unbatched-repeats", type=int, default=3, help="repeats of the slow unbatched scoring (default 3)")
+    pol.add_argument("--no-paper", action="store_true", help="skip the paper-settings figures")
+    pol.add_argument("--skip-score", action="store_true", help="skip the scoring and decision figures")
+    pol.add_argument("--skip-train", action="store_true", help="skip the training-throughput figures")
+    pol.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    saf = _bench(bsub, "safety", bench_safety, "safety check, planned check and segmentation latency",
+                 "Median ms to check one action whose straight move is safe (check_ms), one that needs OMPL "
+                 "planning (check_planned_ms), and to segment one FakeCamera frame (segment_ms).")
     saf.add_argument("--repeats", type=int, default=10, help="samples per figure (default 10)")
     saf.add_argument("--seed", type=int, default=0, help="seed of the sampled actions and frames")
-    saf.add_argument("--json", action="store_true", help="print JSON only")
-    saf.set_defaults(func=bench_safety)
+    perf = _bench(bsub, "perf", bench_perf, "the performance summary: every bench's figure and the decision latency",
+                  PERF_DESCRIPTION, raw=True)
+    perf.add_argument("--task", default="rope", choices=sorted(TASKS), help="task of the cell, data and models (default rope)")
+    perf.add_argument("--steps", type=int, default=20, help="decisions timed on the simulated cell (default 20)")
+    perf.add_argument("--repeats", type=int, default=10, help="samples of each component figure (default 10)")
+    perf.add_argument("--policy", type=Path, default=None, metavar="CKPT", help="SL checkpoint (default: untrained)")
+    perf.add_argument("--dpo", type=Path, default=None, metavar="CKPT",
+                      help="DPO checkpoint of that SL model (default: a perturbed copy of it; latency only)")
+    perf.add_argument("--size", default="default", choices=["default", "tiny"],
+                      help="untrained models' size: the task's real network (default) or a tiny smoke-test one")
+    perf.add_argument("-n", "--candidates", type=int, default=8, help="candidates per decision (default 8)")
+    perf.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
+    cmd_pipeline.register(bsub)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
@@ -77,15 +119,74 @@ def _print_figures(title: str, figures: dict, as_json: bool) -> None:
     Console().print(t)
 
 
+def _threads(n: int | None) -> None:
+    """Pin torch's threads for this run: on a shared 2-core machine one thread can beat two (docs)."""
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+#: Keys of ``bench_score`` that ``bench policy`` adds (its propose figures come from ``bench_propose``).
+SCORE_KEYS = ("score_ms", "score_unbatched_ms", "score_speedup", "decision_ms", "decision_shared_encoder_ms", "draws",
+              "paper_propose_ms", "paper_score_ms", "paper_decision_ms", "paper_ddim_steps", "paper_draws")
+
+
 def bench_policy(args: argparse.Namespace) -> int:
     from policy import DiffusionPolicy
     from policy.bench import bench_propose, bench_train
+    from policy.config import ModelConfig
 
+    _threads(args.threads)
+    model = ModelConfig.tiny() if args.size == "tiny" else None
     policy = DiffusionPolicy.load(args.checkpoint) if args.checkpoint else None
-    figures = bench_propose(policy, task=args.task, n=args.n)
+    if args.dpo and policy is None:
+        raise ValueError("--dpo needs --checkpoint: the SL model it was finetuned from")
+    figures = bench_propose(policy, task=args.task, n=args.n, repeats=args.repeats, model=model)
+    if not args.skip_score:
+        from policy.bench_score import bench_score
+
+        dpo = DiffusionPolicy.load(args.dpo, task=policy.task) if args.dpo else None
+        sc = bench_score(policy, dpo, task=args.task, n=args.n, repeats=args.repeats,
+                         unbatched_repeats=args.unbatched_repeats, paper=not args.no_paper, model=model)
+        figures |= {k: sc[k] for k in SCORE_KEYS if k in sc}
+        figures["score_models"] = ("checkpoints" if args.dpo else
+                                   "untrained" if policy is None else "SL checkpoint + perturbed copy")
     if not args.skip_train:
-        figures |= bench_train()
+        figures |= bench_train(model=model)
     _print_figures("policy benchmark (medians, side by side)", figures, args.json)
+    return 0
+
+
+def bench_perf(args: argparse.Namespace) -> int:
+    from console.perf import PerfConfig, gather
+
+    _threads(args.threads)
+    cfg = PerfConfig(task=args.task, steps=args.steps, repeats=args.repeats, n=args.candidates, size=args.size,
+                     policy=args.policy, dpo=args.dpo, seed=args.seed)
+    console = Console(stderr=True)
+    if args.json:
+        result = gather(cfg, status=lambda msg: console.print(f"[dim]measuring {msg}…[/]"))
+        print(json.dumps(result))
+        return 0
+    with console.status("measuring…") as st:
+        result = gather(cfg, status=lambda msg: st.update(f"measuring {msg}…"))
+    t = Table(title=f"performance summary, {result['task']} ({result['machine']}, {result['cpus']} CPUs, "
+                    f"{result['threads']} torch threads, load {result['load_average']['start']}–"
+                    f"{result['load_average']['end']})",
+              caption=f"models: {result['models']['note']}")
+    for c in ("figure", "median", "unit", "n", "what"):
+        t.add_column(c, justify="right" if c in ("median", "n") else "left")
+    for name, f in result["figures"].items():
+        t.add_row(name, f"{f['median']:.2f}", f["unit"], str(f["n"]), f["what"])
+    for name, f in result["decision_phases"].items():
+        t.add_row(f"  decision: {name}", f"{f['median']:.2f}", f["unit"], str(f["n"]), f["what"])
+    Console().print(t)
+    c = result["decision_counts"]
+    Console().print(f"decisions: {c['steps']} timed, {c['plans']} with a checked plan, {c['no_plan']} without "
+                    f"(no candidate passed), {c['resets']} cell resets; {result['wall_s']} s in all")
+    for name, why in result["left_out"].items():
+        Console().print(f"[yellow]left out[/] {name}: {why}")
     return 0
 
 

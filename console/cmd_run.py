@@ -12,6 +12,7 @@ from rich.table import Table
 
 from console.headless import run_headless
 from hardware.tasks import TASKS, get_task
+from policy.methods import METHODS
 from sessions import ENV_VAR, open_store
 
 
@@ -37,6 +38,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the first trial's initial state (then +1 per trial)")
     p.add_argument("--policy", type=Path, default=None, metavar="CKPT",
                    help="SL policy checkpoint that proposes candidates (needed for ranking and autonomous)")
+    p.add_argument("--dpo", type=Path, default=None, metavar="CKPT",
+                   help="DPO checkpoint finetuned from --policy: its implicit reward orders the candidates")
+    p.add_argument("--reward", type=Path, default=None, metavar="CKPT", help="explicit reward head (sl+explicit-ras)")
+    p.add_argument("--sl-sl", type=Path, default=None, metavar="CKPT", help="SL+SL checkpoint (method sl+sl)")
+    p.add_argument("--method", default=None, choices=sorted(METHODS),
+                   help="which of the paper's methods proposes and selects (default: deformpam with --dpo, else sl)")
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per step (default 8)")
     p.add_argument("--k-aux", type=int, default=9, help="auxiliary actions annotated per state in guided mode")
     p.add_argument("--sessions", type=Path, default=None, metavar="DIR",
@@ -44,6 +51,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-stop-on-success", action="store_true", help="run every trial to its max steps")
     p.add_argument("--json", action="store_true", help="print the run as JSON (session id and every step)")
     p.set_defaults(func=run)
+
+
+def method_from_args(args: argparse.Namespace, task: str):
+    """The ``policy.methods.Method`` the checkpoint flags ask for (None without any checkpoint)."""
+    ckpts = {"sl": args.policy, "dpo": args.dpo, "reward": args.reward, "sl+sl": args.sl_sl}
+    ckpts = {k: v for k, v in ckpts.items() if v is not None}
+    if not ckpts:
+        if args.method is not None:
+            raise ValueError(f"--method {args.method} needs checkpoints (--policy, and --dpo/--reward/--sl-sl as it requires)")
+        return None
+    from policy.methods import build_method, method_spec
+
+    name = args.method or ("deformpam" if "dpo" in ckpts else "sl+explicit-ras" if "reward" in ckpts else
+                           "sl+sl" if "sl" not in ckpts else "sl")
+    need = method_spec(name).requires
+    unused = sorted(set(ckpts) - set(need))
+    if unused:
+        raise ValueError(f"method {name!r} uses the checkpoints {list(need)}; also given: {unused} (drop them or pick "
+                         "another --method)")
+    method = build_method(name, ckpts)
+    if method.proposer.task.name != task:
+        raise ValueError(f"the checkpoint is for task {method.proposer.task.name!r}, not {task!r}")
+    return method
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,13 +90,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--states must be >= 1, got {args.states}")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
-    proposer, ids = None, {}
-    if args.policy is not None:
-        from policy import DiffusionPolicy
-
-        proposer = DiffusionPolicy.load(args.policy, task=task)
-        ids["sl"] = proposer.model_id
-    if args.mode in ("ranking", "autonomous") and proposer is None:
+    method = method_from_args(args, task.name)
+    if args.mode in ("ranking", "autonomous") and method is None:
         raise ValueError(f"--mode {args.mode} needs --policy CKPT (a policy that proposes candidates)")
     choose = {"guided": lambda: expert_choice(args.k_aux), "ranking": oracle_choice,
               "autonomous": autonomous_choice}[args.mode]()
@@ -84,8 +109,8 @@ def run(args: argparse.Namespace) -> int:
             prog.update(bar, advance=1, last=last)
 
         report = run_headless(task.name, args.mode, store, steps=steps, trials=args.trials, seed=args.seed,
-                              proposer=proposer, n_candidates=args.candidates, choose=choose,
-                              stop_on_success=not args.no_stop_on_success, policy_ids=ids, on_step=on_step,
+                              method=method, n_candidates=args.candidates, choose=choose,
+                              stop_on_success=not args.no_stop_on_success, on_step=on_step,
                               states=args.states)
     if args.json:
         print(json.dumps(report.to_json()))

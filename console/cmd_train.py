@@ -12,23 +12,54 @@ from pathlib import Path
 from rich.console import Console
 
 from hardware.tasks import TASKS, get_task
-from sessions import ENV_VAR, Selection, build_sl_dataset, open_store
+from sessions import ENV_VAR, Selection, build_preference_dataset, build_sl_dataset, open_store
+
+#: CLI names of the DPO loss forms: the method's −log σ(m) and the paper code's −σ(m) (``DPOConfig.loss``).
+LOSS_CHOICES = {"logsigmoid": "logsigmoid", "method": "logsigmoid", "sigmoid": "sigmoid", "paper": "sigmoid"}
+
+DPO_DESCRIPTION = """\
+Stage 2, Diffusion-DPO. The policy starts as a copy of the SL checkpoint (--sl), which also stays,
+frozen, as the reference. Preference pairs come from every state with a stage-2 ranking annotation
+(ranking-mode sessions: 'deformpam run --mode ranking --policy SL'): every ordered pair within the
+ranking, ranked x unrankable, and a0 x every candidate when a0 was judged better. States whose
+annotation gives no pair are skipped and counted. Writes OUT/policy.json + OUT/model.safetensors (a
+policy checkpoint recording the SL model it was finetuned from), OUT/dpo.png (loss and implicit
+accuracy per epoch) and a resumable training state: rerunning the same command continues from the
+last saved epoch (more --epochs extend the run; another SL model, beta, loss, lr or data is refused).
+Defaults are DPOConfig's (docs/ARCHITECTURE.md "Policy, stage 2"): the paper's lr and 200 epochs on
+CUDA, a shorter schedule on CPU. Multi-GPU: torchrun --nproc-per-node G -m console.cli train dpo ..."""
+
+REWARD_DESCRIPTION = """\
+The explicit-reward baseline (sl+explicit-ras): a Bradley-Terry reward head on the SL network's
+encoder (--sl; frozen unless --train-encoder), trained on the same preference pairs as DPO (states
+with a stage-2 ranking annotation). Writes OUT/reward.json + OUT/reward.safetensors (recording the SL
+model it sits on) and OUT/reward.png (loss and pair accuracy per epoch). Not resumable: a rerun
+trains from the start and replaces OUT. Defaults are RewardConfig's (docs/ARCHITECTURE.md)."""
 
 
-def _add_data(p: argparse.ArgumentParser) -> None:
+def _add_selection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, choices=sorted(TASKS), help="the task whose states to train on")
     p.add_argument("--data", type=Path, default=None, metavar="DIR",
                    help=f"sessions root to read (default: ${ENV_VAR}, else ./data/sessions)")
     p.add_argument("--session", action="append", metavar="ID", help="only these sessions (repeatable; prefixes ok)")
     p.add_argument("--operator", default=None, help="only sessions of this operator")
-    p.add_argument("--out", type=Path, required=True, help="checkpoint folder to write (resumes if it holds one)")
-    p.add_argument("--epochs", type=int, default=None, help="passes over the data (default: 2000 on CUDA, a short CPU schedule)")
+
+
+def _add_schedule(p: argparse.ArgumentParser, epochs_help: str) -> None:
+    p.add_argument("--epochs", type=int, default=None, help=epochs_help)
     p.add_argument("--lr", type=float, default=None, help="learning rate (default depends on device; see docs)")
     p.add_argument("--batch-size", type=int, default=None, help="states per optimiser step")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random in training")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1, …")
-    p.add_argument("--no-resume", action="store_true", help="start over even if --out holds a training state")
-    p.add_argument("--json", action="store_true", help="print the training summary as JSON")
+    p.add_argument("--json", action="store_true", help="print the training summary as JSON (progress goes to stderr)")
+
+
+def _add_stage2(p: argparse.ArgumentParser, out_help: str) -> None:
+    _add_selection(p)
+    p.add_argument("--sl", type=Path, required=True, metavar="CKPT", help="the stage-1 SL checkpoint folder")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help=out_help)
+    p.add_argument("--max-pairs", type=int, default=None, metavar="K",
+                   help="at most K pairs per state, the most distant in the ranking first (default: all)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,10 +73,36 @@ def register(sub: argparse._SubParsersAction) -> None:
                      "OUT/policy.json + OUT/model.safetensors (the checkpoint), OUT/loss.png and a resumable "
                      "training state. Multi-GPU: torchrun --nproc-per-node G -m console.cli train sl …"),
     )
-    _add_data(s)
+    _add_selection(s)
+    s.add_argument("--out", type=Path, required=True, help="checkpoint folder to write (resumes if it holds one)")
+    _add_schedule(s, "passes over the data (default: 2000 on CUDA, a short CPU schedule)")
+    s.add_argument("--no-resume", action="store_true", help="start over even if --out holds a training state")
     s.add_argument("--with-stage2-a0", action="store_true",
                    help="also use the optimal actions annotated in stage-2 sessions (the SL+SL baseline)")
     s.set_defaults(func=train_sl)
+
+    d = tsub.add_parser("dpo", help="stage 2: Diffusion-DPO finetuning of the SL policy on ranked states",
+                        description=DPO_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_stage2(d, "DPO checkpoint folder to write (resumes if it holds this run's training state)")
+    _add_schedule(d, "passes over the preference states (default: the paper's 200 on CUDA, fewer on CPU)")
+    d.add_argument("--beta", type=float, default=None,
+                   help="β of the loss and of the implicit reward; the margin is scaled by β·T (default: DPOConfig's)")
+    d.add_argument("--loss", choices=sorted(LOSS_CHOICES), default="logsigmoid",
+                   help="logsigmoid (= method): −log σ(m), the method's loss (default); "
+                        "sigmoid (= paper): −σ(m), as the paper's code")
+    d.add_argument("--frozen-encoder", action="store_true",
+                   help="keep the point-cloud encoder bitwise the SL one (scoring then needs one encoder pass)")
+    d.add_argument("--save-every", type=int, default=None, metavar="E", help="epochs between saved training states")
+    d.add_argument("--no-resume", action="store_true", help="start over even if --out holds a training state")
+    d.set_defaults(func=train_dpo)
+
+    r = tsub.add_parser("reward", help="the explicit Bradley-Terry reward head on the SL encoder (baseline)",
+                        description=REWARD_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_stage2(r, "reward checkpoint folder to write (replaced if it exists)")
+    _add_schedule(r, "passes over the preference states (default: RewardConfig's)")
+    r.add_argument("--head-layers", type=int, default=None, help="AdaLN blocks of the reward head")
+    r.add_argument("--train-encoder", action="store_true", help="finetune a copy of the SL encoder too")
+    r.set_defaults(func=train_reward)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
@@ -53,6 +110,11 @@ def _selection(args: argparse.Namespace) -> tuple[object, Selection]:
     store = open_store(args.data, create=False)
     sessions = tuple(store.resolve_session_id(s) for s in args.session) if args.session else None
     return store, Selection(task=args.task, sessions=sessions, operator=args.operator)
+
+
+def _given(args: argparse.Namespace, **names: str) -> dict:
+    """Config keyword arguments for the options the user gave (the others keep the config's defaults)."""
+    return {field: getattr(args, opt) for field, opt in names.items() if getattr(args, opt) is not None}
 
 
 def train_sl(args: argparse.Namespace) -> int:
@@ -67,11 +129,84 @@ def train_sl(args: argparse.Namespace) -> int:
         console.print(f"[yellow]skipped[/] {problem}")
     console.print(f"training on {len(data.states)} states ({len(data.train)} train / {len(data.validation)} "
                   f"validation) from {len(data.trials)} trials")
-    kw = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr), ("batch_size", args.batch_size)) if v is not None}
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size")
     cfg = TrainConfig(seed=args.seed, device=args.device, resume=not args.no_resume, progress=True, **kw)
     summary = train(data, get_task(args.task), args.out, cfg)
     if args.json:
         print(json.dumps(summary, default=str))
     else:
         console.print(f"checkpoint: {args.out}/policy.json   loss curve: {args.out}/loss.png")
+    return 0
+
+
+def _check_sl(path: Path, task: str) -> None:
+    """Refuse an SL checkpoint of another task before any data is read (the JSON only, no weights)."""
+    from policy.checkpoint import read_meta
+
+    found = read_meta(path)["task"]
+    if found != task:
+        raise ValueError(f"--sl {path} is a '{found}' policy, not a '{task}' one")
+
+
+def _preference_data(args: argparse.Namespace, console: Console):
+    """The selected ranked states, with every skipped state named; a clear error when there are none."""
+    _check_sl(args.sl, args.task)
+    store, sel = _selection(args)
+    data = build_preference_dataset(store, sel)
+    for problem in data.skipped:
+        console.print(f"[yellow]skipped[/] {problem}")
+    if not data.states:
+        raise ValueError(f"no ranked '{args.task}' states (stage-2 ranking annotations) in {store.root} for this "
+                         "selection: record ranking-mode sessions first (deformpam run --mode ranking --policy SL)")
+    console.print(f"{len(data.states)} ranked states ({len(data.train)} train / {len(data.validation)} validation) "
+                  f"from {len(data.trials)} trials")
+    return data
+
+
+def _pairs(args: argparse.Namespace):
+    from policy.pairs import PairConfig
+
+    return PairConfig(max_per_state=args.max_pairs) if args.max_pairs is not None else None
+
+
+def _report(console: Console, args: argparse.Namespace, summary: dict, files: str) -> None:
+    if summary.get("states_without_pairs"):
+        console.print(f"[yellow]skipped[/] {summary['states_without_pairs']} ranked states whose annotation gives "
+                      "no pair (an empty or single-candidate ranking and no a0)")
+    if args.json:
+        print(json.dumps(summary, default=str))
+        return
+    val = summary.get("final_val_acc") is not None
+    acc = summary["final_val_acc"] if val else summary["final_train_acc"]
+    console.print(f"{summary['states_train']} training states, {summary['steps']} steps; final train loss "
+                  f"{summary['final_train_loss']:.4f}, {'validation' if val else 'train'} pair accuracy {acc:.2f}; "
+                  f"model_id {summary['model_id']}")
+    console.print(files)
+
+
+def train_dpo(args: argparse.Namespace) -> int:
+    from policy.dpo import DPOConfig, train_dpo
+
+    console = Console(stderr=args.json)
+    data = _preference_data(args, console)
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", beta="beta", save_every="save_every")
+    cfg = DPOConfig(seed=args.seed, device=args.device, loss=LOSS_CHOICES[args.loss], resume=not args.no_resume,
+                    train_encoder=not args.frozen_encoder, pairs=_pairs(args), progress=True, **kw)
+    summary = train_dpo(args.sl, data, args.out, cfg)
+    if summary.get("resumed_from_epoch") is not None:
+        console.print(f"resumed from epoch {summary['resumed_from_epoch']} of the training state in {args.out}")
+    _report(console, args, summary, f"checkpoint: {args.out}/policy.json   curves: {args.out}/dpo.png")
+    return 0
+
+
+def train_reward(args: argparse.Namespace) -> int:
+    from policy.explicit import RewardConfig, train_reward
+
+    console = Console(stderr=args.json)
+    data = _preference_data(args, console)
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", head_layers="head_layers")
+    cfg = RewardConfig(seed=args.seed, device=args.device, train_encoder=args.train_encoder, pairs=_pairs(args),
+                       progress=True, **kw)
+    summary = train_reward(args.sl, data, args.out, cfg)
+    _report(console, args, summary, f"checkpoint: {args.out}/reward.json   curves: {args.out}/reward.png")
     return 0

@@ -49,9 +49,11 @@ class SimSetup:
 
 
 def build_sim_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode | str, *, seed: int = 0,
-                   proposer=None, scorer=None, n_candidates: int = 8, operator: str = "scripted",
+                   proposer=None, scorer=None, method=None, n_candidates: int = 8, operator: str = "scripted",
                    cell: CellConfig | None = None, policy_ids: dict[str, str] | None = None) -> SimSetup:
-    """Devices from the cell file (fake drivers on ``sim``), segmenter, checker and a new session."""
+    """Devices from the cell file (fake drivers on ``sim``), segmenter, checker and a new session.
+    ``method`` (a ``policy.methods.Method``) replaces ``proposer`` + ``scorer`` when given; its
+    checkpoint identities are recorded as the session's policy."""
     task = get_task(task) if isinstance(task, str) else task
     cell = cell or load_cell()
     sim = make_cell(task.name, seed)
@@ -59,9 +61,12 @@ def build_sim_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode 
     robot, camera = make_devices(cell, sim=sim, robot={"checker": checker}, camera={"seed": seed})
     robot.connect()
     camera.connect()
-    info = store.create_session(task, session_mode(str(mode)), operator, policy=policy_ids or {})
+    policy = dict(policy_ids or {})
+    if method is not None:
+        policy = {"method": method.name} | dict(getattr(method, "identities", {})) | policy
+    info = store.create_session(task, session_mode(str(mode)), operator, policy=policy)
     loop = CellLoop(task, store, info.id, robot, camera, Open3DSegmenter(task, cell), checker,
-                    proposer=proposer, scorer=scorer, n_candidates=n_candidates, seed=seed)
+                    proposer=proposer, scorer=scorer, method=method, n_candidates=n_candidates, seed=seed)
     return SimSetup(loop, sim)
 
 
@@ -107,6 +112,7 @@ class RunReport:
     mode: str
     trials: list[list[StepOutcome]] = field(default_factory=list)
     outcomes: list[str] = field(default_factory=list)
+    final_points: list[np.ndarray] = field(default_factory=list, repr=False)  # ground-truth object, per trial
 
     def to_json(self) -> dict:
         steps = [s.to_json() | {"trial": t} for t, trial in enumerate(self.trials) for s in trial]
@@ -115,7 +121,8 @@ class RunReport:
 
 
 def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None = None, trials: int = 1,
-                 seed: int = 0, proposer=None, scorer=None, n_candidates: int = 8, choose: ChooseFn | None = None,
+                 seed: int = 0, proposer=None, scorer=None, method=None, n_candidates: int = 8,
+                 choose: ChooseFn | None = None,
                  stop_on_success: bool = True, policy_ids: dict[str, str] | None = None,
                  on_step: Callable[[int, StepOutcome], None] | None = None, states: int | None = None) -> RunReport:
     """Run ``trials`` trials of at most ``steps`` steps (default: the task's max) and record them.
@@ -124,7 +131,7 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     cut short if needed: data collection is sized in states, as in the paper."""
     spec = get_task(task)
     choose = choose or CHOOSERS[str(session_mode(mode))]()
-    setup = build_sim_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer,
+    setup = build_sim_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer, method=method,
                            n_candidates=n_candidates, policy_ids=policy_ids)
     loop = setup.loop
     report = RunReport(loop.session_id, spec.name, str(mode))
@@ -157,6 +164,7 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
                     outcome = TrialOutcome.SUCCESS
                     break
             loop.end_trial(outcome)
+            report.final_points.append(np.array(setup.sim.obj.object_points(), dtype=np.float32, copy=True))
             report.trials.append(list(loop.history))
             report.outcomes.append(str(outcome))
             t += 1

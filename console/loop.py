@@ -51,6 +51,16 @@ class Scorer(Protocol):
     def score(self, cloud: PointCloud, candidates: np.ndarray) -> np.ndarray: ...
 
 
+class MethodLike(Protocol):
+    """A method of the paper by name (``policy.methods.Method``): proposes, scores and orders in one call,
+    reusing the proposer's encoding of the cloud for the scorer."""
+
+    name: str
+    scorer: Any
+
+    def propose_and_score(self, cloud: PointCloud, n: int = 8, seed: int | None = None) -> Any: ...
+
+
 @dataclass(frozen=True)
 class Observed:
     """One capture and its segmentation. cloud: the object's points (world frame)."""
@@ -69,6 +79,8 @@ class Proposal:
     scorer: str | None
     order: tuple[int, ...]
     timings: dict[str, float]
+    method: str | None = None
+    seed: int | None = None
 
 
 @dataclass(frozen=True)
@@ -147,6 +159,7 @@ class CellLoop:
     checker: Any
     proposer: Proposer | None = None
     scorer: Scorer | None = None
+    method: MethodLike | None = None
     n_candidates: int = 8
     seed: int = 0
     metrics_fn: Callable[[PointCloud], Metrics] | None = None
@@ -154,6 +167,11 @@ class CellLoop:
     trial: int | None = None
     step_index: int = 0
     history: list[StepOutcome] = field(default_factory=list)
+
+    @property
+    def proposes(self) -> bool:
+        """Whether this loop has a policy that proposes candidates (a method or a bare proposer)."""
+        return self.method is not None or self.proposer is not None
 
     # -- trial bookkeeping -------------------------------------------------------------------
     def start_trial(self, seed: int | None = None, initial_metrics: Metrics | None = None) -> int:
@@ -176,7 +194,10 @@ class CellLoop:
         return Observed(frame, seg.cloud, {"capture": t1 - t0, "segment": t2 - t1})
 
     def propose(self, cloud: PointCloud, seed: int | None = None) -> Proposal:
-        """N candidates from the proposer, scored when a scorer is set (best first in ``order``)."""
+        """N candidates from the method (or the proposer, scored when a scorer is set), with the order in
+        which they would be tried (the method's rule; best reward first with a bare scorer)."""
+        if self.method is not None:
+            return self._propose_method(cloud, seed)
         if self.proposer is None:
             return Proposal((), None, None, (), {})
         t0 = time.perf_counter()
@@ -191,6 +212,14 @@ class CellLoop:
         timings["score"] = time.perf_counter() - t1
         order = tuple(int(i) for i in np.argsort(-np.asarray(rewards), kind="stable"))
         return Proposal(actions, rewards, self.scorer.identity, order, timings)
+
+    def _propose_method(self, cloud: PointCloud, seed: int | None) -> Proposal:
+        scored = self.method.propose_and_score(cloud, self.n_candidates, seed=seed)
+        actions = tuple(scored.candidates.actions())
+        rewards = None if scored.rewards is None else tuple(float(r) for r in np.asarray(scored.rewards, dtype=float))
+        scorer = None if self.method.scorer is None else self.method.scorer.identity
+        timings = {k: v / 1e3 for k, v in scored.timings_ms.items()}
+        return Proposal(actions, rewards, scorer, tuple(scored.order), timings, self.method.name, scored.seed)
 
     def check(self, action: Action) -> Verdict:
         """The safety verdict for ``action`` from where the arms are now."""

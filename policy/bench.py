@@ -28,12 +28,13 @@ def _sync(device: torch.device) -> None:
 
 def bench_propose(policy: DiffusionPolicy | None = None, *, task: str = "tshirt", n: int = 8, n_points: int = 3000,
                   steps: int | None = None, repeats: int = 15, warmup: int = 2, device: str = "auto",
-                  seed: int = 0) -> dict[str, Any]:
+                  seed: int = 0, model: ModelConfig | None = None) -> dict[str, Any]:
     """Median ms of ``propose(cloud, n)`` in one pass, and of the same n candidates as n single-candidate
-    calls (each re-encodes the cloud, as a naive loop would); interleaved repeats."""
+    calls (each re-encodes the cloud, as a naive loop would); interleaved repeats. Without ``policy``, an
+    untrained model of ``task`` (``model``, default its default size)."""
     if policy is None:
         t = get_task(task)
-        policy = DiffusionPolicy(t, ModelConfig.for_task(t, n_points=n_points), device=device, seed=seed)
+        policy = DiffusionPolicy(t, model or ModelConfig.for_task(t, n_points=n_points), device=device, seed=seed)
     cloud = sheet_cloud(seed=seed)
     one, seq = [], []
     for r in range(warmup + repeats):

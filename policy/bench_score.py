@@ -33,10 +33,23 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def default_pair(task: str = "tshirt", n_points: int = 3000, device: str = "auto", seed: int = 0):
-    """A default-size SL model and a perturbed copy standing in for its DPO model (latency only)."""
+def perturbed_copy(policy: DiffusionPolicy, scale: float = 0.01, seed: int = 1) -> DiffusionPolicy:
+    """A copy of ``policy`` with seeded weight noise: a stand-in DPO model where only latency matters
+    (its rewards mean nothing; the caller's policy and the global RNG are untouched)."""
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        net = copy.deepcopy(policy.net)
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * scale)
+    return DiffusionPolicy(policy.task, policy.model_config, policy.diffusion_config, net=net, device=policy.device)
+
+
+def default_pair(task: str = "tshirt", n_points: int = 3000, device: str = "auto", seed: int = 0,
+                 model: ModelConfig | None = None):
+    """An untrained SL model (default size unless ``model``) and a perturbed copy standing in for its DPO
+    model (latency only)."""
     t = get_task(task)
-    sl = DiffusionPolicy(t, ModelConfig.for_task(t, n_points=n_points), device=device, seed=seed)
+    sl = DiffusionPolicy(t, model or ModelConfig.for_task(t, n_points=n_points), device=device, seed=seed)
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed + 1)
         for p in sl.net.parameters():  # the denoiser's zero-initialised output would make every ε equal
@@ -52,13 +65,17 @@ def default_pair(task: str = "tshirt", n_points: int = 3000, device: str = "auto
 def bench_score(sl: DiffusionPolicy | None = None, dpo: DiffusionPolicy | None = None, *, task: str = "tshirt",
                 n: int = 8, draws: int = DEFAULT_DRAWS, n_points: int = 3000, steps: int | None = None,
                 repeats: int = 15, warmup: int = 2, unbatched_repeats: int = 3, paper: bool = True,
-                device: str = "auto", seed: int = 0) -> dict[str, Any]:
+                device: str = "auto", seed: int = 0, model: ModelConfig | None = None) -> dict[str, Any]:
     """Median ms of ``score`` (N candidates × M draws batched), ``score_unbatched`` (one forward per
     candidate, draw and model), ``decision`` (the ``deformpam`` method's propose + score + argmax, reusing
     the proposal's encoding), ``decision_shared_encoder`` (the same with a DPO model whose encoder was
-    kept frozen), and with ``paper`` the paper code's settings (100 DDIM steps, 100 draws)."""
-    if sl is None or dpo is None:
-        sl, dpo = default_pair(task, n_points, device, seed)
+    kept frozen), and with ``paper`` the paper code's settings (100 DDIM steps, 100 draws). Without models,
+    an untrained pair (``default_pair``: default size unless ``model``); an SL model alone gets a perturbed
+    copy as its DPO model."""
+    if sl is None:
+        sl, dpo = default_pair(task, n_points, device, seed, model)
+    elif dpo is None:
+        dpo = perturbed_copy(sl, seed=seed + 1)
     scorer = ImplicitScorer(dpo, sl, draws=draws, check_reference=False)
     method = Method(METHODS["deformpam"], sl, scorer, steps=steps)
     cloud = sheet_cloud(seed=seed)

@@ -86,6 +86,15 @@ class ModelConfig:
         return cls(**overrides)
 
     @classmethod
+    def small(cls, **overrides) -> ModelConfig:
+        """The CPU preset of the end-to-end experiment: about 2x the training throughput of the default
+        (1024 points, 128 tokens, width 96, a 24 x 24 x 4 grid; measured in docs/BENCHMARKS.md), so the
+        paper's data sizes train in minutes on two cores."""
+        base = dict(n_points=1024, grid=(24, 24, 4), n_tokens=128, d_model=96, dec_layers=3)
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
     def tiny(cls, **overrides) -> ModelConfig:
         """A very small network for tests and smoke runs (trains in seconds on a CPU)."""
         base = dict(n_points=256, grid=(8, 8, 2), unet_channels=(8, 16), point_dim=16, n_tokens=32,

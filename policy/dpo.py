@@ -9,38 +9,50 @@ Loss of the method (DESIGN §3), with m the margin of a pair (winner w, loser l)
 winner and loser, policy and reference (both networks get the same x_t from the same ε and t). The
 reference is a frozen copy of the SL network (eval mode, no gradients); the policy starts equal
 to it, so every margin is 0 at step 0 (to float rounding: autograd may pick other kernels).
-``train_dpo(...)`` is behind ``deformpam train dpo``.
+``train_dpo(...)`` is behind ``deformpam train dpo``; it resumes from its output folder and runs under
+``torchrun`` (DDP) with stage 1's machinery.
 """
 
 from __future__ import annotations
 
 import copy
-import math
-import time
+import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 
-from policy.checkpoint import load_policy, save_policy
+from policy.checkpoint import CheckpointError, compare, describe, load_policy, read_meta, save_policy
 from policy.config import from_dict, to_dict
 from policy.data import AugmentConfig
 from policy.diffusion import Diffusion
 from policy.model import DiffusionPolicy, digest, resolve_device, weights_bytes
 from policy.pairs import PairConfig, count_pairs
 from policy.prefdata import (
+    BatchKey,
     PairBatch,
+    PairLoop,
+    PairProgress,
     collate_pairs,
     generator,
     plot_history,
     prepare_preference_states,
-    progress_bar,
     split_states,
+    train_pair_epochs,
 )
-from policy.train_sl import lr_at
+from policy.train_sl import (  # stage 1's training-state files and torchrun set-up, reused as they are
+    TRAIN_META_FILE,
+    _Dist,
+    _init_distributed,
+    _unflatten_optimizer,
+    load_train_state,
+    lr_at,
+    save_train_state,
+)
 
 #: The paper's 200 DPO epochs are a GPU figure; on a CPU the default is shorter (docs/ARCHITECTURE.md).
 GPU_DEFAULT_EPOCHS = 200
@@ -68,6 +80,9 @@ class DPOConfig:
     val_fraction: share of trials held out (a ``split`` on every state is used as given).
     train_encoder: finetune the point-cloud encoder too (the method; default). False keeps it bitwise the
         SL encoder, so scoring needs one encoder pass for both models (measured, docs/ARCHITECTURE.md).
+    save_every: epochs between saved training states (the last epoch is always saved).
+    resume: continue from ``out_dir`` when it holds this run's training state (same reference, config and
+        data size; ``epochs`` may grow); another run's state is refused naming the field.
     """
 
     epochs: int | None = None
@@ -86,6 +101,8 @@ class DPOConfig:
     seed: int = 0
     device: str = "auto"
     progress: bool = True
+    save_every: int = 10
+    resume: bool = True
 
     def __post_init__(self) -> None:
         if self.loss not in LOSS_FORMS:
@@ -205,27 +222,49 @@ def _validate(net, ref, diffusion, prepared, idx, cfg: DPOConfig, device, scale,
     return {"loss": loss_sum / count, "acc": acc_sum / count}
 
 
+def _device(pref: str, dd: _Dist) -> torch.device:
+    """Under torchrun each rank takes its local GPU (or the CPU); else the configured device."""
+    if dd.world <= 1:
+        return resolve_device(pref)
+    if torch.cuda.is_available() and pref != "cpu":
+        dev = torch.device(f"cuda:{dd.local_rank}")
+        torch.cuda.set_device(dev)
+        return dev
+    return torch.device("cpu")
+
+
 def train_dpo(sl_checkpoint_or_policy, pref_states, out_dir, config: DPOConfig | None = None) -> dict[str, Any]:
     """Finetune a copy of the SL policy with Diffusion-DPO on ``pref_states``; write the checkpoint
-    (``policy.json`` + ``model.safetensors``, recording the reference's model_id) and ``dpo.png``
-    into ``out_dir``; return the summary (also stored in policy.json under ``training``).
+    (``policy.json`` + ``model.safetensors``, recording the reference's model_id), a resumable training
+    state and ``dpo.png`` into ``out_dir``; return the summary (also stored in policy.json under ``training``).
 
     ``sl_checkpoint_or_policy``: a stage-1 checkpoint folder or a loaded ``DiffusionPolicy`` (never
     modified). ``pref_states``: ``PreferenceState``s, or an object with ``states`` (``PreferenceDataset``).
+    With ``resume`` (default) a run continues from the last epoch saved in ``out_dir``. Under ``torchrun``
+    the network is wrapped in DistributedDataParallel and each rank takes its slice of every batch.
     """
     states = list(getattr(pref_states, "states", pref_states))
     if not states:
         raise ValueError("no preference states given")
     cfg0 = config or DPOConfig()
-    dev = resolve_device(cfg0.device)
-    sl, sl_path = _load_sl(sl_checkpoint_or_policy, dev)
+    dd = _init_distributed(cfg0.device)
+    try:
+        return _train_dpo(sl_checkpoint_or_policy, states, Path(out_dir), cfg0, dd)
+    finally:
+        if dd.created and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train_dpo(sl_arg, states: list, out: Path, cfg0: DPOConfig, dd: _Dist) -> dict[str, Any]:
+    dev = _device(cfg0.device, dd)
+    sl, sl_path = _load_sl(sl_arg, dev)
+    if sl_path is not None and out.resolve() == Path(sl_path).resolve():
+        raise ValueError(f"the DPO output folder {out} is the SL checkpoint itself: choose another folder")
     cfg = cfg0.resolved(sl, dev)
-    out = Path(out_dir)
     ref = frozen_copy(sl.net).to(dev)
     net = copy.deepcopy(sl.net).to(dev)
     net.requires_grad_(True)
     net.encoder.requires_grad_(cfg.train_encoder)
-    ref_id = sl.model_id
     diffusion = Diffusion(sl.diffusion_config)
     beta_t = cfg.beta * sl.diffusion_config.train_steps
     task, scale, ordered = sl.task, sl.normalizer.xy_scale, sl.task.primitive.ordered
@@ -236,86 +275,143 @@ def train_dpo(sl_checkpoint_or_policy, pref_states, out_dir, config: DPOConfig |
         raise ValueError("every preference state is in the validation split: nothing to train on")
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
-    n_batches = max(1, math.ceil(len(train_idx) / cfg.batch_size))
-    total = cfg.epochs * n_batches
-    history: list[dict] = []
-    step, wall, pairs_seen = 0, 0.0, 0
-    first_loss = None
+    identity = _run_identity(sl, cfg, prepared, train_idx, val_idx)
+    progress, resumed_from = PairProgress(), None
+    if cfg.resume and (out / TRAIN_META_FILE).exists():
+        progress = _resume(out, net, opt, identity)
+        resumed_from = progress.epoch
+    model = net
+    if dd.world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
 
-    with progress_bar(cfg.progress, "acc") as bar:
-        job = bar.add_task(f"train dpo {task.name}", total=total, loss=float("nan"), acc=0.0, val="-", its=0.0)
-        for epoch in range(cfg.epochs):
-            net.train()
-            perm = np.random.default_rng([cfg.seed, epoch]).permutation(train_idx)
-            loss_sum = acc_sum = n_sum = 0.0
-            for it in range(n_batches):
-                part = perm[it * cfg.batch_size:(it + 1) * cfg.batch_size]
-                t0 = time.perf_counter()
-                rng = np.random.default_rng([cfg.seed, epoch, it])
-                batch = collate_pairs([prepared[i] for i in part], sl.model_config.n_points, rng, cfg.augment, scale,
-                                      ordered)
-                noise, t = pair_noise(batch, diffusion.cfg.train_steps, generator(cfg.seed, epoch, it, 1))
-                batch = batch.to(dev)
-                for g in opt.param_groups:
-                    g["lr"] = lr_at(step, total, cfg)
-                pe, = pair_errors([net], diffusion, batch, noise.to(dev), t.to(dev))
-                with torch.no_grad():
-                    re, = pair_errors([ref], diffusion, batch, noise.to(dev), t.to(dev))
-                m = dpo_margin(pe, re, beta_t)
-                loss = dpo_loss(m, batch.mask, cfg.loss)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                opt.step()
-                step += 1
-                lv, acc, n = float(loss.detach()), implicit_accuracy(m.detach(), batch.mask), float(batch.mask.sum())
-                first_loss = lv if first_loss is None else first_loss
-                wall += time.perf_counter() - t0
-                pairs_seen += int(n)
-                loss_sum, acc_sum, n_sum = loss_sum + lv * n, acc_sum + acc * n, n_sum + n
-                bar.update(job, advance=1, loss=lv, acc=acc, its=step / max(wall, 1e-9))
-            val = _validate(net, ref, diffusion, prepared, val_idx, cfg, dev, scale, ordered)
-            history.append({"epoch": epoch + 1, "step": step, "train_loss": loss_sum / n_sum, "train_acc": acc_sum / n_sum,
-                            "val_loss": val and val["loss"], "val_acc": val and val["acc"],
-                            "lr": lr_at(max(step - 1, 0), total, cfg)})
-            bar.update(job, val="-" if val is None else f"{val['loss']:.4f}/{val['acc']:.2f}")
+        model = DDP(net, device_ids=[dev.index] if dev.type == "cuda" else None)
+    loop = PairLoop(prepared, train_idx, sl.model_config.n_points, cfg.augment, scale, ordered, cfg.batch_size,
+                    cfg.epochs, cfg.seed, dev, dd.rank, dd.world)
+
+    def step_fn(batch: PairBatch, key: BatchKey) -> tuple[torch.Tensor, float]:
+        noise, t = pair_noise(batch, diffusion.cfg.train_steps, generator(*key.seed(cfg.seed, 1)))
+        noise, t = noise.to(dev), t.to(dev)
+        pe, = pair_errors([model], diffusion, batch, noise, t)
+        with torch.no_grad():
+            re, = pair_errors([ref], diffusion, batch, noise, t)
+        m = dpo_margin(pe, re, beta_t)
+        return dpo_loss(m, batch.mask, cfg.loss), implicit_accuracy(m.detach(), batch.mask)
+
+    def summary_of(st: PairProgress) -> dict[str, Any]:
+        return _summary(sl, sl_path, cfg, st, beta_t, states, kept, prepared, train_idx, val_idx, dev, dd, resumed_from,
+                        ref)
+
+    def save(st: PairProgress) -> None:
+        """Inference checkpoint + training state at every ``save_every`` epochs (the last one is saved below)."""
+        if dd.main and st.epoch < cfg.epochs and st.epoch % max(1, cfg.save_every) == 0:
+            _save(out, sl, net, opt, identity, st, summary_of(st))
+        if dd.world > 1:
+            dist.barrier()
+
+    progress = train_pair_epochs(
+        loop, net, opt, params, step_fn,
+        lambda: _validate(net, ref, diffusion, prepared, val_idx, cfg, dev, scale, ordered),
+        lambda step, total: lr_at(step, total, cfg), grad_clip=cfg.grad_clip, description=f"train dpo {task.name}",
+        metric="acc", progress=cfg.progress, state=progress, on_epoch=save)
 
     net.eval()
     net.requires_grad_(False)
-    policy = DiffusionPolicy(task, sl.model_config, sl.diffusion_config, net=net, device=dev)
-    summary = {
+    summary = summary_of(progress)
+    result = {**summary, "checkpoint": str(out), "net_digest": digest(weights_bytes(net))[:16],
+              "loss_plot": str(out / "dpo.png")}
+    if dd.main:
+        result["model_id"] = _save(out, sl, net, opt, identity, progress, summary)
+        plot_history(progress.history, out / "dpo.png",
+                     f"stage-2 DPO, {task.name} (β = {cfg.beta:g}, βT = {beta_t:g})", "implicit accuracy (margin > 0)")
+    if dd.world > 1:
+        dist.barrier()
+    if "model_id" not in result:
+        result["model_id"] = read_meta(out)["model_id"]
+    return result
+
+
+#: Config fields a resumed run may change: they do not alter what the saved epochs computed.
+_RESUME_FREE = ("epochs", "save_every", "resume", "progress", "device")
+
+
+def _run_identity(sl: DiffusionPolicy, cfg: DPOConfig, prepared, train_idx, val_idx) -> dict[str, Any]:
+    """What a training state must match to be continued: the reference, its shape, the config, the data's size."""
+    return json.loads(json.dumps({  # JSON-normalised (tuples -> lists), as the saved state reads back
         "stage": "dpo",
-        "task": task.name,
-        "reference_model_id": ref_id,
+        "reference_model_id": sl.model_id,
+        "policy": describe(sl),
+        "config": {k: v for k, v in config_to_dict(cfg).items() if k not in _RESUME_FREE},
+        "data": {"states_train": len(train_idx), "states_val": len(val_idx),
+                 "pairs_train": int(sum(len(prepared[i].pairs) for i in train_idx))},
+    }))
+
+
+def _resume(out: Path, net: torch.nn.Module, opt: torch.optim.Optimizer, identity: dict[str, Any]) -> PairProgress:
+    """Weights, optimiser and counters from ``out``'s training state, after checking it is this run's."""
+    where = f"DPO training state in {out}"
+    tensors, info = load_train_state(out)
+    if info.get("stage") != "dpo":
+        raise CheckpointError(f"{out} holds a {info.get('stage', 'stage-1 SL')!r} training state, not a DPO one: "
+                              "choose another output folder")
+    if info.get("reference_model_id") != identity["reference_model_id"]:
+        raise CheckpointError(f"{where} was finetuned from SL model {info.get('reference_model_id')}, not "
+                              f"{identity['reference_model_id']} (start over with resume=False / --no-resume)")
+    for key in ("policy", "config", "data"):
+        compare(identity[key], info.get(key, {}), key, where)
+    net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
+    opt.load_state_dict(_unflatten_optimizer(tensors, info["optimizer"]))
+    return PairProgress(history=info["history"], step=info["step"], wall_s=info["train_wall_s"],
+                        pairs_seen=info["pairs_seen"], first_loss=info["first_step_loss"])
+
+
+def _save(out: Path, sl: DiffusionPolicy, net: torch.nn.Module, opt: torch.optim.Optimizer, identity: dict[str, Any],
+          st: PairProgress, summary: dict[str, Any]) -> str:
+    """The inference checkpoint and the training state (safetensors + JSON); returns the model_id."""
+    policy = DiffusionPolicy(sl.task, sl.model_config, sl.diffusion_config, net=net, device=net_device(net))
+    model_id = save_policy(policy, out, training=summary)
+    save_train_state(out, net, None, opt, {**identity, "epoch": st.epoch, "step": st.step, "history": st.history,
+                                           "train_wall_s": st.wall_s, "pairs_seen": st.pairs_seen,
+                                           "first_step_loss": st.first_loss})
+    return model_id
+
+
+def net_device(net: torch.nn.Module) -> torch.device:
+    return next(net.parameters()).device
+
+
+def _summary(sl, sl_path, cfg: DPOConfig, st: PairProgress, beta_t: float, states, kept, prepared, train_idx, val_idx,
+             dev, dd: _Dist, resumed_from: int | None, ref) -> dict[str, Any]:
+    last = st.history[-1] if st.history else {}
+    return {
+        "stage": "dpo",
+        "task": sl.task.name,
+        "reference_model_id": sl.model_id,
         "reference_checkpoint": sl_path,
         "beta": cfg.beta,
         "beta_t": beta_t,
         "loss_form": cfg.loss,
-        "epochs": cfg.epochs,
-        "steps": step,
+        "epochs": st.epoch,
+        "steps": st.step,
         "states_train": len(train_idx),
         "states_val": len(val_idx),
         "states_without_pairs": len(states) - len(kept),
         "pairs_train": int(sum(len(prepared[i].pairs) for i in train_idx)),
         "pairs_val": int(sum(len(prepared[i].pairs) for i in val_idx)),
         "pair_groups": count_pairs([states[kept[i]] for i in train_idx], cfg.pairs),
-        "first_step_loss": first_loss,
-        "final_train_loss": history[-1]["train_loss"],
-        "final_train_acc": history[-1]["train_acc"],
-        "final_val_loss": history[-1]["val_loss"],
-        "final_val_acc": history[-1]["val_acc"],
-        "train_wall_s": wall,
-        "pairs_per_s": pairs_seen / wall if wall > 0 else None,
+        "first_step_loss": st.first_loss,
+        "final_train_loss": last.get("train_loss"),
+        "final_train_acc": last.get("train_acc"),
+        "final_val_loss": last.get("val_loss"),
+        "final_val_acc": last.get("val_acc"),
+        "train_wall_s": st.wall_s,
+        "pairs_per_s": st.pairs_seen / st.wall_s if st.wall_s > 0 else None,
         "device": str(dev),
+        "world_size": dd.world,
+        "resumed_from_epoch": resumed_from,
         "config": config_to_dict(cfg),
-        "history": history,
+        "history": st.history,
         "reference_digest": digest(weights_bytes(ref))[:16],
     }
-    model_id = save_policy(policy, out, training=summary)
-    plot_history(history, out / "dpo.png", f"stage-2 DPO, {task.name} (β = {cfg.beta:g}, βT = {beta_t:g})",
-                 "implicit accuracy (margin > 0)")
-    return {**summary, "checkpoint": str(out), "model_id": model_id, "loss_plot": str(out / "dpo.png")}
 
 
 def dpo_reference_id(policy: DiffusionPolicy) -> str | None:

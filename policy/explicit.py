@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
-import time
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -45,12 +43,14 @@ from policy.network import Context, DenoiserBlock, PointCloudEncoder, fourier
 from policy.normalize import Normalizer
 from policy.pairs import PairConfig, count_pairs
 from policy.prefdata import (
+    BatchKey,
     PairBatch,
+    PairLoop,
     collate_pairs,
     plot_history,
     prepare_preference_states,
-    progress_bar,
     split_states,
+    train_pair_epochs,
 )
 from policy.rewards import candidate_points, cloud_points, default_seed
 from policy.train_sl import lr_at
@@ -311,54 +311,34 @@ def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardCo
     if not train_idx:
         raise ValueError("every preference state is in the validation split: nothing to train on")
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
-    n_batches = max(1, math.ceil(len(train_idx) / cfg.batch_size))
-    total = cfg.epochs * n_batches
-    history: list[dict] = []
-    step, wall = 0, 0.0
     frozen = not cfg.train_encoder
-    with progress_bar(cfg.progress, "acc") as bar:
-        job = bar.add_task(f"train reward {sl.task.name}", total=total, loss=float("nan"), acc=0.0, val="-", its=0.0)
-        for epoch in range(cfg.epochs):
-            net.train()
-            perm = np.random.default_rng([cfg.seed, epoch]).permutation(train_idx)
-            loss_sum = acc_sum = n_sum = 0.0
-            for it in range(n_batches):
-                t0 = time.perf_counter()
-                part = perm[it * cfg.batch_size:(it + 1) * cfg.batch_size]
-                rng = np.random.default_rng([cfg.seed, epoch, it])
-                batch = collate_pairs([prepared[i] for i in part], sl.model_config.n_points, rng, cfg.augment, scale,
-                                      ordered).to(dev)
-                for g in opt.param_groups:
-                    g["lr"] = lr_at(step, total, cfg)
-                r_w, r_l = _pair_rewards(net, batch, frozen)
-                loss = bt_loss(r_w, r_l, batch.mask)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                opt.step()
-                step += 1
-                lv, acc, n = float(loss.detach()), _accuracy(r_w.detach(), r_l.detach(), batch.mask), float(batch.mask.sum())
-                wall += time.perf_counter() - t0
-                loss_sum, acc_sum, n_sum = loss_sum + lv * n, acc_sum + acc * n, n_sum + n
-                bar.update(job, advance=1, loss=lv, acc=acc, its=step / max(wall, 1e-9))
-            val = None
-            if val_idx:
-                net.eval()
-                with torch.no_grad():
-                    rng = np.random.default_rng([cfg.seed, 9_000_001])
-                    vl = va = vn = 0.0
-                    for s in range(0, len(val_idx), cfg.batch_size):
-                        batch = collate_pairs([prepared[i] for i in val_idx[s:s + cfg.batch_size]], sl.model_config.n_points,
-                                              rng, None, scale, ordered).to(dev)
-                        r_w, r_l = _pair_rewards(net, batch, True)
-                        n = float(batch.mask.sum())
-                        vl, va, vn = vl + float(bt_loss(r_w, r_l, batch.mask)) * n, va + _accuracy(r_w, r_l, batch.mask) * n, vn + n
-                val = {"loss": vl / vn, "acc": va / vn}
-            history.append({"epoch": epoch + 1, "step": step, "train_loss": loss_sum / n_sum, "train_acc": acc_sum / n_sum,
-                            "val_loss": val and val["loss"], "val_acc": val and val["acc"],
-                            "lr": lr_at(max(step - 1, 0), total, cfg)})
-            bar.update(job, val="-" if val is None else f"{val['loss']:.4f}/{val['acc']:.2f}")
+    loop = PairLoop(prepared, train_idx, sl.model_config.n_points, cfg.augment, scale, ordered, cfg.batch_size,
+                    cfg.epochs, cfg.seed, dev)
+
+    def step_fn(batch: PairBatch, key: BatchKey) -> tuple[torch.Tensor, float]:
+        r_w, r_l = _pair_rewards(net, batch, frozen)
+        return bt_loss(r_w, r_l, batch.mask), _accuracy(r_w.detach(), r_l.detach(), batch.mask)
+
+    @torch.no_grad()
+    def validate() -> dict[str, float] | None:
+        """Held-out BT loss and pair accuracy with fixed subsamples (comparable across epochs)."""
+        if not val_idx:
+            return None
+        net.eval()
+        rng = np.random.default_rng([cfg.seed, 9_000_001])
+        vl = va = vn = 0.0
+        for s in range(0, len(val_idx), cfg.batch_size):
+            batch = collate_pairs([prepared[i] for i in val_idx[s:s + cfg.batch_size]], sl.model_config.n_points,
+                                  rng, None, scale, ordered).to(dev)
+            r_w, r_l = _pair_rewards(net, batch, True)
+            n = float(batch.mask.sum())
+            vl, va, vn = vl + float(bt_loss(r_w, r_l, batch.mask)) * n, va + _accuracy(r_w, r_l, batch.mask) * n, vn + n
+        return {"loss": vl / vn, "acc": va / vn}
+
+    st = train_pair_epochs(loop, net, opt, params, step_fn, validate, lambda step, total: lr_at(step, total, cfg),
+                           grad_clip=cfg.grad_clip, description=f"train reward {sl.task.name}", metric="acc",
+                           progress=cfg.progress)
+    history, step, wall = st.history, st.step, st.wall_s
     net.eval()
     net.requires_grad_(False)
     summary = {

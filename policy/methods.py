@@ -30,7 +30,7 @@ from hardware.primitives import Action
 from policy.checkpoint import CheckpointError, load_policy
 from policy.model import Candidates, DiffusionPolicy, EncodedState
 from policy.rewards import DEFAULT_DRAWS, ImplicitScorer, Scorer
-from policy.selection import RULES, SafetyCheck, SelectionResult, select
+from policy.selection import RULES, SafetyCheck, SelectionResult, select, selection_order, selection_rng
 
 ROLES = ("sl", "dpo", "sl+sl", "reward")
 
@@ -123,11 +123,10 @@ class Method:
     def name(self) -> str:
         return self.spec.name
 
-    def propose_and_select(self, cloud, n: int = 8, seed: int | None = None,
-                           check: SafetyCheck | None = None, *, max_tries: int | None = None) -> Decision:
-        """Propose ``n`` candidates, score them (if the method scores), and pick the first of the rule's
-        order that passes ``check``. One seed drives proposal, scoring and selection (drawn and
-        recorded when None)."""
+    def propose_and_score(self, cloud, n: int = 8, seed: int | None = None) -> Scored:
+        """Propose ``n`` candidates and score them (if the method scores); the rule's order of trial.
+        One seed drives proposal, scoring and the order (drawn and recorded when None). The scorer
+        reuses the proposer's encoding of the cloud."""
         seed = secrets.randbits(63) if seed is None else int(seed)
         t0 = time.perf_counter()
         state = self.proposer.encode(cloud, seed)
@@ -137,12 +136,34 @@ class Method:
         if self.scorer is not None:
             rewards = np.asarray(self.scorer.score(cloud, cands, seed=seed, encoded={self.proposer.model_id: state}))
         t2 = time.perf_counter()
-        sel = select(cands, rewards, self.rule, check=check, temperature=self.temperature, seed=seed,
-                     max_tries=max_tries)
-        t3 = time.perf_counter()
-        ms = {"propose": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3, "select": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3}
-        return Decision(self.name, cands, rewards, None if self.scorer is None else self.scorer.identity, sel, seed,
-                        self.identities, ms)
+        order = selection_order(rewards, n, self.rule, temperature=self.temperature, rng=selection_rng(seed))
+        return Scored(cands, rewards, order, seed, {"propose": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3})
+
+    def propose_and_select(self, cloud, n: int = 8, seed: int | None = None,
+                           check: SafetyCheck | None = None, *, max_tries: int | None = None) -> Decision:
+        """Propose ``n`` candidates, score them (if the method scores), and pick the first of the rule's
+        order that passes ``check``. One seed drives proposal, scoring and selection (drawn and
+        recorded when None)."""
+        scored = self.propose_and_score(cloud, n, seed)
+        t2 = time.perf_counter()
+        sel = select(scored.candidates, scored.rewards, self.rule, check=check, temperature=self.temperature,
+                     seed=scored.seed, max_tries=max_tries)
+        ms = dict(scored.timings_ms) | {"select": (time.perf_counter() - t2) * 1e3}
+        ms["total"] = ms["propose"] + ms["score"] + ms["select"]
+        return Decision(self.name, scored.candidates, scored.rewards,
+                        None if self.scorer is None else self.scorer.identity, sel, scored.seed, self.identities, ms)
+
+
+@dataclass(frozen=True, eq=False)
+class Scored:
+    """A method's candidates for one state, their rewards (None without a scorer) and the order in which
+    its rule would try them: what a front end shows before the operator or the selector decides."""
+
+    candidates: Candidates
+    rewards: np.ndarray | None
+    order: tuple[int, ...]
+    seed: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
 
 
 def propose_encoded(policy: DiffusionPolicy, state: EncodedState, n: int, seed: int, *, steps: int | None = None,

@@ -1,18 +1,24 @@
-"""Stage-2 training data shared by DPO and the explicit reward head: framed states, pair batches, plots.
+"""Stage-2 training shared by DPO and the explicit reward head: framed states, pair batches, the
+epoch/batch loop over them (``train_pair_epochs``), plots.
 
 Each preference state is validated and normalised once (its own frame, like stage 1); every
 batch then draws its own subsample and augmentation, applied to the cloud and to every action of
-the state together, so a pair's winner and loser always move with their cloud.
+the state together, so a pair's winner and loser always move with their cloud. Every draw of a
+batch derives from (seed, epoch, iteration[, rank]), so a run resumed from a saved epoch repeats
+the uninterrupted one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from policy.data import AugmentConfig, augment, split_by_trial
 from policy.normalize import Normalizer, fixed_count
@@ -102,23 +108,149 @@ def generator(*key: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(np.random.SeedSequence(list(key)).generate_state(1)[0]))
 
 
-def progress_bar(enabled: bool, metric: str):
-    """rich progress: loss, ``metric`` (implicit or pair accuracy), validation, it/s, ETA."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+@dataclass(frozen=True)
+class BatchKey:
+    """Where a batch sits in a run: every random draw of the batch derives from it."""
 
-    return Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TextColumn("loss {task.fields[loss]:.4f}"), TextColumn(metric + " {task.fields[acc]:.2f}"),
-        TextColumn("val {task.fields[val]}"), TextColumn("{task.fields[its]:.2f} it/s"), TimeElapsedColumn(),
-        TextColumn("ETA"), TimeRemainingColumn(), disable=not enabled, transient=False,
-    )
+    epoch: int
+    iteration: int
+    rank: int = 0
+    world: int = 1
+
+    def seed(self, seed: int, *extra: int) -> tuple[int, ...]:
+        """(seed, epoch, iteration, *extra), plus the rank under DDP (a single process keeps its old keys)."""
+        return (seed, self.epoch, self.iteration, *extra) + ((self.rank,) if self.world > 1 else ())
+
+
+@dataclass(frozen=True)
+class PairLoop:
+    """What a pair-batch training iterates over, and how: the parts DPO and the reward head share.
+
+    batch_size: states per optimiser step, all ranks together (each rank takes its slice).
+    """
+
+    prepared: Sequence[PreparedPairs]
+    train_idx: Sequence[int]
+    n_points: int
+    augment: AugmentConfig | None
+    scale: float
+    ordered: bool
+    batch_size: int
+    epochs: int
+    seed: int
+    device: torch.device
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def n_batches(self) -> int:
+        return max(1, math.ceil(len(self.train_idx) / self.batch_size))
+
+    @property
+    def total_steps(self) -> int:
+        return self.epochs * self.n_batches
+
+
+@dataclass
+class PairProgress:
+    """The running state of a pair-batch training: what a resumed run restores and the summary reports.
+
+    wall_s: seconds spent in training steps, over every run of this training (validation excluded).
+    pairs_seen: pairs over all ranks; first_loss: the very first step's loss (log 2 for DPO).
+    """
+
+    history: list[dict] = field(default_factory=list)
+    step: int = 0
+    wall_s: float = 0.0
+    pairs_seen: int = 0
+    first_loss: float | None = None
+
+    @property
+    def epoch(self) -> int:
+        return len(self.history)
+
+
+#: ``step_fn(device_batch, key) -> (loss, accuracy)``: one batch's differentiable loss and its pair accuracy.
+StepFn = Callable[[PairBatch, BatchKey], tuple[torch.Tensor, float]]
+#: ``validate_fn() -> {"loss", "acc"}`` on held-out states, or None without any.
+ValidateFn = Callable[[], "dict[str, float] | None"]
+
+
+def _reduce_sums(values: list[float], loop: PairLoop) -> list[float]:
+    if loop.world <= 1:
+        return values
+    t = torch.tensor(values, dtype=torch.float64, device=loop.device)
+    dist.all_reduce(t)
+    return t.tolist()
+
+
+def train_pair_epochs(loop: PairLoop, net: torch.nn.Module, opt: torch.optim.Optimizer,
+                      params: list[torch.nn.Parameter], step_fn: StepFn, validate_fn: ValidateFn,
+                      lr_fn: Callable[[int, int], float], *, grad_clip: float | None, description: str,
+                      metric: str, progress: bool, state: PairProgress | None = None,
+                      on_epoch: Callable[[PairProgress], None] | None = None) -> PairProgress:
+    """Run epochs ``state.epoch`` .. ``loop.epochs`` of pair batches: seeded permutation, batch slicing
+    (per rank under DDP), collate + augment, lr schedule, backward, clip, step, then validation and
+    one history row per epoch; ``on_epoch`` (saving, say) after each. Returns the updated state."""
+    from policy.train_sl import progress_bar
+
+    st = state or PairProgress()
+    total = loop.total_steps
+    steps_run, run_wall = 0, 0.0
+    last = st.history[-1] if st.history else None
+    with progress_bar(progress and loop.rank == 0, metric) as bar:
+        job = bar.add_task(description, total=total, completed=st.epoch * loop.n_batches,
+                           loss=last["train_loss"] if last else float("nan"), acc=last["train_acc"] if last else 0.0,
+                           val=_val_text(last), its=0.0)
+        for epoch in range(st.epoch, loop.epochs):
+            net.train()
+            perm = np.random.default_rng([loop.seed, epoch]).permutation(loop.train_idx)
+            loss_sum = acc_sum = n_sum = 0.0
+            for it in range(loop.n_batches):
+                glob = perm[it * loop.batch_size:(it + 1) * loop.batch_size]
+                if len(glob) < loop.world:
+                    continue
+                part = glob if loop.world == 1 else np.array_split(glob, loop.world)[loop.rank]
+                key = BatchKey(epoch, it, loop.rank, loop.world)
+                t0 = time.perf_counter()
+                rng = np.random.default_rng(list(key.seed(loop.seed)))
+                batch = collate_pairs([loop.prepared[i] for i in part], loop.n_points, rng, loop.augment, loop.scale,
+                                      loop.ordered).to(loop.device)
+                for g in opt.param_groups:
+                    g["lr"] = lr_fn(st.step, total)
+                loss, acc = step_fn(batch, key)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if grad_clip:
+                    torch.nn.utils.clip_grad_norm_(params, grad_clip)
+                opt.step()
+                st.step += 1
+                steps_run += 1
+                lv, n = float(loss.detach()), float(batch.mask.sum())
+                st.first_loss = lv if st.first_loss is None else st.first_loss
+                dt = time.perf_counter() - t0
+                run_wall += dt
+                st.wall_s += dt
+                loss_sum, acc_sum, n_sum = loss_sum + lv * n, acc_sum + acc * n, n_sum + n
+                bar.update(job, advance=1, loss=lv, acc=acc, its=steps_run / max(run_wall, 1e-9))
+            loss_sum, acc_sum, n_sum = _reduce_sums([loss_sum, acc_sum, n_sum], loop)
+            if n_sum == 0:
+                raise ValueError(f"{len(loop.train_idx)} training states cannot feed {loop.world} processes")
+            st.pairs_seen += int(n_sum)
+            val = validate_fn()
+            st.history.append({"epoch": epoch + 1, "step": st.step, "train_loss": loss_sum / n_sum,
+                               "train_acc": acc_sum / n_sum, "val_loss": val and val["loss"],
+                               "val_acc": val and val["acc"], "lr": lr_fn(max(st.step - 1, 0), total)})
+            bar.update(job, val=_val_text(st.history[-1]))
+            if on_epoch is not None:
+                on_epoch(st)
+    return st
+
+
+def _val_text(row: dict | None) -> str:
+    if row is None or row.get("val_loss") is None:
+        return "-"
+    return f"{row['val_loss']:.4f}/{row['val_acc']:.2f}"
 
 
 def plot_history(history: list[dict], path: Path, title: str, acc_label: str) -> None:

@@ -172,9 +172,10 @@ class ImplicitScorer:
         return x_t.to(dev), tt.to(dev), eps.to(dev), n
 
     @torch.no_grad()
-    def score_draws(self, cloud, candidates, *, seed: int | None = None, draws: int | None = None,
-                    encoded: dict | None = None) -> np.ndarray:
-        """Per-draw rewards, float64 (M, n); ``score`` is their mean."""
+    def denoising_errors(self, cloud, candidates, *, seed: int | None = None, draws: int | None = None,
+                         encoded: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Per-draw ε-MSE of the DPO and of the SL model, float64 (M, n) each, on the same (ε, t) draws.
+        The SL error alone is the reference model's likelihood proxy (lower = more probable)."""
         m = self.draws if draws is None else int(draws)
         s = default_seed(candidates, seed)
         base, ctx_sl, ctx_dpo = self._states(cloud, s, encoded)
@@ -183,8 +184,14 @@ class ImplicitScorer:
         for pol, ctx in ((self.dpo, ctx_dpo), (self.sl, ctx_sl)):
             pol.net.eval()
             pred = pol.net.denoiser(ctx, x_t, t, base.centre)
-            mse.append((pred - eps).square().mean(dim=(-1, -2))[0].double())
-        return (-self.beta_t * (mse[0] - mse[1])).reshape(m, n).cpu().numpy()
+            mse.append((pred - eps).square().mean(dim=(-1, -2))[0].double().reshape(m, n).cpu().numpy())
+        return mse[0], mse[1]
+
+    def score_draws(self, cloud, candidates, *, seed: int | None = None, draws: int | None = None,
+                    encoded: dict | None = None) -> np.ndarray:
+        """Per-draw rewards, float64 (M, n); ``score`` is their mean."""
+        err_dpo, err_sl = self.denoising_errors(cloud, candidates, seed=seed, draws=draws, encoded=encoded)
+        return -self.beta_t * (err_dpo - err_sl)
 
     def score(self, cloud, candidates, *, seed: int | None = None, encoded: dict | None = None) -> np.ndarray:
         return self.score_draws(cloud, candidates, seed=seed, encoded=encoded).mean(axis=0).astype(np.float32)

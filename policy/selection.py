@@ -102,6 +102,11 @@ def selection_order(rewards: np.ndarray | None, n: int, rule: str, *, temperatur
     return tuple(int(i) for i in np.argsort(-keys, kind="stable"))
 
 
+def selection_rng(seed: int | None) -> np.random.Generator:
+    """The generator behind the random and softmax orders of a decision seeded with ``seed``."""
+    return np.random.default_rng([0 if seed is None else int(seed), 31])
+
+
 def softmax_probabilities(rewards: np.ndarray, temperature: float) -> np.ndarray:
     """P(first choice = i) under the softmax rule."""
     z = np.asarray(rewards, dtype=np.float64) / temperature
@@ -143,8 +148,7 @@ def select(candidates: Candidates | np.ndarray, rewards: np.ndarray | None = Non
     if spec is None:
         raise ValueError("select() needs the task for bare candidate arrays (task=...)")
     n = len(pts)
-    rng = np.random.default_rng([0 if seed is None else int(seed), 31])
-    order = selection_order(rewards, n, rule, temperature=temperature, rng=rng)
+    order = selection_order(rewards, n, rule, temperature=temperature, rng=selection_rng(seed))
     limit = n if max_tries is None else max(1, min(n, int(max_tries)))
     attempts: list[Attempt] = []
     for rank, i in enumerate(order[:limit]):

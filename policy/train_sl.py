@@ -291,7 +291,11 @@ def validation_loss(net: PolicyNet, diffusion: Diffusion, prepared, idx: list[in
     return total / max(count, 1.0)
 
 
-def _progress(enabled: bool):
+def progress_bar(enabled: bool, metric: str | None = None):
+    """The rich progress bar of every trainer (SL, DPO, reward head): loss, ``metric`` (an accuracy field
+    ``acc``, when given), validation, it/s, ETA. One constructor, so every stage reads the same. It writes
+    to stderr, so a command's ``--json`` output on stdout stays parseable."""
+    from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -301,11 +305,12 @@ def _progress(enabled: bool):
         TimeRemainingColumn,
     )
 
+    metric_col = [TextColumn(metric + " {task.fields[acc]:.2f}")] if metric else []
     return Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TextColumn("loss {task.fields[loss]:.4f}"), TextColumn("val {task.fields[val]}"),
+        TextColumn("loss {task.fields[loss]:.4f}"), *metric_col, TextColumn("val {task.fields[val]}"),
         TextColumn("{task.fields[its]:.2f} it/s"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-        disable=not enabled, transient=False,
+        console=Console(stderr=True), disable=not enabled, transient=False,
     )
 
 
@@ -379,7 +384,7 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist) -> d
     eval_net = build_net(cfg.model).to(device) if ema is not None else net
     states_seen, steps_run, wall = 0, 0, 0.0
 
-    with _progress(cfg.progress and dd.main) as bar:
+    with progress_bar(cfg.progress and dd.main) as bar:
         job = bar.add_task(f"train sl {task.name}", total=total_steps, completed=start_epoch * n_batches,
                            loss=history[-1]["train_loss"] if history else float("nan"),
                            val=f"{history[-1]['val_loss']:.4f}" if history and history[-1].get("val_loss") is not None else "-",

@@ -51,6 +51,7 @@ from sessions.records import (
     StepProblem,
     StepRecord,
     StoredStep,
+    TargetInfo,
     TrialInfo,
     TrialOutcome,
 )
@@ -72,7 +73,7 @@ __all__ = [
     "InvalidRecordError", "MissingBlobError", "Observation", "PreferenceDataset", "PreferenceState", "ResumePoint",
     "SafetyRecord", "SchemaVersionError", "Selection", "SessionInfo", "SessionMode", "SessionStore", "SessionStoreError",
     "SLDataset", "SLState", "SQLiteSessionStore", "Stage1Annotation", "StepKey", "StepProblem", "StepRecord",
-    "StoreCorruptError", "StoreNotFoundError", "StoredStep", "TrialInfo", "TrialOutcome", "UnknownSessionError",
+    "StoreCorruptError", "StoreNotFoundError", "StoredStep", "TargetInfo", "TrialInfo", "TrialOutcome", "UnknownSessionError",
     "build_preference_dataset", "build_sl_dataset", "default_root", "export_session", "file_sha256", "import_session", "open_store",
     "split_trials",
 ]

@@ -492,6 +492,29 @@ class Event:
     payload: dict = field(default_factory=dict)
 
 
+@dataclass(frozen=True, eq=False)
+class TargetInfo:
+    """A captured target: the segmented cloud an operator recorded as the goal shape of an object.
+
+    A real cell scores its metrics and its success check against the latest capture for its task
+    and object (the simulated cell keeps its own analytic target). id: counts from 1 per store.
+    task / object: what it is the target of. session_id: the session it was captured in, if any.
+    blob: the cloud's .npz path relative to the store's root. created: Unix seconds.
+    cloud: the captured points (world frame, metres); None when listed without loading.
+    """
+
+    id: int
+    task: str
+    object: str
+    created: float
+    note: str
+    session_id: str | None
+    n_points: int
+    blob: str
+    blob_sha256: str
+    cloud: PointCloud | None = None
+
+
 @dataclass(frozen=True)
 class ResumePoint:
     """Where recording continues: the next (trial, step). ``trial_open`` False means start trial ``trial``."""

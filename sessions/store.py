@@ -4,6 +4,7 @@ Layout under the root (default ``./data/sessions``, or ``$DEFORMPAM_SESSIONS``):
 
     sessions.db                         SQLite, WAL, foreign keys on: every record but the observations
     blobs/<session>/tTTTT-sSSSS.npz     one observation per step (cloud, optionally the RGB-D frame)
+    targets/<task>/<object>/<stamp>.npz one captured target cloud per row of the ``targets`` table
 
 Crash safety: a step's blob is written to a temporary name, fsynced and renamed before the
 step's transaction commits (``synchronous=FULL``), so a killed process loses at most the step
@@ -28,6 +29,7 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from hardware.annotation import RankingAnnotation
+from hardware.cloud import PointCloud
 from hardware.primitives import Action, PrimitiveKind, PrimitiveParams
 from sessions import codec
 from sessions.blobs import atomic_write, ensure_dir, read_blob, sweep_temp_files
@@ -55,13 +57,14 @@ from sessions.records import (
     StepProblem,
     StepRecord,
     StoredStep,
+    TargetInfo,
     TrialInfo,
     TrialOutcome,
     check_json_dict,
     is_metrics,
 )
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 1: sessions, trials, steps, annotations, events; 2: + targets
 DB_NAME = "sessions.db"
 ENV_VAR = "DEFORMPAM_SESSIONS"
 DEFAULT_ROOT = Path("data/sessions")
@@ -130,7 +133,22 @@ CREATE TABLE events (
 );
 CREATE INDEX events_by_session ON events(session_id, id);
 """
-_TABLES = {"meta", "sessions", "trials", "steps", "annotations", "events"}
+# Version 2: captured targets (a task's goal shape for one object), cloud in a blob file like a step's.
+_SCHEMA_V2 = """
+CREATE TABLE targets (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    task TEXT NOT NULL,
+    object TEXT NOT NULL,
+    created REAL NOT NULL,
+    note TEXT NOT NULL DEFAULT '',
+    session_id TEXT REFERENCES sessions(id),
+    blob TEXT NOT NULL UNIQUE,
+    blob_sha256 TEXT NOT NULL,
+    n_points INTEGER NOT NULL CHECK (n_points > 0)
+);
+CREATE INDEX targets_by_object ON targets(task, object, id);
+"""
+_TABLES = {"meta", "sessions", "trials", "steps", "annotations", "events", "targets"}
 
 
 def default_root(explicit: str | os.PathLike | None = None) -> Path:
@@ -211,6 +229,11 @@ class SessionStore(Protocol):
     def log_event(self, session_id: str, kind: str, payload: dict | None = None, *, trial: int | None = None,
                   step: int | None = None, time: float | None = None) -> Event: ...
     def events(self, session_id: str) -> list[Event]: ...
+    def save_target(self, task, object_name: str, cloud: PointCloud, note: str = "", *,
+                    session_id: str | None = None, created: float | None = None) -> TargetInfo: ...
+    def targets(self, task, object_name: str | None = None, load: bool = False) -> list[TargetInfo]: ...
+    def latest_target(self, task, object_name: str, load: bool = True) -> TargetInfo | None: ...
+    def load_target(self, target: TargetInfo) -> PointCloud: ...
     def verify(self, session_id: str) -> list[StepProblem]: ...
     def close(self) -> None: ...
 
@@ -280,6 +303,12 @@ class SQLiteSessionStore:
         if version < 1:
             conn.close()
             raise SchemaVersionError(f"{self.db_path} has unknown session schema version {version}")
+        if version < SCHEMA_VERSION:
+            try:
+                tables = self._migrate(conn)
+            except BaseException:
+                conn.close()
+                raise
         missing = _TABLES - tables
         if missing:
             conn.close()
@@ -294,7 +323,7 @@ class SQLiteSessionStore:
             if tables:
                 conn.execute("ROLLBACK")
                 return tables
-            for stmt in _SCHEMA.split(";"):
+            for stmt in (_SCHEMA + _SCHEMA_V2).split(";"):
                 if stmt.strip():
                     conn.execute(stmt)
             conn.executemany(
@@ -307,6 +336,25 @@ class SQLiteSessionStore:
                 conn.execute("ROLLBACK")
             raise
         return set(_TABLES) | {"sqlite_sequence"}
+
+    @staticmethod
+    def _migrate(conn: sqlite3.Connection) -> set[str]:
+        """Bring an older store up to ``SCHEMA_VERSION`` in one transaction (only adds tables, so
+        what an older version wrote stays as it was); another process may have done it first."""
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            version = int(conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
+            if version < 2:
+                for stmt in _SCHEMA_V2.split(";"):
+                    if stmt.strip():
+                        conn.execute(stmt)
+            conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
+            conn.execute("COMMIT")
+        except BaseException:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
+        return {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
 
     @property
     def schema_version(self) -> int:
@@ -802,6 +850,83 @@ class SQLiteSessionStore:
         rows = self._query("SELECT id, time, kind, trial, step, payload_json FROM events WHERE session_id = ? ORDER BY id",
                            (session_id,))
         return [Event(session_id, r[0], r[1], r[2], r[3], r[4], json.loads(r[5])) for r in rows]
+
+
+    # --- targets --------------------------------------------------------------------------------
+
+    _TARGET_COLS = "id, task, object, created, note, session_id, n_points, blob, blob_sha256"
+
+    def save_target(self, task, object_name, cloud, note="", *, session_id=None, created=None) -> TargetInfo:
+        """Record ``cloud`` as the newest target of ``object_name`` in ``task`` (earlier ones are kept).
+
+        The blob is written (temporary name, fsync, rename) before the row commits, so a crash leaves
+        at most an unreferenced file. With ``session_id`` the capture is also logged in that session."""
+        from hardware.tasks import TaskSpec
+
+        task_name = task.name if isinstance(task, TaskSpec) else str(task)
+        for what, name in (("task", task_name), ("object name", object_name)):
+            if not isinstance(name, str) or not _ID_RE.match(name):
+                raise InvalidRecordError(f"target {what} must be 1-128 letters, digits, '.', '_' or '-', got {name!r}")
+        if not isinstance(cloud, PointCloud):
+            raise InvalidRecordError(f"a target is a hardware.cloud.PointCloud, got {type(cloud).__name__}")
+        if len(cloud) == 0:
+            raise InvalidRecordError(f"refusing an empty cloud as the target of {task_name}/{object_name}")
+        if not isinstance(note, str):
+            raise InvalidRecordError(f"a target note is a string, got {type(note).__name__}")
+        if session_id is not None:
+            self.get_session(session_id)
+        created = time.time() if created is None else float(created)
+        data = codec.npz_bytes(codec.observation_arrays(Observation(cloud)))
+        digest = codec.sha256(data)
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(created))
+        rel = f"targets/{task_name}/{object_name}/{stamp}-{secrets.token_hex(4)}.npz"
+        path = self.root / rel
+        ensure_dir(path.parent)
+        atomic_write(path, data)
+        with self._tx() as c:
+            cur = c.execute(
+                "INSERT INTO targets (task, object, created, note, session_id, blob, blob_sha256, n_points) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (task_name, object_name, created, note, session_id, rel, digest, len(cloud)),
+            )
+            tid = int(cur.lastrowid)
+            if session_id is not None:
+                self._event(c, session_id, created, "target_captured",
+                            {"target": tid, "task": task_name, "object": object_name, "n_points": len(cloud),
+                             "note": note})
+        return TargetInfo(tid, task_name, object_name, created, note, session_id, len(cloud), rel, digest, cloud)
+
+    def _target_from_row(self, row: tuple, load: bool) -> TargetInfo:
+        info = TargetInfo(int(row[0]), row[1], row[2], float(row[3]), row[4], row[5], int(row[6]), row[7], row[8])
+        return dataclasses.replace(info, cloud=self.load_target(info)) if load else info
+
+    def targets(self, task, object_name=None, load=False) -> list[TargetInfo]:
+        """Every captured target of ``task`` (of one object when given), oldest first."""
+        from hardware.tasks import TaskSpec
+
+        sql, args = f"SELECT {self._TARGET_COLS} FROM targets WHERE task = ?", [task.name if isinstance(task, TaskSpec) else str(task)]
+        if object_name is not None:
+            sql += " AND object = ?"
+            args.append(object_name)
+        return [self._target_from_row(r, load) for r in self._query(sql + " ORDER BY id", tuple(args))]
+
+    def latest_target(self, task, object_name, load=True) -> TargetInfo | None:
+        """The newest capture for ``object_name`` in ``task`` (its cloud loaded), or None if none was captured."""
+        from hardware.tasks import TaskSpec
+
+        row = self._query_one(f"SELECT {self._TARGET_COLS} FROM targets WHERE task = ? AND object = ? ORDER BY id DESC LIMIT 1",
+                              (task.name if isinstance(task, TaskSpec) else str(task), object_name))
+        return None if row is None else self._target_from_row(row, load)
+
+    def load_target(self, target) -> PointCloud:
+        """A target's cloud; a missing or damaged blob raises an error naming the target."""
+        where = f"target {target.id} ({target.task}/{target.object})"
+        path = self.root / target.blob
+        arrays = read_blob(path, target.blob_sha256, where)
+        try:
+            return codec.observation_from_arrays(arrays).cloud
+        except (ValueError, KeyError) as exc:
+            raise CorruptBlobError(f"{where}: blob holds invalid arrays ({exc}): {path}", where, path) from None
 
 
 def _now() -> float:  # log_event's ``time`` parameter shadows the module inside it

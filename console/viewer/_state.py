@@ -71,6 +71,9 @@ class ViewerState:
     ranking: candidate indices ranked so far, best first. unrankable: indices set aside.
     picking: "override" / "a0" while the operator picks two cloud points; None otherwise.
     picked: float32 (k, 3), k <= 2, the points picked so far (first = first role).
+    a0: the operator's annotated optimal action, float32 (2, 3) in role order, or None; drawn as
+        its own glyph so the operator sees what the ranking will be paired against.
+    a0_better: the operator judged a0 better than every candidate (needs ``a0``).
     step, max_steps: the step about to be taken (0-based count of steps done) and the
         trial's limit (None = the task's).
     mode: the console mode shown in the panel ("guided", "ranking", "autonomous", "review").
@@ -97,6 +100,8 @@ class ViewerState:
     unrankable: tuple[int, ...] = ()
     picking: PickPurpose | None = None
     picked: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    a0: np.ndarray | None = None
+    a0_better: bool = False
     step: int = 0
     max_steps: int | None = None
     mode: str = "guided"
@@ -181,6 +186,14 @@ class ViewerState:
         if not np.isfinite(picked).all():
             raise ValueError("picked has a non-finite coordinate")
         set_("picked", _readonly(picked))
+        if self.a0 is not None:
+            a0 = np.array(getattr(self.a0, "points", self.a0), dtype=np.float32)
+            if a0.shape != (2, 3) or not np.isfinite(a0).all():
+                raise ValueError(f"a0 must be finite with shape (2, 3), got {a0.shape}")
+            set_("a0", _readonly(a0))
+        set_("a0_better", bool(self.a0_better))
+        if self.a0_better and self.a0 is None:
+            raise ValueError("a0_better is set but there is no a0")
 
         if int(self.step) < 0:
             raise ValueError(f"step must be >= 0, got {self.step}")

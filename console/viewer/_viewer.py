@@ -49,6 +49,7 @@ CLOUD_FALLBACK = np.array([200, 80, 60], np.uint8)  # a cloud without colours
 TARGET_COLOR = (40, 190, 90)
 TARGET_MAX_POINTS = 1200
 PICK_BRIDGE = 0.04  # height (m) of the line joining two picked points
+A0_COLOR = (220, 20, 60)  # the annotated optimal action: a colour no candidate or pick uses
 WORKSPACE_COLOR = (60, 100, 200)
 TABLE_COLOR = (214, 210, 200)
 CLOUD_POINT_SIZE = 0.005
@@ -103,6 +104,8 @@ class SceneHandles:
     picks: viser.BatchedMeshHandle | None = None
     pick_line: viser.LineSegmentsHandle | None = None
     pick_labels: list[viser.LabelHandle] = field(default_factory=list)
+    a0_line: viser.LineSegmentsHandle | None = None
+    a0_label: viser.LabelHandle | None = None
     markers_of: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     candidate_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
     glyph_key: tuple = ()
@@ -550,6 +553,7 @@ class Viewer:
             self._render_workspace(s)
             self._render_glyphs(s)
             self._render_picks(s)
+            self._render_a0(s)
             self._render_panel(s)
             self._sync_scene_click(s)
         self._rendered = s
@@ -775,6 +779,32 @@ class Viewer:
                     )
                 )
 
+    def _render_a0(self, s: ViewerState) -> None:
+        """The annotated a0: a bridge (up, across, down) from its first to its second point, so it
+        stands out above the candidates, and a label at its first point."""
+        h = self._h
+        if s.a0 is None:
+            for name in ("a0_line", "a0_label"):
+                handle = getattr(h, name)
+                if handle is not None:
+                    handle.remove()
+                    setattr(h, name, None)
+            return
+        a, b = s.a0
+        up = np.array([0.0, 0.0, PICK_BRIDGE], np.float32)
+        seg = np.stack([[a, a + up], [a + up, b + up], [b + up, b]]).astype(np.float32)
+        text = "a0 (better than all)" if s.a0_better else "a0"
+        pos = tuple(float(v) for v in a + up + np.array([0, 0, 0.01], np.float32))
+        if h.a0_line is None:
+            h.a0_line = self._server.scene.add_line_segments(
+                "/a0/line", seg, A0_COLOR, thickness=5.0, thickness_units="screen"
+            )
+            h.a0_label = self._server.scene.add_label("/a0/label", text, position=pos, anchor="bottom-center")
+        else:
+            h.a0_line.points = seg
+            h.a0_label.text = text
+            h.a0_label.position = pos
+
     def _sync_scene_click(self, s: ViewerState) -> None:
         """Scene-level clicks are only listened to while picking, so ordinary clicks and
         camera drags stay untouched."""
@@ -883,6 +913,10 @@ def _safety_md(s: ViewerState) -> str:
 def _ranking_md(s: ViewerState) -> str:
     ranked = ", ".join(f"{k + 1}. [{i}]" for k, i in enumerate(s.ranking)) or "none yet"
     lines = [f"**Ranked (best first)** {ranked}"]
+    if s.a0 is not None:
+        lines.append("**a0** annotated" + (", judged better than every candidate" if s.a0_better else ""))
+    elif s.mode == "ranking":
+        lines.append("**a0** not annotated yet")
     if s.unrankable:
         lines.append("**Unrankable** " + ", ".join(f"[{i}]" for i in s.unrankable))
     left = [i for i in range(s.n) if i not in s.ranking and i not in s.unrankable]

@@ -107,3 +107,28 @@ def test_collection_sized_in_states_spans_trials(store):
     assert sum(len(t) for t in report.trials) == 3 and len(report.trials) == 3
     assert report.outcomes == ["success"] * 3
     assert [t.seed for t in store.trials(report.session)] == [0, 1, 2]
+
+
+def test_autonomous_run_with_a_method_reuses_its_scores_and_order(store, tmp_path):
+    from policy.methods import build_method
+
+    sl = _untrained_policy("rope")
+    dpo = DiffusionPolicy(sl.task, sl.model_config, seed=1)  # a different network: non-zero implicit rewards
+    method = build_method("deformpam", {"sl": sl, "dpo": dpo}, check_reference=False)
+    report = run_headless("rope", "autonomous", store, steps=1, seed=4, method=method, n_candidates=4)
+    step = report.trials[0][0]
+    rec = next(iter(store.steps(report.session))).record
+    assert rec.scorer == method.scorer.identity and len(rec.rewards) == 4
+    assert store.get_session(report.session).policy["method"] == "deformpam"
+    # the loop's proposal is the method's own decision for the same cloud and seed, bit for bit
+    setup = build_sim_loop("rope", store, "autonomous", seed=4, method=method, n_candidates=4)
+    try:
+        observed = setup.loop.observe()
+        proposal = setup.loop.propose(observed.cloud, seed=123)
+        direct = method.propose_and_score(observed.cloud, 4, seed=123)
+        assert np.array_equal(np.stack([a.points for a in proposal.candidates]), direct.candidates.points)
+        assert np.allclose(proposal.rewards, direct.rewards) and proposal.order == direct.order
+        assert proposal.order == tuple(int(i) for i in np.argsort(-np.asarray(proposal.rewards), kind="stable"))
+    finally:
+        setup.close()
+    assert step.chosen is None or step.chosen == next(v.candidate for v in step.verdicts if v.ok)

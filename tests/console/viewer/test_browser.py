@@ -101,3 +101,52 @@ def test_chromium_shows_cloud_and_candidates_and_a_click_selects(rope_cloud):
         if browser is not None:
             browser.close()
         viewer.close()
+
+
+class RingProposer:
+    """Eight far-apart pick-and-place candidates on a ring, so a click lands on exactly one."""
+
+    def propose(self, cloud, n=8, seed=None):
+        return [ROPE.make_action(c) for c in ring_candidates(8)]
+
+
+@pytest.mark.asyncio
+async def test_a_click_on_a_candidate_in_chromium_moves_the_selection_in_the_console(tmp_path):
+    import asyncio
+
+    from console.app import ConsoleApp
+    from console.headless import build_sim_loop
+    from sessions import open_store
+    from tests.console.test_app import ready, wait_until
+
+    store = open_store(tmp_path / "sessions")
+    setup = build_sim_loop("rope", store, "guided", seed=1)
+    setup.loop.proposer = RingProposer()
+    viewer = Viewer(port=0)
+    browser = None
+    try:
+        app = ConsoleApp(setup.loop, viewer=viewer)
+        async with app.run_test() as pilot:
+            await wait_until(pilot, ready(app))
+            assert viewer.state.n == 8 and app.selected == 0 and viewer.state.selected == 0
+            browser = await asyncio.to_thread(HeadlessChromium, 1280, 800, None, 20)
+            await asyncio.to_thread(browser.navigate, viewer.url)
+            await wait_until(pilot, lambda: viewer.server.get_clients(), timeout=20)
+            client = next(iter(viewer.server.get_clients().values()))
+            await wait_until(pilot, lambda: client.camera.update_timestamp != 0.0, timeout=20)
+            # The page fades the scene in (software WebGL is slow at first): click until it lands.
+            for _ in range(30):
+                await asyncio.to_thread(browser.click, *project(client.camera, ring_candidates(8)[5, 0]))
+                await pilot.pause(0.5)
+                if app.selected == 5:
+                    break
+            assert app.selected == 5, f"the click never reached the console (selected {app.selected})"
+            assert app.table.cursor_row == 5 and viewer.state.selected == 5
+            await pilot.press("up")  # and back: the table's cursor moves the viewer's highlight
+            assert viewer.state.selected == 4
+    finally:
+        if browser is not None:
+            browser.close()
+        viewer.close()
+        setup.close()
+        store.close()

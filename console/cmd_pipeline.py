@@ -1,0 +1,98 @@
+"""``deformpam bench pipeline``: the paper's experiment end to end on the simulated cell."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from console.pipeline import ALL_METHODS, PAPER_SIZES, Pipeline, PipelineConfig
+
+DESCRIPTION = """\
+The paper's experiment on the simulated cell, recorded as sessions in OUT/sessions:
+  1. stage 1: the scripted expert collects the paper's states (pile 400, rope 200, T-shirt 200;
+     K = 9 auxiliary actions) and the SL policy is trained on them;
+  2. stage 2: the SL policy proposes N = 8 candidates per state on-policy, the lookahead oracle
+     annotates a0 and ranks them (pile 200, rope 100, T-shirt 146 states); DPO finetuning, the
+     explicit reward head and SL+SL are trained on that;
+  3. evaluation: 20 trials per method (sl, sl+sl, dpo+implicit-ras, sl+explicit-ras, deformpam,
+     random) from seeds never used in training; for the T-shirt also final coverage against
+     N in {1, 2, 4, 8, 16} for RAS and random choice.
+Writes OUT/report.md (table, the paper's claims checked, figures), OUT/report.json and PNGs.
+On a CPU the network is the 'small' preset and the trainers' CPU schedules (about an hour a task
+on two cores); on a GPU the paper-sized network and schedules. A rerun with the same settings
+continues after the last finished stage. --quick is a structural smoke run (a few minutes)."""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pipeline", help="the paper's experiment end to end: SL -> preferences -> DPO -> evaluation",
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, choices=sorted(PAPER_SIZES))
+    p.add_argument("--scale", type=float, default=1.0, help="multiply the paper's dataset sizes (default 1)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes and model: checks the whole path in minutes")
+    p.add_argument("--trials", type=int, default=None, help="evaluation trials per method (default 20)")
+    p.add_argument("--sweep-trials", type=int, default=None, help="trials per N of the N sweep (default 10)")
+    p.add_argument("--no-sweep", action="store_true", help="skip the final-coverage-against-N sweep")
+    p.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated methods to evaluate")
+    p.add_argument("--model", choices=["small", "default", "tiny"], default=None,
+                   help="network preset (default: small on CPU, the paper-sized default on CUDA)")
+    p.add_argument("--sl-epochs", type=int, default=None)
+    p.add_argument("--dpo-epochs", type=int, default=None)
+    p.add_argument("--reward-epochs", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, ...")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/pipeline/TASK[-quick])")
+    p.add_argument("--json", action="store_true", help="print {task, methods, report} as JSON")
+    p.set_defaults(func=run)
+
+
+def config_from_args(args: argparse.Namespace) -> PipelineConfig:
+    over = {k: v for k, v in (("trials", args.trials), ("sweep_trials", args.sweep_trials), ("model", args.model),
+                              ("sl_epochs", args.sl_epochs), ("dpo_epochs", args.dpo_epochs),
+                              ("reward_epochs", args.reward_epochs)) if v is not None}
+    over["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    if args.no_sweep:
+        over["sweep_ns"] = ()
+    return PipelineConfig.for_task(args.task, scale=args.scale, quick=args.quick, device=args.device,
+                                   seed=args.seed, **over)
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.pipeline_report import write_report
+
+    cfg = config_from_args(args)
+    out = args.out or Path("runs") / "pipeline" / (cfg.task + ("-quick" if args.quick else ""))
+    console = Console(stderr=True)
+    t0 = time.perf_counter()
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=True) as prog:
+        bars: dict[str, int] = {}
+
+        def progress(label: str, done: int, total: int) -> None:
+            if label not in bars:
+                bars[label] = prog.add_task(label, total=total)
+            prog.update(bars[label], completed=min(done, total), total=total)
+
+        pipe = Pipeline(cfg, out, progress=progress, log=lambda s: console.print(f"[dim]{s}[/]"))
+        try:
+            result = pipe.run()
+        finally:
+            pipe.close()
+    command = "deformpam " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
+    data = write_report(result, command=command)
+    console.print(f"{cfg.task}: {len(result.methods)} methods evaluated in {(time.perf_counter() - t0) / 60:.1f} min; "
+                  f"report {data['report']}")
+    if args.json:
+        print(json.dumps({k: data[k] for k in ("task", "methods", "report")} | {"claims": data["claims"]},
+                         default=str))
+    else:
+        for cl in data["claims"]:
+            verdict = {True: "[green]agrees[/]", False: "[red]disagrees[/]", None: "no claim"}[cl["agrees"]]
+            console.print(f"({cl['claim']}) {cl['text']}: {verdict}. {cl['measured']}")
+    return 0

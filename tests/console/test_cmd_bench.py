@@ -1,0 +1,103 @@
+"""``deformpam bench policy`` scoring keys and ``deformpam bench perf``: structure, not speed (no timed tests)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+
+import pytest
+import torch
+
+import console.perf as perf
+from console.cli import main
+from policy.rewards import DEFAULT_DRAWS
+
+#: Every figure of the performance summary (the one that needs a planning start may be left out, named).
+PERF_FIGURES = {"sim_step", "propose", "score", "propose_score", "safety_check", "safety_check_planned", "segment",
+                "session_record", "viewer_update", "viewer_delivered", "decision_latency"}
+PHASES = {"capture", "segment", "propose", "score", "check"}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def positive(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+def test_bench_policy_json_gains_the_scoring_keys(capsys):
+    argv = ["bench", "policy", "--json", "--size", "tiny", "--task", "rope", "--skip-train", "--repeats", "1",
+            "--unbatched-repeats", "1", "--threads", "1"]
+    assert main(argv) == 0
+    data = json.loads(capsys.readouterr().out)
+    for key in ("propose_ms", "score_ms", "score_unbatched_ms", "decision_ms", "decision_shared_encoder_ms",
+                "paper_propose_ms", "paper_score_ms", "paper_decision_ms"):
+        assert positive(data[key]), key
+    assert data["draws"] == DEFAULT_DRAWS and data["n"] == 8 and data["score_models"] == "untrained"
+    assert data["paper_ddim_steps"] > data["ddim_steps"] and data["paper_draws"] > data["draws"]
+    assert "train_states_per_s_parallel" not in data
+
+
+def test_bench_policy_skips_what_it_is_told_to(capsys):
+    assert main(["bench", "policy", "--json", "--size", "tiny", "--task", "rope", "--skip-train", "--skip-score",
+                 "--repeats", "1", "--threads", "1"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert positive(data["propose_ms"]) and "score_ms" not in data and "paper_score_ms" not in data
+
+
+@pytest.fixture(scope="module")
+def perf_run():
+    """One real ``bench perf --json`` at smoke sizes (tiny untrained models, 2 decisions, 1 sample a figure)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["bench", "perf", "--json", "--task", "rope", "--steps", "2", "--repeats", "1", "--size", "tiny",
+                     "--threads", "1"]) == 0
+    return json.loads(buf.getvalue())
+
+
+def test_perf_json_structure_and_positive_medians(perf_run):
+    data = perf_run
+    assert data["benchmark"] == "perf" and data["task"] == "rope" and data["steps"] == 2
+    figures = data["figures"]
+    assert set(figures) | set(data["left_out"]) == PERF_FIGURES and not set(figures) & set(data["left_out"])
+    assert {"sim_step", "propose", "score", "safety_check", "session_record", "viewer_update",
+            "decision_latency"} <= set(figures)
+    for name, f in [*figures.items(), *data["decision_phases"].items()]:
+        assert positive(f["median"]) and f["unit"] == "ms" and f["n"] >= 1 and f["what"] and f["source"], name
+    assert set(data["decision_phases"]) == PHASES
+    counts = data["decision_counts"]
+    assert figures["decision_latency"]["n"] == counts["steps"] == 2 == counts["plans"] + counts["no_plan"]
+    # A decision contains its phases: the whole is at least the largest of them.
+    assert figures["decision_latency"]["median"] >= max(f["median"] for f in data["decision_phases"].values())
+    assert data["models"]["source"] == "untrained" and "untrained" in data["models"]["note"]
+    assert data["models"]["sl"] != data["models"]["dpo"]
+
+
+def test_perf_table_says_the_models_are_untrained(perf_run, capsys, monkeypatch):
+    # The table renders that run's result (gathering again would only repeat the measurement).
+    monkeypatch.setattr(perf, "gather", lambda cfg, status=None: perf_run)
+    assert main(["bench", "perf", "--steps", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "performance summary" in out and "untrained" in out
+    for name in ("sim_step", "decision_latency", "decision: capture", "viewer_update"):
+        assert name in out, name
+
+
+def test_perf_dpo_needs_its_sl_model(capsys, tmp_path):
+    assert main(["bench", "perf", "--dpo", str(tmp_path)]) == 2
+    assert "--dpo needs --policy" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bench", ["sim", "expert", "policy", "safety", "perf"])
+def test_every_bench_has_help_and_json(bench, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", bench, "--help"])
+    assert exc.value.code == 0
+    assert "--json" in capsys.readouterr().out

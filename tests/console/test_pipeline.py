@@ -1,0 +1,100 @@
+"""The end-to-end experiment (``deformpam bench pipeline --quick``): every stage runs through the product's
+own path and the report has its structure. Numbers are not checked here (they are the benchmark's)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from console.cli import main
+from console.pipeline import ALL_METHODS, Pipeline, PipelineConfig, curves_of
+from console.pipeline_report import check_claims, mean_ci, summary_table
+from sessions import open_store
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline") / "rope"
+    code = main(["bench", "pipeline", "--task", "rope", "--quick", "--out", str(out), "--json"])
+    assert code == 0
+    return out
+
+
+def test_quick_pipeline_writes_the_report_and_records_sessions(quick_run, capsys):
+    report = json.loads((quick_run / "report.json").read_text())
+    assert report["task"] == "rope" and set(report["methods"]) == set(ALL_METHODS)
+    for name, m in report["methods"].items():
+        assert set(m["final"]) == {"iou", "coverage", "emd"}, name
+        assert all(np.isfinite(v) for v in m["final"].values())
+        assert len(m["steps"]) == 2 and all(1 <= s <= 2 for s in m["steps"])
+    assert set(report["figures"]) == {"curves", "heatmaps", "reward_order", "coverage_vs_n"}
+    for png in report["figures"].values():
+        assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (quick_run / "report.md").read_text()
+    assert "## Final metrics" in md and "## The paper's claims" in md and "| deformpam |" in md
+    assert {c["claim"] for c in report["claims"]} == {1, 2, 3, 4, 5}
+    assert set(report["sweep"]) == {"deformpam", "random"} and set(report["sweep"]["random"]) == {"1", "4"}
+    # everything is in the store: collection, ranking, and one autonomous session per evaluation
+    store = open_store(quick_run / "sessions", create=False)
+    try:
+        modes = sorted(s.mode.value for s in store.list_sessions())
+        assert modes.count("guided") == 1 and modes.count("ranking") == 1
+        assert modes.count("autonomous") == len(ALL_METHODS) + 4  # six methods + 2 x 2 sweep points
+        stages = json.loads((quick_run / "stages.json").read_text())
+        deformpam = store.get_session(stages["eval:deformpam"]["session"])
+        assert deformpam.policy["method"] == "deformpam" and {"sl", "dpo"} <= set(deformpam.policy)
+        ranked = list(store.steps(stages["stage2_collect"]["session"]))
+        assert len(ranked) == 6 and all(s.record.ranking is not None for s in ranked)
+    finally:
+        store.close()
+
+
+def test_a_rerun_skips_finished_stages_and_other_settings_are_refused(quick_run):
+    before = json.loads((quick_run / "stages.json").read_text())
+    cfg = PipelineConfig.for_task("rope", quick=True)
+    logs: list[str] = []
+    pipe = Pipeline(cfg, quick_run, log=logs.append)
+    try:
+        result = pipe.run()
+    finally:
+        pipe.close()
+    assert all("skipped" in line for line in logs if not line.startswith("reward_orders"))
+    assert result.methods["sl"].curves == before["eval:sl"]["curves"]
+    with pytest.raises(ValueError, match="other settings"):
+        Pipeline(PipelineConfig.for_task("rope", quick=True, trials=3), quick_run)
+
+
+def test_curves_hold_the_last_value_when_a_step_executes_nothing(tmp_path):
+    from console.headless import run_headless
+
+    store = open_store(tmp_path / "s")
+    try:
+        rep = run_headless("rope", "guided", store, steps=2, seed=1)
+        object.__setattr__(rep.trials[0][1], "metrics", None)
+        curves = curves_of(rep, store)
+        assert len(curves[0]) == 3 and curves[0][2] == curves[0][1]
+    finally:
+        store.close()
+
+
+def test_summary_statistics_and_claims_from_known_numbers():
+    m, h = mean_ci([1.0, 2.0, 3.0])
+    assert m == pytest.approx(2.0) and h == pytest.approx(1.96 * 1.0 / np.sqrt(3))
+    assert mean_ci([5.0]) == (5.0, 0.0)
+
+    from console.pipeline import MethodResult, PipelineResult
+
+    def res(name, finals, steps):
+        curves = [[{"iou": 0.1, "coverage": 0.1, "emd": 0.1}, {"iou": f, "coverage": f, "emd": 0.1}] for f in finals]
+        return MethodResult(name, "s", curves, ["x"] * len(finals), steps, [np.zeros((1, 3))] * len(finals))
+
+    cfg = PipelineConfig.for_task("rope", quick=True)
+    methods = {"sl": res("sl", [0.2, 0.6], [None, 2]), "deformpam": res("deformpam", [0.7, 0.75], [1, 2]),
+               "sl+sl": res("sl+sl", [0.3, 0.5], [None, None]),
+               "dpo+implicit-ras": res("dpo+implicit-ras", [0.8, 0.8], [1, 1])}
+    result = PipelineResult(cfg, None, {}, methods, {"deformpam": {1: [0.2], 4: [0.5]}, "random": {1: [0.3], 4: [0.3]}})
+    table = summary_table(result)
+    assert table["sl"]["success_rate"] == 0.5 and table["deformpam"]["steps_to_success"][0] == 1.5
+    claims = {c["claim"]: c["agrees"] for c in check_claims(result, table)}
+    assert claims == {1: True, 2: True, 3: False, 5: True}
