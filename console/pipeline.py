@@ -44,6 +44,9 @@ class PipelineConfig:
     sweep_ns / sweep_trials: candidates per step for the RAS-vs-random sweep (empty = no sweep).
     model: "small" (the CPU preset), "default" (the paper-sized network) or "tiny" (--quick).
     sl_epochs / dpo_epochs / reward_epochs: None = each trainer's default for the device.
+    sl_sl_warm_start: SL+SL starts from the SL weights and trains ``sl_sl_epochs`` (None = a third of the
+        SL run's) on stage-1 + stage-2 a0s: the CPU budget's choice; off (GPU default), it trains from
+        scratch with the SL schedule, as the paper did.
     """
 
     task: str
@@ -60,6 +63,8 @@ class PipelineConfig:
     sl_epochs: int | None = None
     dpo_epochs: int | None = None
     reward_epochs: int | None = None
+    sl_sl_warm_start: bool = True
+    sl_sl_epochs: int | None = None
     seed: int = 0
     device: str = "auto"
 
@@ -79,7 +84,7 @@ class PipelineConfig:
 
             gpu = resolve_device(device).type == "cuda"
             base = dict(stage1_states=max(2, round(s1 * scale)), stage2_states=max(2, round(s2 * scale)),
-                        model="default" if gpu else "small",
+                        model="default" if gpu else "small", sl_sl_warm_start=not gpu,
                         sweep_ns=SWEEP_NS if spec.name == "tshirt" else ())
         base.update(overrides)
         return cls(task=spec.name, device=device, **base)
@@ -108,6 +113,20 @@ class PipelineConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+def same_settings(stored: dict[str, Any], config: PipelineConfig) -> bool:
+    """A stored ``config.json`` matches ``config``; a field it lacks (a run from before the field
+    existed) matches when ``config`` has that field's default."""
+    defaults = {f.name: f.default for f in dataclasses.fields(PipelineConfig)}
+    current = config.to_dict()
+    for key, value in current.items():
+        if key in stored:
+            if stored[key] != value:
+                return False
+        elif value != (list(defaults[key]) if isinstance(defaults[key], tuple) else defaults[key]):
+            return False
+    return not set(stored) - set(current)
 
 
 @dataclass
@@ -171,7 +190,7 @@ class Pipeline:
         cfg_file = self.out / "config.json"
         self.stages: dict[str, dict[str, Any]] = {}
         if self.stages_file.exists() and cfg_file.exists():
-            if json.loads(cfg_file.read_text()) == config.to_dict():
+            if same_settings(json.loads(cfg_file.read_text()), config):
                 self.stages = json.loads(self.stages_file.read_text())
             else:
                 raise ValueError(f"{self.out} holds a run with other settings (see {cfg_file}); choose another --out "
@@ -221,13 +240,23 @@ class Pipeline:
                            on_step=self._on_step("stage 1: expert collection", c.stage1_states))
         return {"session": rep.session, "states": c.stage1_states, "trials": len(rep.trials)}
 
-    def train_sl(self, name: str, sessions: tuple[str, ...], with_stage2_a0: bool) -> dict[str, Any]:
+    def train_sl(self, name: str, sessions: tuple[str, ...], with_stage2_a0: bool,
+                 warm_from: Path | None = None) -> dict[str, Any]:
+        """Stage-1 training on the given sessions; ``warm_from``: start from that checkpoint's weights
+        for a third of its epochs (unless ``sl_sl_epochs`` says otherwise)."""
+        from dataclasses import replace
+
+        from policy.checkpoint import read_meta
         from policy.train_sl import train
 
         data = build_sl_dataset(self.store, Selection(task=self.cfg.task, sessions=sessions),
                                 use_ranking_a0=with_stage2_a0)
+        cfg = self._train_cfg(self.cfg.sl_epochs)
+        if warm_from is not None:
+            done = int(read_meta(warm_from)["training"]["epochs"])
+            cfg = replace(cfg, init_from=str(warm_from), epochs=self.cfg.sl_sl_epochs or max(1, done // 3))
         self.progress(f"training {name}", 0, 1)
-        summary = train(data, self.cfg.task, self.out / name, self._train_cfg(self.cfg.sl_epochs))
+        summary = train(data, self.cfg.task, self.out / name, cfg)
         self.progress(f"training {name}", 1, 1)
         return {"checkpoint": str(self.out / name), "states": len(data.states), "summary": summary}
 
@@ -309,7 +338,8 @@ class Pipeline:
             "dpo": lambda: self._stage("train_dpo", lambda: self.train_dpo(sl, s2["session"]))["checkpoint"],
             "reward": lambda: self._stage("train_reward", lambda: self.train_reward(sl, s2["session"]))["checkpoint"],
             "sl+sl": lambda: self._stage("train_sl_sl", lambda: self.train_sl(
-                "sl_sl", (s1["session"], s2["session"]), True))["checkpoint"],
+                "sl_sl", (s1["session"], s2["session"]), True,
+                warm_from=sl if c.sl_sl_warm_start else None))["checkpoint"],
         }
         methods: dict[str, MethodResult] = {}
         order = sorted(c.methods, key=lambda m: EVAL_ORDER.index(m))

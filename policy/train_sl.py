@@ -68,6 +68,8 @@ class TrainConfig:
     device: "auto" (CUDA when present), "cpu", "cuda", "cuda:1", ...
     progress: show a rich progress bar (rank 0 only).
     resume: continue from ``out_dir`` when it holds a training state.
+    init_from: a stage-1 checkpoint folder whose weights start the run (a warm start, e.g. SL+SL from
+        the SL model); its network config must be this run's. A resumable state in ``out_dir`` wins.
     model / diffusion / augment: None = the task's defaults.
     """
 
@@ -85,6 +87,7 @@ class TrainConfig:
     device: str = "auto"
     progress: bool = True
     resume: bool = True
+    init_from: str | None = None
     model: ModelConfig | None = None
     diffusion: DiffusionConfig | None = None
     augment: AugmentConfig | None = None
@@ -347,6 +350,8 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist) -> d
         raise ValueError("no training states given")
     policy = DiffusionPolicy(task, cfg.model, cfg.diffusion, net=build_net(cfg.model, cfg.seed), device=device)
     net, diffusion = policy.net, policy.diffusion
+    if cfg.init_from is not None:
+        warm_start(net, Path(cfg.init_from), task, cfg.model)
     prepared = prepare_states(states, policy.normalizer)
     train_idx, val_idx = split_by_trial(states, cfg.val_fraction, cfg.seed)
     scale, ordered = policy.normalizer.xy_scale, task.primitive.ordered
@@ -452,6 +457,14 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist) -> d
     if (out / "policy.json").exists():
         summary["model_id"] = read_meta(out)["model_id"]
     return summary
+
+
+def warm_start(net: torch.nn.Module, checkpoint: Path, task: TaskSpec, model: ModelConfig) -> None:
+    """Load a stage-1 checkpoint's weights into ``net`` (refused, naming the field, for another task or shape)."""
+    meta = read_meta(checkpoint)
+    check_compatible(meta, task, model, f"init_from checkpoint {checkpoint}")
+    src = DiffusionPolicy.load(checkpoint, task=task, device="cpu")
+    net.load_state_dict(src.net.state_dict())
 
 
 def _summary(task, cfg, history, step, epochs_done, train_idx, val_idx, states, total_wall, seen, wall, device, dd,

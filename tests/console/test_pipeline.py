@@ -98,3 +98,16 @@ def test_summary_statistics_and_claims_from_known_numbers():
     assert table["sl"]["success_rate"] == 0.5 and table["deformpam"]["steps_to_success"][0] == 1.5
     claims = {c["claim"]: c["agrees"] for c in check_claims(result, table)}
     assert claims == {1: True, 2: True, 3: False, 5: True}
+
+
+def test_settings_match_ignores_fields_a_stored_run_predates_only_at_their_defaults():
+    from console.pipeline import same_settings
+
+    cfg = PipelineConfig.for_task("rope", quick=True)
+    stored = cfg.to_dict()
+    assert same_settings(stored, cfg)
+    del stored["sl_sl_epochs"]  # a run recorded before the field existed
+    assert same_settings(stored, cfg)
+    assert not same_settings(stored, PipelineConfig.for_task("rope", quick=True, sl_sl_epochs=3))
+    assert not same_settings(cfg.to_dict() | {"trials": 3}, cfg)
+    assert not same_settings(cfg.to_dict() | {"unknown": 1}, cfg)

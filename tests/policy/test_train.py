@@ -154,3 +154,20 @@ def test_train_config_round_trips_through_json():
         get_task("tshirt"), torch.device("cpu"))
     back = load_config(json.loads(json.dumps(to_dict(cfg))))
     assert back == cfg
+
+
+def test_warm_start_begins_from_the_given_weights_and_refuses_another_shape(tmp_path):
+    states = toy_states("rope", 4, n_trials=2, n_points=300, seed=2)
+    train(states, "rope", tmp_path / "a", tiny_cfg(epochs=2, val_fraction=0.0))
+    src = DiffusionPolicy.load(tmp_path / "a")
+    # lr 0 and no EMA: a warm-started run keeps the source's weights exactly, a cold one does not
+    warm = train(states, "rope", tmp_path / "b", tiny_cfg(epochs=1, lr=0.0, ema_decay=None, val_fraction=0.0,
+                                                           init_from=str(tmp_path / "a")))
+    cold = train(states, "rope", tmp_path / "c", tiny_cfg(epochs=1, lr=0.0, ema_decay=None, val_fraction=0.0, seed=5))
+    b = DiffusionPolicy.load(tmp_path / "b")
+    assert all(torch.equal(v, b.net.state_dict()[k]) for k, v in src.net.state_dict().items())
+    assert warm["net_digest"] != cold["net_digest"]
+    assert warm["config"]["init_from"] == str(tmp_path / "a")
+    with pytest.raises(CheckpointError, match=r"init_from checkpoint .*field 'model\.d_model'"):
+        train(states, "rope", tmp_path / "d", tiny_cfg(epochs=1, model=ModelConfig.tiny(d_model=48),
+                                                        init_from=str(tmp_path / "a")))
