@@ -20,7 +20,8 @@ def run_interactive(args: argparse.Namespace) -> int:
         raise ValueError(f"--mode {args.mode} needs --policy CKPT (a policy that proposes candidates)")
     store = open_store(args.sessions)
     try:
-        return run_console(task, args.mode, store, method=method, seed=args.seed, n_candidates=args.candidates)
+        return run_console(task, args.mode, store, method=method, seed=args.seed, n_candidates=args.candidates,
+                           object_name=args.object)
     finally:
         store.close()
 
@@ -31,7 +32,7 @@ def require_terminal() -> None:
 
 
 def run_console(task, mode: str, store, *, method=None, seed: int = 0, n_candidates: int = 8,
-                host: str = "127.0.0.1", port: int = 8080) -> int:
+                host: str = "127.0.0.1", port: int = 8080, object_name: str | None = None) -> int:
     """Start the viewer (its URL printed; 127.0.0.1 unless ``host`` says otherwise) and the Textual app
     on a new session of the simulated cell; needs a terminal."""
     from console.app import ConsoleApp
@@ -47,7 +48,7 @@ def run_console(task, mode: str, store, *, method=None, seed: int = 0, n_candida
         what = f", method {method.name}" if method is not None else ""
         print(f"viewer: {viewer.url}  (session {setup.loop.session_id}{what})", flush=True)
         setup.loop.start_trial(seed=seed, initial_metrics=setup.sim.metrics())
-        ConsoleApp(setup.loop, viewer=viewer, mode=mode).run()
+        ConsoleApp(setup.loop, viewer=viewer, mode=mode, object_name=object_name).run()
     finally:
         if viewer is not None:
             viewer.close()

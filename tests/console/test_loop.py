@@ -132,3 +132,28 @@ def test_autonomous_run_with_a_method_reuses_its_scores_and_order(store, tmp_pat
     finally:
         setup.close()
     assert step.chosen is None or step.chosen == next(v.candidate for v in step.verdicts if v.ok)
+
+
+def test_run_cli_builds_the_method_its_checkpoints_name(tmp_path, capsys):
+    sl, other = _untrained_policy("rope"), DiffusionPolicy(_untrained_policy("rope").task, ModelConfig.tiny(n_points=256),
+                                                            seed=3)
+    sl.save(tmp_path / "sl")
+    other.save(tmp_path / "dpo")
+    root = tmp_path / "s"
+    args = ["run", "--task", "rope", "--mode", "autonomous", "--headless", "--steps", "1", "-n", "3",
+            "--sessions", str(root), "--policy", str(tmp_path / "sl"), "--json"]
+    assert main([*args, "--dpo", str(tmp_path / "dpo")]) == 0
+    data = json.loads(capsys.readouterr().out)
+    store = open_store(root, create=False)
+    try:
+        assert store.get_session(data["session"]).policy["method"] == "deformpam"
+        assert len(data["steps"][0]["rewards"]) == 3
+    finally:
+        store.close()
+    assert main([*args, "--method", "random"]) == 0
+    capsys.readouterr()
+    assert main([*args, "--dpo", str(tmp_path / "dpo"), "--method", "sl"]) == 2
+    assert "also given: ['dpo']" in capsys.readouterr().err
+    assert main([*args, "--method", "deformpam"]) == 2
+    assert "needs checkpoints for roles ['sl', 'dpo']; missing: ['dpo']" in capsys.readouterr().err
+    assert main([*args[:-3], "--policy", str(tmp_path / "sl"), "--task", "tshirt", "--json"]) == 2
