@@ -48,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, ...")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/pipeline/TASK[-quick])")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the report of the stages finished so far (e.g. while a run goes on)")
     p.add_argument("--json", action="store_true", help="print {task, methods, report} as JSON")
     p.set_defaults(func=run)
 
@@ -79,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
                 bars[label] = prog.add_task(label, total=total)
             prog.update(bars[label], completed=min(done, total), total=total)
 
-        pipe = Pipeline(cfg, out, progress=progress, log=lambda s: console.print(f"[dim]{s}[/]"))
+        pipe = Pipeline(cfg, out, progress=progress, log=lambda s: console.print(f"[dim]{s}[/]"),
+                        finished_only=args.report_only)
         try:
             result = pipe.run()
         finally:

@@ -181,8 +181,10 @@ class Pipeline:
     """Runs the stages in order; each is skipped when ``stages.json`` says it finished with this config."""
 
     def __init__(self, config: PipelineConfig, out: Path, *, progress: Progress | None = None,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, finished_only: bool = False):
+        """``finished_only``: run nothing new (but the cheap reward-order analysis); report what has finished."""
         self.cfg, self.out = config, Path(out)
+        self.finished_only = finished_only
         self.out.mkdir(parents=True, exist_ok=True)
         self.progress = progress or (lambda *_: None)
         self.log = log or (lambda _: None)
@@ -195,8 +197,11 @@ class Pipeline:
             else:
                 raise ValueError(f"{self.out} holds a run with other settings (see {cfg_file}); choose another --out "
                                  "or delete it")
-        cfg_file.write_text(json.dumps(config.to_dict(), indent=2))
-        self.store = open_store(self.out / "sessions")
+        if not finished_only:
+            cfg_file.write_text(json.dumps(config.to_dict(), indent=2))
+        elif not self.stages:
+            raise ValueError(f"nothing to report in {self.out}: no finished stage with these settings")
+        self.store = open_store(self.out / "sessions", create=not finished_only)
 
     def close(self) -> None:
         self.store.close()
@@ -206,11 +211,14 @@ class Pipeline:
         if name in self.stages:
             self.log(f"{name}: done in an earlier run ({self.stages[name]['seconds']:.0f} s), skipped")
             return self.stages[name]
+        if self.finished_only and name != "reward_orders":
+            raise NotFinished(name)
         t0 = time.perf_counter()
         info = fn()
         info["seconds"] = time.perf_counter() - t0
         self.stages[name] = info
-        self.stages_file.write_text(json.dumps(self.stages, indent=2, default=str))
+        if not self.finished_only:  # a report-only reader must not overwrite a running pipeline's record
+            self.stages_file.write_text(json.dumps(self.stages, indent=2, default=str))
         self.log(f"{name}: {info['seconds']:.0f} s")
         return info
 
@@ -330,9 +338,12 @@ class Pipeline:
         """Stages in the order that gets the central comparison (SL against DeformPAM) first: an
         interrupted run has the most informative part done."""
         c = self.cfg
-        s1 = self._stage("stage1_collect", self.collect_stage1)
-        sl = Path(self._stage("train_sl", lambda: self.train_sl("sl", (s1["session"],), False))["checkpoint"])
-        s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl))
+        try:
+            s1 = self._stage("stage1_collect", self.collect_stage1)
+            sl = Path(self._stage("train_sl", lambda: self.train_sl("sl", (s1["session"],), False))["checkpoint"])
+            s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl))
+        except NotFinished as exc:
+            raise ValueError(f"nothing to report in {self.out} yet: stage {exc} has not finished") from None
         ckpts: dict[str, Path] = {"sl": sl}
         trainers = {
             "dpo": lambda: self._stage("train_dpo", lambda: self.train_dpo(sl, s2["session"]))["checkpoint"],
@@ -345,27 +356,36 @@ class Pipeline:
         order = sorted(c.methods, key=lambda m: EVAL_ORDER.index(m))
         for name in order:
             roles = _roles(name)
-            for r in roles:
-                if r not in ckpts:
-                    ckpts[r] = Path(trainers[r]())
-            methods[name] = self._eval_stage(f"eval:{name}", name, {r: ckpts[r] for r in roles}, c.n_candidates,
-                                             c.trials)
-        methods = {m: methods[m] for m in c.methods}  # report in the configured order
+            try:
+                for r in roles:
+                    if r not in ckpts:
+                        ckpts[r] = Path(trainers[r]())
+                methods[name] = self._eval_stage(f"eval:{name}", name, {r: ckpts[r] for r in roles},
+                                                 c.n_candidates, c.trials)
+            except NotFinished as exc:
+                self.log(f"eval:{name}: not reported ({exc} has not finished)")
+        methods = {m: methods[m] for m in c.methods if m in methods}  # report in the configured order
         sweep: dict[str, dict[int, list[float]]] = {}
         for name in SWEEP_METHODS if c.sweep_ns else ():
-            sweep[name] = {}
-            for r in _roles(name):
-                if r not in ckpts:
-                    ckpts[r] = Path(trainers[r]())
             for n in c.sweep_ns:
-                res = self._eval_stage(f"sweep:{name}:N={n}", name, {r: ckpts[r] for r in _roles(name)}, n,
-                                       c.sweep_trials)
-                sweep[name][n] = res.final()["coverage"]
+                try:
+                    for r in _roles(name):
+                        if r not in ckpts:
+                            ckpts[r] = Path(trainers[r]())
+                    res = self._eval_stage(f"sweep:{name}:N={n}", name, {r: ckpts[r] for r in _roles(name)}, n,
+                                           c.sweep_trials)
+                except NotFinished:
+                    continue
+                sweep.setdefault(name, {})[n] = res.final()["coverage"]
         orders = []
-        if "dpo" in ckpts:
+        if "dpo" in ckpts and "deformpam" in methods:
             orders = self._stage("reward_orders", lambda: {"states": reward_by_sampling_order(
                 self.store, methods.get("deformpam"), ckpts["sl"], ckpts["dpo"], c.device)})["states"]
         return PipelineResult(c, self.out, self.stages, methods, sweep, orders)
+
+
+class NotFinished(Exception):
+    """A stage a ``finished_only`` pipeline would have had to run (its name is the message)."""
 
 
 def _roles(name: str) -> tuple[str, ...]:

@@ -111,3 +111,21 @@ def test_settings_match_ignores_fields_a_stored_run_predates_only_at_their_defau
     assert not same_settings(stored, PipelineConfig.for_task("rope", quick=True, sl_sl_epochs=3))
     assert not same_settings(cfg.to_dict() | {"trials": 3}, cfg)
     assert not same_settings(cfg.to_dict() | {"unknown": 1}, cfg)
+
+
+def test_report_only_reports_finished_stages_and_runs_nothing(quick_run, tmp_path, capsys):
+    import shutil
+
+    part = tmp_path / "part"
+    shutil.copytree(quick_run, part)
+    stages = json.loads((part / "stages.json").read_text())
+    for key in [k for k in stages if k.startswith(("eval:sl+sl", "train_sl_sl", "sweep:random"))]:
+        del stages[key]
+    (part / "stages.json").write_text(json.dumps(stages))
+    assert main(["bench", "pipeline", "--task", "rope", "--quick", "--out", str(part), "--report-only", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert "sl+sl" not in report["methods"] and "deformpam" in report["methods"]
+    assert json.loads((part / "stages.json").read_text()) == stages  # nothing run, nothing recorded
+    assert main(["bench", "pipeline", "--task", "rope", "--quick", "--out", str(tmp_path / "empty"),
+                 "--report-only"]) == 2
+    assert "nothing to report" in capsys.readouterr().err
