@@ -28,6 +28,7 @@ PAPER_SIZES = {"granular": (400, 200), "rope": (200, 100), "tshirt": (200, 146)}
 ALL_METHODS = ("sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random")
 SWEEP_NS = (1, 2, 4, 8, 16)
 SWEEP_METHODS = ("deformpam", "random")
+SELECTION_FIELDS = ("methods", "sweep_ns")
 EVAL_ORDER = ("sl", "deformpam", "random", "dpo+implicit-ras", "sl+explicit-ras", "sl+sl")
 EVAL_SEED = 100_000  # evaluation trials start here; collection seeds count up from 0 and 50_000
 STAGE2_SEED = 50_000
@@ -117,10 +118,13 @@ class PipelineConfig:
 
 def same_settings(stored: dict[str, Any], config: PipelineConfig) -> bool:
     """A stored ``config.json`` matches ``config``; a field it lacks (a run from before the field
-    existed) matches when ``config`` has that field's default."""
+    existed) matches when ``config`` has that field's default. Which methods and N values are evaluated
+    only selects stages (each is keyed by its method and N), so those may differ: a run can be extended."""
     defaults = {f.name: f.default for f in dataclasses.fields(PipelineConfig)}
     current = config.to_dict()
     for key, value in current.items():
+        if key in SELECTION_FIELDS:
+            continue
         if key in stored:
             if stored[key] != value:
                 return False

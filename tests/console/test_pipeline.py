@@ -111,6 +111,8 @@ def test_settings_match_ignores_fields_a_stored_run_predates_only_at_their_defau
     assert not same_settings(stored, PipelineConfig.for_task("rope", quick=True, sl_sl_epochs=3))
     assert not same_settings(cfg.to_dict() | {"trials": 3}, cfg)
     assert not same_settings(cfg.to_dict() | {"unknown": 1}, cfg)
+    # evaluating more methods or N values extends a run
+    assert same_settings(PipelineConfig.for_task("rope", quick=True, methods=("sl",), sweep_ns=()).to_dict(), cfg)
 
 
 def test_report_only_reports_finished_stages_and_runs_nothing(quick_run, tmp_path, capsys):
