@@ -9,7 +9,6 @@ from console.app import ConsoleApp
 from console.headless import build_sim_loop
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
-from sessions import open_store
 
 
 class ExpertProposer:
@@ -21,13 +20,6 @@ class ExpertProposer:
     def propose(self, cloud, n=8, seed=None):
         ann = make_expert(self.sim.task.name).annotate(self.sim, k=self.n - 1, rng=np.random.default_rng(seed))
         return [ann.a0, *ann.auxiliary][: self.n]
-
-
-@pytest.fixture
-def store(tmp_path):
-    s = open_store(tmp_path / "sessions")
-    yield s
-    s.close()
 
 
 @pytest.fixture

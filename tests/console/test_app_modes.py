@@ -9,7 +9,6 @@ import pytest
 from console.app import ConfirmScreen, ConsoleApp, ReviewScreen, metric_plot
 from console.headless import build_sim_loop
 from hardware.safety.types import CheckFailure, Verdict
-from sessions import open_store
 from tests.console.test_app import ExpertProposer, ready, steps, wait_until
 
 REASON = "arm-table clearance 3.1 cm < 6 cm (test)"
@@ -34,13 +33,6 @@ class Refusing:
         if any(np.array_equal(action.points, b) for b in self.bad):
             return Verdict(ok=False, action=action, reasons=(CheckFailure("arm_table", REASON),))
         return self.inner.check(action, start=start)
-
-
-@pytest.fixture
-def store(tmp_path):
-    s = open_store(tmp_path / "sessions")
-    yield s
-    s.close()
 
 
 @pytest.fixture

@@ -13,15 +13,8 @@ from console.headless import build_sim_loop
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
 from policy.pairs import A0, preference_pairs
-from sessions import Selection, build_preference_dataset, open_store
+from sessions import Selection, build_preference_dataset
 from tests.console.test_app import ExpertProposer, ready, steps, wait_until
-
-
-@pytest.fixture
-def store(tmp_path):
-    s = open_store(tmp_path / "sessions")
-    yield s
-    s.close()
 
 
 @pytest.fixture

@@ -8,7 +8,6 @@ import json
 import math
 
 import pytest
-import torch
 
 import console.perf as perf
 from console.cli import main
@@ -20,12 +19,7 @@ PERF_FIGURES = {"sim_step", "propose", "score", "propose_score", "safety_check",
 PHASES = {"capture", "segment", "propose", "score", "check"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def positive(x) -> bool:

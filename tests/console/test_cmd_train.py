@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 
 from console.cli import main
 from policy.checkpoint import load_policy
@@ -17,14 +16,7 @@ from policy.train_sl import TrainConfig, train
 from sessions import StepKey, open_store
 from sessions.synthetic import synthetic_step
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: two are up to 10x slower on the shared 2-core machine (docs/ARCHITECTURE.md)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

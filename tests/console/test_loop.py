@@ -14,13 +14,6 @@ from policy.config import ModelConfig
 from sessions import Decision, open_store
 
 
-@pytest.fixture
-def store(tmp_path):
-    s = open_store(tmp_path / "sessions")
-    yield s
-    s.close()
-
-
 def test_guided_run_records_expert_annotations_and_safe_executions(store):
     report = run_headless("rope", "guided", store, steps=2, seed=3)
     steps = [s.record for s in store.steps(report.session)]
