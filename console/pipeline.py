@@ -285,24 +285,25 @@ class Pipeline:
     def train_dpo(self, sl_dir: Path, session: str) -> dict[str, Any]:
         from policy.dpo import DPOConfig, train_dpo
 
-        data = build_preference_dataset(self.store, Selection(task=self.cfg.task, sessions=(session,)))
-        kw = {"epochs": self.cfg.dpo_epochs} if self.cfg.dpo_epochs is not None else {}
-        self.progress("training DPO", 0, 1)
-        summary = train_dpo(sl_dir, data, self.out / "dpo",
-                            DPOConfig(seed=self.cfg.seed, device=self.cfg.device, progress=False, **kw))
-        self.progress("training DPO", 1, 1)
-        return {"checkpoint": str(self.out / "dpo"), "states": len(data.states), "summary": summary}
+        return self._train_on_preferences("dpo", "training DPO", train_dpo, DPOConfig, self.cfg.dpo_epochs,
+                                          sl_dir, session)
 
     def train_reward(self, sl_dir: Path, session: str) -> dict[str, Any]:
         from policy.explicit import RewardConfig, train_reward
 
+        return self._train_on_preferences("reward", "training reward head", train_reward, RewardConfig,
+                                          self.cfg.reward_epochs, sl_dir, session)
+
+    def _train_on_preferences(self, name: str, label: str, trainer, config_cls, epochs: int | None, sl_dir: Path,
+                              session: str) -> dict[str, Any]:
+        """A stage-2 trainer (``train_dpo`` or ``train_reward``) on the ranking session's preference states."""
         data = build_preference_dataset(self.store, Selection(task=self.cfg.task, sessions=(session,)))
-        kw = {"epochs": self.cfg.reward_epochs} if self.cfg.reward_epochs is not None else {}
-        self.progress("training reward head", 0, 1)
-        summary = train_reward(sl_dir, data, self.out / "reward",
-                               RewardConfig(seed=self.cfg.seed, device=self.cfg.device, progress=False, **kw))
-        self.progress("training reward head", 1, 1)
-        return {"checkpoint": str(self.out / "reward"), "states": len(data.states), "summary": summary}
+        kw = {"epochs": epochs} if epochs is not None else {}
+        self.progress(label, 0, 1)
+        summary = trainer(sl_dir, data, self.out / name,
+                          config_cls(seed=self.cfg.seed, device=self.cfg.device, progress=False, **kw))
+        self.progress(label, 1, 1)
+        return {"checkpoint": str(self.out / name), "states": len(data.states), "summary": summary}
 
     def evaluate(self, name: str, checkpoints: dict[str, Path], *, n: int, trials: int,
                  label: str | None = None) -> MethodResult:

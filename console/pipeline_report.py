@@ -156,12 +156,7 @@ def save_reward_order(path: Path, result: PipelineResult) -> Path | None:
     ax.set_xlabel("candidate in the SL model's likelihood order (1 = most probable)")
     ax.set_ylabel("normalised implicit reward")
     ax.set_title(f"{result.config.task}: reward vs sampling order ({len(states)} states)", fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path)
 
 
 def save_sweep(path: Path, result: PipelineResult) -> Path | None:
@@ -178,6 +173,10 @@ def save_sweep(path: Path, result: PipelineResult) -> Path | None:
     ax.set_xlabel("candidates per step N")
     ax.set_ylabel("final coverage")
     ax.set_title(f"{result.config.task}: final coverage vs N", fontsize=9)
+    return _save(fig, ax, path)
+
+
+def _save(fig, ax, path: Path) -> Path:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
