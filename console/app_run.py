@@ -21,7 +21,7 @@ def run_interactive(args: argparse.Namespace) -> int:
     store = open_store(args.sessions)
     try:
         return run_console(task, args.mode, store, method=method, seed=args.seed, n_candidates=args.candidates,
-                           object_name=args.object)
+                           host=args.host, port=args.port, object_name=args.object)
     finally:
         store.close()
 

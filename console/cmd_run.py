@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k-aux", type=int, default=9, help="auxiliary actions annotated per state in guided mode")
     p.add_argument("--sessions", type=Path, default=None, metavar="DIR",
                    help=f"sessions root (default: ${ENV_VAR}, else ./data/sessions)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="viewer address (default 127.0.0.1; another address is warned about: viser has no authentication)")
+    p.add_argument("--port", type=int, default=8080, help="viewer port (default 8080)")
     p.add_argument("--object", default=None, metavar="NAME",
                    help="the object whose target the console's capture key (t) records (default: the task's name)")
     p.add_argument("--no-stop-on-success", action="store_true", help="run every trial to its max steps")
