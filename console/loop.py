@@ -304,6 +304,24 @@ class CellLoop:
         return v <= t if self.task.success_metric == "emd" else v >= t
 
 
+def captured_target_metrics(store: SessionStore, task: TaskSpec, object_name: str | None = None
+                            ) -> Callable[[PointCloud], Metrics]:
+    """A ``metrics_fn`` for a real cell: score a segmented cloud against the latest target captured for
+    ``object_name`` (default: the task's name) in ``store``, looked up at every call so a capture made
+    during the session counts from the next step on."""
+    from hardware.metrics import evaluate
+
+    name = object_name or task.name
+
+    def metrics(cloud: PointCloud) -> Metrics:
+        target = store.latest_target(task, name)
+        if target is None or target.cloud is None:
+            raise ValueError(f"no target captured for object {name!r} of task {task.name!r}: capture one (key t in "
+                             "the console) before metrics can be computed on a real cell")
+        return evaluate(cloud.points, task, target=target.cloud.points)
+    return metrics
+
+
 def ras_choice(proposal: Proposal) -> Choice:
     """Autonomous RAS: the best-rewarded candidate, the others as fallbacks in reward order."""
     if not proposal.candidates:

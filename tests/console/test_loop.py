@@ -150,3 +150,21 @@ def test_run_cli_builds_the_method_its_checkpoints_name(tmp_path, capsys):
     assert main([*args, "--method", "deformpam"]) == 2
     assert "needs checkpoints for roles ['sl', 'dpo']; missing: ['dpo']" in capsys.readouterr().err
     assert main([*args[:-3], "--policy", str(tmp_path / "sl"), "--task", "tshirt", "--json"]) == 2
+
+
+def test_captured_target_metrics_score_against_the_latest_capture(store):
+    from console.loop import captured_target_metrics
+
+    setup = build_sim_loop("rope", store, "guided", seed=0)
+    try:
+        cloud = setup.loop.observe().cloud
+        fn = captured_target_metrics(store, setup.loop.task)
+        with pytest.raises(ValueError, match="no target captured for object 'rope'"):
+            fn(cloud)
+        store.save_target(setup.loop.task, "rope", cloud, session_id=setup.loop.session_id)
+        m = fn(cloud)  # the cloud against itself
+        assert m.iou == pytest.approx(1.0) and m.coverage == pytest.approx(1.0) and m.emd < 1e-3
+        sim_m = setup.sim.metrics()
+        assert abs(sim_m.iou - m.iou) > 0.1  # the simulated cell's own target is another shape
+    finally:
+        setup.close()
