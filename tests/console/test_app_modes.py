@@ -6,7 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from console.app import ConfirmScreen, ConsoleApp, ReviewScreen, metric_plot
+from console.app import ConsoleApp
+from console.app_screens import ConfirmScreen, ReviewScreen
+from console.app_widgets import metric_plot
 from console.headless import build_sim_loop
 from hardware.safety.types import CheckFailure, Verdict
 from tests.console.test_app import ExpertProposer, ready, steps, wait_until

@@ -1,0 +1,224 @@
+"""The console's modal screens: a yes/no confirmation and the read-only review of past sessions.
+
+Both are modal so the app's decision keys cannot act behind them; the emergency stop is a priority
+binding of the app and works on them too."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+from rich.text import Text
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.coordinate import Coordinate
+from textual.screen import ModalScreen
+from textual.widgets import DataTable, Footer, Static
+
+from console.app_widgets import GREY, _fmt_params
+from sessions import StoredStep
+
+if TYPE_CHECKING:
+    from console.app import ConsoleApp
+
+
+class ConfirmScreen(ModalScreen[bool]):
+    """A yes/no question (entering autonomous RAS); the emergency stop still works on it."""
+
+    DEFAULT_CSS = """
+    ConfirmScreen { align: center middle; }
+    #question { width: 70; height: auto; border: thick $warning; padding: 1 2; background: $surface; }
+    """
+    BINDINGS = [Binding("y", "answer(True)", "yes"), Binding("n", "answer(False)", "no")]
+
+    def __init__(self, question: str):
+        super().__init__()
+        self.question = question
+
+    def compose(self) -> ComposeResult:
+        yield Static(self.question + "\n\n[y] yes   [n] no", id="question")
+
+    def action_answer(self, yes: bool) -> None:
+        self.dismiss(yes)
+
+
+class ReviewScreen(ModalScreen[None]):
+    """Read-only browser of past sessions: sessions → steps → candidates, shown in the viewer too.
+
+    Modal so the app's decision keys (approve, rank ...) cannot act while reviewing; the
+    emergency stop is a priority binding and still works."""
+
+    DEFAULT_CSS = """
+    ReviewScreen { background: $background; }
+    #review-head { height: 1; padding: 0 1; background: $panel; }
+    #review-sessions { height: 8; }
+    #review-steps { height: 1fr; }
+    #review-cands { height: 1fr; }
+    #review-detail { height: 6; padding: 0 1; border-top: solid $accent; }
+    """
+    BINDINGS = [Binding("v,q", "close", "back to the cell")]
+
+    def __init__(self, app_: ConsoleApp):
+        super().__init__()
+        self.cell_app = app_
+        self.store = app_.loop.store
+        self.session_id: str | None = None
+        self.stored: dict[str, StoredStep] = {}
+        self.shown: StoredStep | None = None
+
+    def compose(self) -> ComposeResult:
+        yield Static("review (read-only): tab moves between tables · v or q: back to the cell", id="review-head")
+        yield DataTable(id="review-sessions", cursor_type="row", zebra_stripes=True)
+        yield DataTable(id="review-steps", cursor_type="row", zebra_stripes=True)
+        yield DataTable(id="review-cands", cursor_type="row", zebra_stripes=True)
+        yield Static("", id="review-detail")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.query_one("#review-sessions", DataTable).add_columns("session", "task", "mode", "operator", "created")
+        self.query_one("#review-steps", DataTable).add_columns(
+            "trial", "step", "decision", "chosen", "cands", "execution", "iou", "coverage", "emd", "labels")
+        self.query_one("#review-cands", DataTable).add_columns("#", "reward", "ranked", "safety", "parameters")
+        table = self.query_one("#review-sessions", DataTable)
+        for info in reversed(self.store.list_sessions()):  # newest first
+            created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.created))
+            table.add_row(info.id, info.task, info.mode.value, info.operator, created, key=info.id)
+        table.focus()
+        if table.row_count:
+            self.show_session(str(table.coordinate_to_cell_key(Coordinate(0, 0)).row_key.value))
+
+    def action_close(self) -> None:
+        self.dismiss(None)
+
+    def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
+        event.stop()  # the app's own table handler must not see the review's tables
+        key = event.row_key.value
+        if key is None:
+            return
+        which = event.data_table.id
+        if which == "review-sessions":
+            self.show_session(key)
+        elif which == "review-steps":
+            self.show_step(key)
+        elif which == "review-cands" and self.cell_app.viewer is not None:
+            with contextlib.suppress(Exception):
+                self.cell_app.viewer.set_selected(int(key))
+
+    @property
+    def selected_candidate(self) -> int | None:
+        table = self.query_one("#review-cands", DataTable)
+        if not table.row_count:
+            return None
+        return int(table.coordinate_to_cell_key(Coordinate(table.cursor_row, 0)).row_key.value)
+
+    def select_candidate(self, index: int) -> None:
+        """A viewer click selects the candidate in the review's table."""
+        table = self.query_one("#review-cands", DataTable)
+        with contextlib.suppress(Exception):
+            table.move_cursor(row=table.get_row_index(str(index)))
+
+    def show_session(self, session_id: str) -> None:
+        if session_id == self.session_id:
+            return
+        self.session_id = session_id
+        table = self.query_one("#review-steps", DataTable)
+        table.clear()
+        problems: list = []
+        self.stored = {}
+        for st in self.store.steps(session_id, problems=problems):
+            r = st.record
+            key = f"{st.key.trial}:{st.key.index}"
+            self.stored[key] = st
+            m = r.metrics_after
+            labels = ",".join(x for x, on in (("stage1", r.stage1 is not None), ("ranking", r.ranking is not None)) if on)
+            table.add_row(
+                str(st.key.trial), str(st.key.index), r.decision.kind.value,
+                "-" if r.decision.candidate is None else str(r.decision.candidate), str(len(r.candidates)),
+                "-" if r.execution is None else ("ok" if r.execution.ok else "failed"),
+                *(("-",) * 3 if m is None else (f"{m.iou:.3f}", f"{m.coverage:.3f}", f"{m.emd * 100:.2f} cm")),
+                labels or "-", key=key,
+            )  # fmt: skip
+        self.query_one("#review-cands", DataTable).clear()
+        self.shown = None
+        head = f"session {session_id}: {len(self.stored)} steps"
+        if problems:
+            head += f" ({len(problems)} unreadable)"
+        self.query_one("#review-detail", Static).update(head)
+        if self.stored:
+            self.show_step(next(iter(self.stored)))
+
+    def show_step(self, key: str) -> None:
+        st = self.stored.get(key)
+        if st is None or st is self.shown:
+            return
+        self.shown = st
+        r = st.record
+        safety = {v.candidate: v for v in r.safety if v.candidate is not None}
+        ann = r.ranking
+        table = self.query_one("#review-cands", DataTable)
+        table.clear()
+        for i, a in enumerate(r.candidates):
+            v = safety.get(i)
+            ranked = "-"
+            if ann is not None:
+                ranked = (str(ann.ranking.index(i) + 1) if i in ann.ranking
+                          else "unrankable" if i in ann.unrankable else "-")
+            cells = [str(i), "-" if r.rewards is None else f"{r.rewards[i]:.3f}", ranked,
+                     "-" if v is None else ("ok" if v.ok else "✗ " + "; ".join(v.reasons))[:60], _fmt_params(a)]
+            style = GREY if v is not None and not v.ok else ""
+            table.add_row(*(Text(c, style=style) for c in cells), key=str(i))
+        lines = [f"trial {st.key.trial} step {st.key.index}: {r.decision.kind.value}"
+                 + (f" candidate {r.decision.candidate}" if r.decision.candidate is not None else "")]
+        if r.execution is not None:
+            lines.append("execution " + ("ok" if r.execution.ok else "failed: " + "; ".join(r.execution.reasons)))
+        for v in r.safety:
+            if not v.ok:
+                who = "override" if v.candidate is None else f"candidate {v.candidate}"
+                lines.append(f"safety refused {who}: {'; '.join(v.reasons)}")
+        if ann is not None:
+            lines.append(f"ranking {list(ann.ranking)} unrankable {list(ann.unrankable)}"
+                         f" a0 {'annotated' if ann.a0 is not None else 'none'}"
+                         + (" (better than all)" if ann.a0_better else ""))
+        self.query_one("#review-detail", Static).update("\n".join(lines))
+        self._show_in_viewer(st)
+
+    def _show_in_viewer(self, st: StoredStep) -> None:
+        viewer = self.cell_app.viewer
+        if viewer is None:
+            return
+        from hardware.tasks import get_task
+
+        info = self.store.get_session(st.key.session_id)
+        r = st.record
+        try:
+            cloud = self.store.load_observation(st).cloud
+        except ValueError as exc:  # a missing or damaged blob: show the candidates without the cloud
+            cloud = None
+            self.query_one("#review-detail", Static).update(f"{st.key}: {exc}")
+        try:
+            task = get_task(info.task)
+        except (KeyError, ValueError):
+            task = None
+        safety = {v.candidate: v for v in r.safety if v.candidate is not None}
+        n = len(r.candidates)
+        ann = r.ranking
+        a0 = ann.a0 if ann is not None and ann.a0 is not None else (r.stage1.a0 if r.stage1 is not None else None)
+        try:
+            viewer.update(viewer.state.replace(
+                cloud=cloud, task=task, primitive=info.primitive,
+                candidates=(np.stack([a.points for a in r.candidates]) if n else np.zeros((0, 2, 3), np.float32)),
+                rewards=None if r.rewards is None else np.asarray(r.rewards), ranks=None,
+                safety_ok=tuple(safety[i].ok if i in safety else None for i in range(n)) if safety else None,
+                safety_reasons=tuple("; ".join(safety[i].reasons) if i in safety else "" for i in range(n)) if safety else None,
+                selected=r.decision.candidate if r.decision.candidate is not None and r.decision.candidate < n else None,
+                ranking_active=False, ranking=ann.ranking if ann is not None else (),
+                unrankable=ann.unrankable if ann is not None else (), picking=None,
+                picked=np.zeros((0, 3), np.float32), a0=None if a0 is None else a0.points,
+                a0_better=bool(ann is not None and ann.a0_better and a0 is not None), step=st.key.index,
+                mode="review", metrics_history=(), notes=(("Session", info.id), ("Trial", str(st.key.trial))),
+                message=f"review: {r.decision.kind.value}",
+            ))  # fmt: skip
+        except Exception as exc:  # the viewer refuses what it cannot show; the review keeps going
+            self.cell_app.log_line(f"viewer: {exc}")
