@@ -10,7 +10,7 @@ from sessions import open_store
 def test_demo_runs_the_deformpam_method_on_the_shipped_checkpoints(tmp_path, capsys):
     assert main(["demo", "--headless", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "deformpam" in out and "recorded in" in out
+    assert "method deformpam" in out and "Recorded in" in out
     store = open_store(tmp_path / "sessions", create=False)
     try:
         (info,) = store.list_sessions()
