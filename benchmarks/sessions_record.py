@@ -15,65 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hardware.metrics import Metrics  # noqa: E402  (imported before timing: POT loads slowly)
-from sessions import Selection, SQLiteSessionStore, build_preference_dataset, build_sl_dataset  # noqa: E402
-from sessions.synthetic import synthetic_step  # noqa: E402
-
-
-def run(root: Path, record_steps: int, dataset_steps: int, points: int, candidates: int, per_trial: int) -> dict:
-    store = SQLiteSessionStore(root)
-    sid = store.create_session("rope", "ranking", "bench").id
-    total = max(record_steps, dataset_steps)
-    times: list[float] = []
-    trial, index = -1, per_trial
-    for n in range(total):
-        if index >= per_trial:
-            if trial >= 0:
-                store.end_trial(sid, trial, "max_steps")
-            trial = store.start_trial(sid, seed=trial + 1).index
-            index = 0
-        step = synthetic_step("rope", trial, index, seed=n, n_points=points, n_candidates=candidates,
-                              metrics=Metrics(0.5, 0.6, 0.03))
-        t0 = time.perf_counter()
-        store.record_step(sid, step)
-        dt = time.perf_counter() - t0
-        if n < record_steps:
-            times.append(dt)
-        index += 1
-    store.close()
-    blob_bytes = sum(p.stat().st_size for p in (root / "blobs" / sid).iterdir())
-    store = SQLiteSessionStore(root)
-    t0 = time.perf_counter()
-    sl = build_sl_dataset(store, Selection("rope"))
-    sl_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    pref = build_preference_dataset(store, Selection("rope"))
-    pref_s = time.perf_counter() - t0
-    store.close()
-    assert len(sl) == len(pref) == total, (len(sl), len(pref), total)
-    times.sort()
-    return {
-        "record_step_ms": statistics.median(times) * 1e3,
-        "record_step_p90_ms": times[int(0.9 * (len(times) - 1))] * 1e3,
-        "record_steps": record_steps,
-        "points": points,
-        "candidates": candidates,
-        "dataset_steps": total,
-        "build_sl_s": sl_s,
-        "build_preference_s": pref_s,
-        "blob_kb_per_step": blob_bytes / total / 1024,
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-    }
+from sessions.bench import bench_record  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,10 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.root is not None:
         if args.root.exists() and any(args.root.iterdir()):
             p.error(f"--root {args.root} must be new or empty")
-        result = run(args.root, args.record_steps, args.dataset_steps, args.points, args.candidates, args.per_trial)
+        result = bench_record(args.root, args.record_steps, args.dataset_steps, args.points, args.candidates, args.per_trial)
     else:
         with tempfile.TemporaryDirectory(prefix="deformpam-bench-") as tmp:
-            result = run(Path(tmp), args.record_steps, args.dataset_steps, args.points, args.candidates, args.per_trial)
+            result = bench_record(Path(tmp), args.record_steps, args.dataset_steps, args.points, args.candidates, args.per_trial)
     if args.json:
         print(json.dumps(result))
         return 0

@@ -1,8 +1,8 @@
 """The performance summary (``deformpam bench perf``): one run that gathers what the other benches measure.
 
 Each figure comes from the bench that owns it (``hardware.sim.rollout.time_primitives``,
-``policy.bench_score.bench_score``, ``hardware.bench.bench_safety``, ``benchmarks/sessions_record.py``,
-``benchmarks/viewer_update.py``), so the summary and the detailed benches cannot drift apart. On top,
+``policy.bench_score.bench_score``, ``hardware.bench.bench_safety``, ``sessions.bench.bench_record``,
+``console.viewer.bench.bench_update``), so the summary and the detailed benches cannot drift apart. On top,
 the decision latency of whole steps on the simulated cell, wired as a real cell is
 (``console.headless.build_sim_loop``): capture → segmentation → propose + score → safety check until a
 candidate passes, i.e. from the camera to a checked plan, one median over ``steps`` steps.
@@ -10,7 +10,6 @@ candidate passes, i.e. from the camera to a checked plan, one median over ``step
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import platform
 import statistics
@@ -19,7 +18,6 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 SIZES = ("default", "tiny")
@@ -68,17 +66,6 @@ class PerfConfig:
             raise ValueError(f"size must be one of {SIZES}, got {self.size!r}")
         if self.dpo is not None and self.policy is None:
             raise ValueError("--dpo needs --policy: the SL model it was finetuned from proposes and is the reference")
-
-
-def load_benchmark(name: str) -> ModuleType:
-    """A script of the repository's ``benchmarks/`` folder as a module (it is not part of the package)."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
-    if not path.is_file():
-        raise FileNotFoundError(f"the performance summary needs {path} (a source checkout of deformpam)")
-    spec = importlib.util.spec_from_file_location(f"_deformpam_bench_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def perf_models(cfg: PerfConfig):
@@ -227,22 +214,25 @@ def gather(cfg: PerfConfig, status: Callable[[str], None] | None = None) -> dict
             left_out[name] = "no sample in this run (no start needing a plan was found)"
 
     say("session store: record one step")
-    rec_mod = load_benchmark("sessions_record")
+    from sessions.bench import bench_record
+
     with tempfile.TemporaryDirectory(prefix="deformpam-perf-store-") as tmp:
-        rec = rec_mod.run(Path(tmp), cfg.repeats, cfg.repeats, 3000, cfg.n, 20)
+        rec = bench_record(Path(tmp), cfg.repeats, cfg.repeats, 3000, cfg.n, 20)
     figures["session_record"] = Figure(rec["record_step_ms"], "ms", cfg.repeats,
                                        f"SessionStore.record_step, 3000 points + {cfg.n} candidates, durable",
-                                       "benchmarks/sessions_record.py")
+                                       "sessions.bench.bench_record")
 
     say("viewer: scene update")
-    vw = load_benchmark("viewer_update").run(cfg.repeats, 3000, cfg.n)
+    from console.viewer.bench import bench_update
+
+    vw = bench_update(cfg.repeats, 3000, cfg.n)
     figures["viewer_update"] = Figure(vw["update_ms"]["median"], "ms", cfg.repeats,
                                       f"Viewer.update with a new 3000-point cloud and {cfg.n} candidates (server side)",
-                                      "benchmarks/viewer_update.py")
+                                      "console.viewer.bench.bench_update")
     if vw["delivered_ms"]["median"] is not None:
         figures["viewer_delivered"] = Figure(vw["delivered_ms"]["median"], "ms", vw["delivered_ms"]["received"],
                                              "the same until a connected client received it",
-                                             "benchmarks/viewer_update.py")
+                                             "console.viewer.bench.bench_update")
 
     say(f"decision latency over {cfg.steps} steps on the simulated cell")
     fig, parts, counts = decision_latency(cfg, _method(sl, dpo, cfg))
