@@ -25,8 +25,8 @@ The paper's experiment on the simulated cell, recorded as sessions in OUT/sessio
      random) from seeds never used in training; for the T-shirt also final coverage against
      N in {1, 2, 4, 8, 16} for RAS and random choice.
 Writes OUT/report.md (table, the paper's claims checked, figures), OUT/report.json and PNGs.
-On a CPU the network is the 'small' preset and the trainers' CPU schedules (about an hour a task
-on two cores); on a GPU the paper-sized network and schedules. A rerun with the same settings
+On a CPU the network is the 'small' preset and the trainers' CPU schedules (times measured per stage
+are in docs/BENCHMARKS.md; --scale 0.5 about halves them); on a GPU the paper-sized network and schedules. A rerun with the same settings
 continues after the last finished stage. --quick is a structural smoke run (a few minutes)."""
 
 
@@ -42,10 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated methods to evaluate")
     p.add_argument("--model", choices=["small", "default", "tiny"], default=None,
                    help="network preset (default: small on CPU, the paper-sized default on CUDA)")
-    p.add_argument("--sl-epochs", type=int, default=None)
-    p.add_argument("--dpo-epochs", type=int, default=None)
-    p.add_argument("--reward-epochs", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sl-epochs", type=int, default=None, help="SL epochs (default: the trainer's for the device)")
+    p.add_argument("--dpo-epochs", type=int, default=None, help="DPO epochs (default: the trainer's for the device)")
+    p.add_argument("--reward-epochs", type=int, default=None, help="reward-head epochs (default 40)")
+    p.add_argument("--seed", type=int, default=0, help="seed of collection, training and stage-2 trials")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, ...")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/pipeline/TASK[-quick])")
     p.add_argument("--report-only", action="store_true",
