@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import sys
 import time
 from pathlib import Path
 
@@ -87,8 +85,7 @@ def run(args: argparse.Namespace) -> int:
             result = pipe.run()
         finally:
             pipe.close()
-    command = "deformpam " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
-    data = write_report(result, command=command)
+    data = write_report(result, command=cfg.command(out))
     console.print(f"{cfg.task}: {len(result.methods)} methods evaluated in {(time.perf_counter() - t0) / 60:.1f} min; "
                   f"report {data['report']}")
     if args.json:

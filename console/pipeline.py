@@ -115,6 +115,29 @@ class PipelineConfig:
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
+    def command(self, out: Path | None = None) -> str:
+        """The ``deformpam bench pipeline`` command that makes this configuration (on this device kind)."""
+        base = PipelineConfig.for_task(self.task, device=self.device)
+        quick = PipelineConfig.for_task(self.task, quick=True, device=self.device)
+        ref, args = (quick, ["--quick"]) if self.model == "tiny" and quick.stage1_states == self.stage1_states \
+            else (base, [])
+        if not args and base.stage1_states != self.stage1_states:
+            args.append(f"--scale {self.stage1_states / base.stage1_states:g}")
+            ref = PipelineConfig.for_task(self.task, scale=self.stage1_states / base.stage1_states, device=self.device)
+        flags = {"trials": "--trials", "sweep_trials": "--sweep-trials", "model": "--model",
+                 "sl_epochs": "--sl-epochs", "dpo_epochs": "--dpo-epochs", "reward_epochs": "--reward-epochs",
+                 "seed": "--seed", "device": "--device"}
+        for field_name, flag in flags.items():
+            if getattr(self, field_name) != getattr(ref, field_name):
+                args.append(f"{flag} {getattr(self, field_name)}")
+        if tuple(self.methods) != tuple(ref.methods):
+            args.append("--methods " + ",".join(self.methods))
+        if not self.sweep_ns and ref.sweep_ns:
+            args.append("--no-sweep")
+        if out is not None:
+            args.append(f"--out {out}")
+        return " ".join(["deformpam bench pipeline --task", self.task, *args])
+
 
 def same_settings(stored: dict[str, Any], config: PipelineConfig) -> bool:
     """A stored ``config.json`` matches ``config``; a field it lacks (a run from before the field

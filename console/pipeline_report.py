@@ -192,6 +192,12 @@ def _fmt(ci: tuple[float, float], digits: int = 3) -> str:
     return "n/a" if math.isnan(m) else f"{m:.{digits}f} ± {h:.{digits}f}"
 
 
+def stage_seconds(stage: dict[str, Any]) -> float:
+    """A stage's wall time; a training stage resumed after an interruption counts its trainer's total."""
+    trained = (stage.get("summary") or {}).get("train_wall_s")
+    return max(float(stage.get("seconds", 0.0)), float(trained or 0.0))
+
+
 def write_report(result: PipelineResult, command: str = "") -> dict[str, Any]:
     """Write the PNGs, ``report.md`` and ``report.json`` into the run's folder; return the JSON."""
     out = result.out
@@ -208,7 +214,7 @@ def write_report(result: PipelineResult, command: str = "") -> dict[str, Any]:
             figs[key] = str(p)
     table = summary_table(result)
     claims = check_claims(result, table)
-    seconds = sum(float(s.get("seconds", 0.0)) for s in result.stages.values())
+    seconds = sum(stage_seconds(s) for s in result.stages.values())
     lines = [f"# End-to-end run: {task.name}", ""]
     if command:
         lines += [f"Command: `{command}`", ""]
@@ -217,7 +223,7 @@ def write_report(result: PipelineResult, command: str = "") -> dict[str, Any]:
               f"with N = {c.n_candidates}; evaluation: {c.trials} trials per method from seed {100_000}, at most "
               f"{c.steps} steps; model preset `{c.model}`. Stage time {seconds / 60:.1f} min in all.", "",
               "## Stages", "", "| stage | seconds |", "|---|---:|"]
-    lines += [f"| {k} | {v.get('seconds', 0.0):.0f} |" for k, v in result.stages.items()]
+    lines += [f"| {k} | {stage_seconds(v):.0f} |" for k, v in result.stages.items()]
     lines += ["", "## Final metrics (mean ± 95 % CI)", "",
               "| method | IoU | coverage | EMD (m) | success | steps to success |", "|---|---:|---:|---:|---:|---:|"]
     for name, r in table.items():
@@ -238,7 +244,7 @@ def write_report(result: PipelineResult, command: str = "") -> dict[str, Any]:
                         "steps": [len(cv) - 1 for cv in m.curves],
                         "session": m.session} for n, m in result.methods.items()},
         "sweep": {n: {str(k): float(np.mean(v)) for k, v in by.items()} for n, by in result.sweep.items()},
-        "claims": claims, "figures": figs, "stages_s": {k: v.get("seconds") for k, v in result.stages.items()},
+        "claims": claims, "figures": figs, "stages_s": {k: stage_seconds(v) for k, v in result.stages.items()},
         "report": str(md),
     }
     (out / "report.json").write_text(json.dumps(data, indent=2, default=str))

@@ -131,3 +131,12 @@ def test_report_only_reports_finished_stages_and_runs_nothing(quick_run, tmp_pat
     assert main(["bench", "pipeline", "--task", "rope", "--quick", "--out", str(tmp_path / "empty"),
                  "--report-only"]) == 2
     assert "nothing to report" in capsys.readouterr().err
+
+
+def test_the_report_names_the_command_that_makes_the_configuration():
+    assert PipelineConfig.for_task("rope", quick=True).command() == "deformpam bench pipeline --task rope --quick"
+    cfg = PipelineConfig.for_task("granular", scale=0.5, methods=("sl",), trials=5, device="cpu")
+    assert cfg.command("runs/x") == ("deformpam bench pipeline --task granular --scale 0.5 --trials 5 --methods sl "
+                                     "--out runs/x")
+    assert PipelineConfig.for_task("tshirt", sweep_ns=(), device="cpu").command() == \
+        "deformpam bench pipeline --task tshirt --no-sweep"
