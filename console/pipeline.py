@@ -369,7 +369,9 @@ class Pipeline:
         try:
             s1 = self._stage("stage1_collect", self.collect_stage1)
             sl = Path(self._stage("train_sl", lambda: self.train_sl("sl", (s1["session"],), False))["checkpoint"])
-            s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl))
+            need = {r for m in c.methods for r in _roles(m)} | ({"dpo"} if c.sweep_ns else set())
+            # stage 2 only when a stage-2 model is evaluated (an SL-only study skips it)
+            s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl)) if need - {"sl"} else None
         except NotFinished as exc:
             raise ValueError(f"nothing to report in {self.out} yet: stage {exc} has not finished") from None
         ckpts: dict[str, Path] = {"sl": sl}

@@ -140,3 +140,13 @@ def test_the_report_names_the_command_that_makes_the_configuration():
                                      "--out runs/x")
     assert PipelineConfig.for_task("tshirt", sweep_ns=(), device="cpu").command() == \
         "deformpam bench pipeline --task tshirt --no-sweep"
+
+
+def test_an_sl_only_study_collects_no_stage_2(tmp_path, capsys):
+    out = tmp_path / "sl-only"
+    assert main(["bench", "pipeline", "--task", "tshirt", "--quick", "--methods", "sl", "--no-sweep", "--out", str(out),
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert list(report["methods"]) == ["sl"] and report["claims"] == []
+    stages = json.loads((out / "stages.json").read_text())
+    assert set(stages) == {"stage1_collect", "train_sl", "eval:sl"}
