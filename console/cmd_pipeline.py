@@ -93,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
                          default=str))
     else:
         for cl in data["claims"]:
-            verdict = {True: "[green]agrees[/]", False: "[red]disagrees[/]", None: "no claim"}[cl["agrees"]]
+            verdict = {True: "[green]agrees[/]", False: "[red]disagrees[/]", None: "no claim",
+                       "partly": "[yellow]partly agrees[/]"}[cl["agrees"]]
             console.print(f"({cl['claim']}) {cl['text']}: {verdict}. {cl['measured']}")
     return 0

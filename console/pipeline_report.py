@@ -67,18 +67,20 @@ def _spearman(x: list[float], y: list[float]) -> float:
 
 
 def check_claims(result: PipelineResult, table: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """The paper's claims (1)-(5), each with the measured numbers and whether the run agrees."""
+    """The paper's claims (1)-(5), each with the measured numbers and whether the run agrees (True, False,
+    "partly" for claim 1 when only one of its two halves holds, None where the paper makes no claim)."""
     task = get_task(result.config.task)
     k = task.success_metric
     mean = {n: r[k][0] for n, r in table.items()}
     std = {n: r["std"][k] for n, r in table.items()}
     claims: list[dict[str, Any]] = []
 
-    def add(i: int, text: str, agrees: bool | None, measured: str) -> None:
+    def add(i: int, text: str, agrees: bool | str | None, measured: str) -> None:
         claims.append({"claim": i, "text": text, "agrees": agrees, "measured": measured})
 
     if {"deformpam", "sl"} <= mean.keys():
-        ok = better(task, mean["deformpam"], mean["sl"]) and std["deformpam"] <= std["sl"]
+        q, v = better(task, mean["deformpam"], mean["sl"]), std["deformpam"] <= std["sl"]
+        ok = True if q and v else ("partly" if q or v else False)
         add(1, "DeformPAM beats SL in final quality with less variance", ok,
             f"final {k}: deformpam {mean['deformpam']:.3f} (std {std['deformpam']:.3f}) vs sl {mean['sl']:.3f} "
             f"(std {std['sl']:.3f})")
@@ -231,7 +233,7 @@ def write_report(result: PipelineResult, command: str = "") -> dict[str, Any]:
                      f"{r['success_rate']:.0%} | {_fmt(r['steps_to_success'], 1)} |")
     lines += ["", "## The paper's claims", ""]
     for cl in claims:
-        verdict = {True: "agrees", False: "DISAGREES", None: "no claim"}[cl["agrees"]]
+        verdict = {True: "agrees", False: "DISAGREES", None: "no claim", "partly": "partly agrees"}[cl["agrees"]]
         lines.append(f"- ({cl['claim']}) {cl['text']}: **{verdict}**. {cl['measured']}")
     lines += ["", "## Figures", ""] + [f"![{k}]({Path(v).name})" for k, v in figs.items()]
     md = out / "report.md"

@@ -98,6 +98,8 @@ def test_summary_statistics_and_claims_from_known_numbers():
     assert table["sl"]["success_rate"] == 0.5 and table["deformpam"]["steps_to_success"][0] == 1.5
     claims = {c["claim"]: c["agrees"] for c in check_claims(result, table)}
     assert claims == {1: True, 2: True, 3: False, 5: True}
+    methods["deformpam"] = res("deformpam", [0.4, 1.0], [1, 2])  # better mean, larger spread
+    assert check_claims(result, summary_table(result))[0]["agrees"] == "partly"
 
 
 def test_settings_match_ignores_fields_a_stored_run_predates_only_at_their_defaults():
