@@ -25,6 +25,7 @@ from console.loop import (
     session_mode,
 )
 from hardware.cell import CellConfig, load_cell
+from hardware.errors import SegmentationError
 from hardware.robot import make_devices
 from hardware.safety.checker import SafetyChecker
 from hardware.segmentation import Open3DSegmenter
@@ -70,6 +71,7 @@ def build_sim_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode 
     return SimSetup(loop, sim)
 
 
+MAX_BLIND_TRIALS = 5  # trials in a row failing to see the object at their first step before a run gives up
 ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
 
 
@@ -113,11 +115,12 @@ class RunReport:
     trials: list[list[StepOutcome]] = field(default_factory=list)
     outcomes: list[str] = field(default_factory=list)
     final_points: list[np.ndarray] = field(default_factory=list, repr=False)  # ground-truth object, per trial
+    errors: list[str] = field(default_factory=list)  # perception failures that ended a trial
 
     def to_json(self) -> dict:
         steps = [s.to_json() | {"trial": t} for t, trial in enumerate(self.trials) for s in trial]
         return {"session": self.session, "task": self.task, "mode": self.mode, "outcomes": self.outcomes,
-                "steps": steps}
+                "errors": self.errors, "steps": steps}
 
 
 def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None = None, trials: int = 1,
@@ -128,7 +131,9 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     """Run ``trials`` trials of at most ``steps`` steps (default: the task's max) and record them.
 
     With ``states``, trials go on (new seeds) until that many steps are recorded, the last trial
-    cut short if needed: data collection is sized in states, as in the paper."""
+    cut short if needed: data collection is sized in states, as in the paper. A segmentation failure
+    (the object cannot be found in the frame) ends its trial as ``failed``, logged as a
+    ``perception_failed`` event with the segmenter's message; the run goes on with the next trial."""
     spec = get_task(task)
     choose = choose or CHOOSERS[str(session_mode(mode))]()
     setup = build_sim_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer, method=method,
@@ -137,7 +142,7 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     report = RunReport(loop.session_id, spec.name, str(mode))
     rng = np.random.default_rng(seed + 7919)
     try:
-        t, recorded = 0, 0
+        t, recorded, blind = 0, 0, 0
         while (t < trials) if states is None else (recorded < states):
             trial_seed = seed + t
             if t:
@@ -147,7 +152,17 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
             for _ in range(spec.max_steps if steps is None else steps):
                 if states is not None and recorded >= states:
                     break
-                observed = loop.observe()
+                try:
+                    observed = loop.observe()
+                except SegmentationError as exc:  # the object cannot be seen: end this trial, keep the rest
+                    loop.store.log_event(loop.session_id, "perception_failed", {"error": str(exc)}, trial=loop.trial)
+                    report.errors.append(f"trial {t} step {loop.step_index}: {exc}")
+                    blind = blind + 1 if loop.step_index == 0 else 0
+                    if blind >= MAX_BLIND_TRIALS:
+                        raise SegmentationError(f"{blind} trials in a row could not see the object at their first "
+                                                f"step; the last: {exc}") from exc
+                    outcome = TrialOutcome.FAILED
+                    break
                 proposal = loop.propose(observed.cloud, seed=int(rng.integers(2**31)))
                 choice = choose(setup, observed, proposal, rng)
                 result = loop.finish_step(observed, proposal, choice)

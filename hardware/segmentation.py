@@ -215,10 +215,13 @@ class Open3DSegmenter:
         objectish = [s for s in stats if s[2] >= self.prior.min_color_fraction and s[4] <= self.prior.max_height + 0.02]
         if not objectish:
             self._raise_if_off()
-            best = max((s[2] for s in stats), default=0.0)
+            best = max(stats, key=lambda s: s[2], default=None)
+            why = "" if best is None else (
+                f" (best colour match {best[2]:.0%}, needs {self.prior.min_color_fraction:.0%}; its top "
+                f"{best[4] * 100:.1f} cm above the table, at most {(self.prior.max_height + 0.02) * 100:.1f} cm)")
             raise ObjectNotFoundError(
                 f"{len(stats)} cluster(s) stand on the table in the workspace but none looks like the "
-                f"{self.prior.name} (best colour match {best:.0%}, needs {self.prior.min_color_fraction:.0%})")
+                f"{self.prior.name}{why}")
         if self.prior.multi_part:
             chosen = objectish
         else:

@@ -168,3 +168,39 @@ def test_captured_target_metrics_score_against_the_latest_capture(store):
         assert abs(sim_m.iou - m.iou) > 0.1  # the simulated cell's own target is another shape
     finally:
         setup.close()
+
+
+def test_a_segmentation_failure_ends_its_trial_and_the_run_goes_on(store, monkeypatch):
+    from hardware.errors import ObjectNotFoundError
+    from hardware.segmentation import Open3DSegmenter
+
+    real = Open3DSegmenter.segment
+    calls = {"n": 0}
+
+    def flaky(self, frame):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the second capture of the run: trial 0, step 1
+            raise ObjectNotFoundError("none looks like the rope (test)")
+        return real(self, frame)
+
+    monkeypatch.setattr(Open3DSegmenter, "segment", flaky)
+    report = run_headless("rope", "guided", store, steps=2, trials=2, seed=3)
+    assert report.outcomes == ["failed", "max_steps"]
+    assert len(report.trials[0]) == 1 and len(report.trials[1]) == 2
+    assert report.errors == ["trial 0 step 1: none looks like the rope (test)"]
+    events = [e for e in store.events(report.session) if e.kind == "perception_failed"]
+    assert len(events) == 1 and events[0].trial == 0 and "rope (test)" in events[0].payload["error"]
+    assert [t.outcome for t in store.trials(report.session)] == ["failed", "max_steps"]
+    assert len(list(store.steps(report.session))) == 3  # what was recorded before the failure is kept
+
+
+def test_a_run_that_never_sees_the_object_gives_up_with_the_reason(store, monkeypatch):
+    from hardware.errors import ObjectNotFoundError, SegmentationError
+    from hardware.segmentation import Open3DSegmenter
+
+    def blind(self, frame):
+        raise ObjectNotFoundError("no rope here (test)")
+
+    monkeypatch.setattr(Open3DSegmenter, "segment", blind)
+    with pytest.raises(SegmentationError, match="5 trials in a row could not see the object.*no rope here"):
+        run_headless("rope", "guided", store, states=10, seed=0)
