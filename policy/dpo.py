@@ -30,7 +30,7 @@ from policy.checkpoint import CheckpointError, compare, describe, load_policy, r
 from policy.config import from_dict, to_dict
 from policy.data import AugmentConfig
 from policy.diffusion import Diffusion
-from policy.model import DiffusionPolicy, digest, resolve_device, weights_bytes
+from policy.model import DiffusionPolicy, digest, weights_bytes
 from policy.pairs import PairConfig, count_pairs
 from policy.prefdata import (
     BatchKey,
@@ -47,10 +47,11 @@ from policy.prefdata import (
 from policy.train_sl import (  # stage 1's training-state files and torchrun set-up, reused as they are
     TRAIN_META_FILE,
     _Dist,
-    _init_distributed,
     _unflatten_optimizer,
+    distributed,
     load_train_state,
     lr_at,
+    rank_device,
     save_train_state,
 )
 
@@ -222,17 +223,6 @@ def _validate(net, ref, diffusion, prepared, idx, cfg: DPOConfig, device, scale,
     return {"loss": loss_sum / count, "acc": acc_sum / count}
 
 
-def _device(pref: str, dd: _Dist) -> torch.device:
-    """Under torchrun each rank takes its local GPU (or the CPU); else the configured device."""
-    if dd.world <= 1:
-        return resolve_device(pref)
-    if torch.cuda.is_available() and pref != "cpu":
-        dev = torch.device(f"cuda:{dd.local_rank}")
-        torch.cuda.set_device(dev)
-        return dev
-    return torch.device("cpu")
-
-
 def train_dpo(sl_checkpoint_or_policy, pref_states, out_dir, config: DPOConfig | None = None) -> dict[str, Any]:
     """Finetune a copy of the SL policy with Diffusion-DPO on ``pref_states``; write the checkpoint
     (``policy.json`` + ``model.safetensors``, recording the reference's model_id), a resumable training
@@ -247,16 +237,12 @@ def train_dpo(sl_checkpoint_or_policy, pref_states, out_dir, config: DPOConfig |
     if not states:
         raise ValueError("no preference states given")
     cfg0 = config or DPOConfig()
-    dd = _init_distributed(cfg0.device)
-    try:
+    with distributed(cfg0.device) as dd:
         return _train_dpo(sl_checkpoint_or_policy, states, Path(out_dir), cfg0, dd)
-    finally:
-        if dd.created and dist.is_initialized():
-            dist.destroy_process_group()
 
 
 def _train_dpo(sl_arg, states: list, out: Path, cfg0: DPOConfig, dd: _Dist) -> dict[str, Any]:
-    dev = _device(cfg0.device, dd)
+    dev = rank_device(cfg0.device, dd)
     sl, sl_path = _load_sl(sl_arg, dev)
     if sl_path is not None and out.resolve() == Path(sl_path).resolve():
         raise ValueError(f"the DPO output folder {out} is the SL checkpoint itself: choose another folder")

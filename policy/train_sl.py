@@ -9,10 +9,12 @@ with DistributedDataParallel (NCCL on GPUs, gloo on CPUs).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -263,6 +265,29 @@ def _init_distributed(device_pref: str) -> _Dist:
     return _Dist(rank=rank, world=world, local_rank=local, created=created)
 
 
+@contextlib.contextmanager
+def distributed(device_pref: str) -> Iterator[_Dist]:
+    """The process group of a torchrun launch (or a single-process stand-in), torn down afterwards
+    if this process created it: shared by the stage-1 and DPO trainers."""
+    dd = _init_distributed(device_pref)
+    try:
+        yield dd
+    finally:
+        if dd.created and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def rank_device(pref: str, dd: _Dist) -> torch.device:
+    """Under torchrun each rank takes its local GPU (or the CPU); else the configured device."""
+    if dd.world <= 1:
+        return resolve_device(pref)
+    if torch.cuda.is_available() and pref != "cpu":
+        dev = torch.device(f"cuda:{dd.local_rank}")
+        torch.cuda.set_device(dev)
+        return dev
+    return torch.device("cpu")
+
+
 def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
     """Linear warm-up then cosine decay to zero."""
     warm = min(cfg.warmup_steps, max(1, total // 20))
@@ -325,21 +350,12 @@ def train(states: list[SLState], task: TaskSpec | str, out_dir, config: TrainCon
     states = list(getattr(states, "states", states))
     task = get_task(task) if isinstance(task, str) else task
     cfg0 = config or TrainConfig()
-    dd = _init_distributed(cfg0.device)
-    try:
+    with distributed(cfg0.device) as dd:
         return _train(states, task, Path(out_dir), cfg0, dd)
-    finally:
-        if dd.created and dist.is_initialized():
-            dist.destroy_process_group()
 
 
 def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist) -> dict[str, Any]:
-    if dd.world > 1:
-        device = torch.device(f"cuda:{dd.local_rank}") if (torch.cuda.is_available() and cfg0.device != "cpu") else torch.device("cpu")
-        if device.type == "cuda":
-            torch.cuda.set_device(device)
-    else:
-        device = resolve_device(cfg0.device)
+    device = rank_device(cfg0.device, dd)
     if cfg0.resume and (out / TRAIN_META_FILE).exists() and (cfg0.model is None or cfg0.diffusion is None):
         # Resuming without naming a shape: continue with the checkpoint's own configs.
         meta = read_meta(out)
