@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from console import cmd_pipeline
+from console import cmd_bench_learning, cmd_pipeline
 from hardware.sim.rollout import run_expert, time_primitives
 from hardware.tasks import TASKS, get_task
 from hardware.topdown import padded_metric, save_metric_bands
@@ -97,6 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     perf.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
     cmd_pipeline.register(bsub)
+    cmd_bench_learning.register(bsub, _bench)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from rich.console import Console
 
 from hardware.tasks import TASKS, get_task
+from policy.config import PRESETS, ModelConfig
 from sessions import ENV_VAR, Selection, build_preference_dataset, build_sl_dataset, open_store
 
 #: CLI names of the DPO loss forms: the method's −log σ(m) and the paper code's −σ(m) (``DPOConfig.loss``).
@@ -79,6 +80,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-resume", action="store_true", help="start over even if --out holds a training state")
     s.add_argument("--with-stage2-a0", action="store_true",
                    help="also use the optimal actions annotated in stage-2 sessions (the SL+SL baseline)")
+    s.add_argument("--model", choices=list(PRESETS), default=None,
+                   help="network preset: default (the paper-sized network), small (the CPU preset that "
+                        "'bench pipeline' trains), tiny (smoke tests); default: the checkpoint's own when "
+                        "resuming, else 'default'")
+    s.add_argument("--noise-draws", type=int, default=None, metavar="D",
+                   help="noise draws per labelled action and step, in one pass (default: TrainConfig's)")
     s.set_defaults(func=train_sl)
 
     d = tsub.add_parser("dpo", help="stage 2: Diffusion-DPO finetuning of the SL policy on ranked states",
@@ -129,7 +136,9 @@ def train_sl(args: argparse.Namespace) -> int:
         console.print(f"[yellow]skipped[/] {problem}")
     console.print(f"training on {len(data.states)} states ({len(data.train)} train / {len(data.validation)} "
                   f"validation) from {len(data.trials)} trials")
-    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size")
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", noise_draws="noise_draws")
+    if args.model is not None:
+        kw["model"] = ModelConfig.preset(args.model, get_task(args.task))
     cfg = TrainConfig(seed=args.seed, device=args.device, resume=not args.no_resume, progress=True, **kw)
     summary = train(data, get_task(args.task), args.out, cfg)
     if args.json:

@@ -107,10 +107,7 @@ class PipelineConfig:
     def model_config(self):
         from policy.config import ModelConfig
 
-        spec = get_task(self.task)
-        centre = ModelConfig.for_task(spec).condition_on_centre
-        return {"small": ModelConfig.small, "tiny": ModelConfig.tiny,
-                "default": ModelConfig}[self.model](condition_on_centre=centre)
+        return ModelConfig.preset(self.model, get_task(self.task))
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}

@@ -36,6 +36,11 @@ class TaskSpec:
     success_metric / success_threshold: the trial ends successfully once reached.
     voxel_size: de-duplication voxel of the policy's input cloud (m).
     xy_scale: the policy divides re-centred xy by this (m), so inputs are about unit size.
+    min_grasp_separation: for a dual-arm fling, the least distance (m) between the two grasps along the
+        axis between the arms (x); closer grasps put the two hands in each other's way (measured on the
+        default cell: none of 125 random fling pairs under 10 cm passed the full check, 18 % at 10-15 cm,
+        all above 15 cm). 0 = no such limit. The safety checker's geometric pre-check refuses closer ones
+        before any PyBullet work, and the vetted expert never labels them.
     """
 
     name: str
@@ -54,6 +59,7 @@ class TaskSpec:
     target_fn: Callable[[], np.ndarray] = field(repr=False, compare=False, default=lambda: np.zeros((0, 3)))
     rotations: tuple[float, ...] = (0.0,)
     description: str = ""
+    min_grasp_separation: float = 0.0
 
     def target_points(self) -> np.ndarray:
         """The canonical target as points (M, 3) float32 on the table."""
@@ -140,6 +146,7 @@ TSHIRT = TaskSpec(
     target_fn=lambda: tshirt_points(3000, seed=0),
     rotations=tuple(np.deg2rad(a) for a in (0, 90, 180, 270)),
     description="unfold a crumpled T-shirt flat",
+    min_grasp_separation=0.15,
 )
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (GRANULAR, ROPE, TSHIRT)}

@@ -79,7 +79,7 @@ def bench_train(*, task: str = "rope", batch_states: int = 30, k_aux: int = 9, m
     rng = np.random.default_rng(seed)
 
     def step(parallel: bool) -> float:
-        batch = collate(prepared, mcfg.n_points, rng, AugmentConfig.for_task(t), policy.normalizer.xy_scale,
+        batch = collate(prepared, mcfg.n_points, rng, AugmentConfig.for_task(t, mcfg.canonical_yaw), policy.normalizer.xy_scale,
                         t.primitive.ordered)
         noise, tt = noise_and_timesteps(batch.actions.shape, policy.diffusion_config.train_steps, _generator(seed))
         _sync(dev)

@@ -135,10 +135,15 @@ def check_compatible(meta: dict[str, Any], task: TaskSpec | None, model: ModelCo
     if task is not None:
         if meta["task"] != task.name:
             raise CheckpointError(f"{where} is for task {meta['task']!r}, not {task.name!r} (field 'task')")
-        norm = to_dict(Normalizer.for_task(task, int(meta["normalization"].get("n_points", 0))))
-        compare(norm, meta["normalization"], "normalization", where)
+        found = {"canonical_yaw": False, **meta["normalization"]}  # a model choice; absent = the first models
+        norm = to_dict(Normalizer.for_task(task, int(found.get("n_points", 0)), bool(found["canonical_yaw"])))
+        compare(norm, found, "normalization", where)
     if model is not None:
-        compare(to_dict(model), meta["model"], "model", where)
+        try:  # through the config class, so a field added since the checkpoint reads as its legacy value
+            found = to_dict(from_dict(ModelConfig, meta["model"]))
+        except (ValueError, TypeError):
+            found = meta["model"]
+        compare(to_dict(model), found, "model", where)
 
 
 def read_weights(directory, meta: dict[str, Any]) -> dict[str, torch.Tensor]:

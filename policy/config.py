@@ -23,13 +23,23 @@ def to_dict(cfg) -> dict[str, Any]:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}
 
 
+#: Values of fields added after a config was first written: a file without the field was written by
+#: code that behaved as this value does, so old checkpoints keep their meaning under new defaults.
+LEGACY_VALUES: dict[str, dict[str, Any]] = {
+    "ModelConfig": {"local_k": 0, "prediction": "epsilon", "canonical_yaw": False},
+    "DiffusionConfig": {},
+}
+
+
 def from_dict(cls, data: dict[str, Any]):
-    """Build ``cls`` from ``data``; unknown keys are an error (they mean another code version)."""
+    """Build ``cls`` from ``data``; unknown keys are an error (they mean another code version), and
+    missing keys added later take their legacy value (``LEGACY_VALUES``)."""
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
         raise ValueError(f"{cls.__name__} does not have field(s) {unknown}")
     tup = _tuple_fields(cls)
+    data = {**{k: v for k, v in LEGACY_VALUES.get(cls.__name__, {}).items() if k not in data}, **data}
     return cls(**{k: (tuple(v) if k in tup else v) for k, v in data.items()})
 
 
@@ -50,6 +60,17 @@ class ModelConfig:
     fourier_bands: sin/cos octaves used to embed coordinates.
     condition_on_centre: feed the cloud's world xy centre (scaled) to the denoiser; needed where the
         target is fixed on the table (re-centring alone would hide where the object is).
+    local_k: each action token also pools the features of the ``local_k`` cloud points nearest its
+        current noisy position, with their exact offsets, at every denoising step (0 = off, the
+        first network); the pooled tokens of a coarse grid alone cannot place a point to 2 cm.
+    local_dim: width of the per-point features those neighbours carry.
+    local_scale: offsets to neighbours are multiplied by this before their Fourier embedding
+        (normalised units: neighbours lie within ~0.1 of the token).
+    prediction: what the output layer predicts: "epsilon" (the noise) or "sample" (the clean action x0,
+        trained with x0-MSE, as the paper's public code's base configuration). The denoiser returns ε
+        either way (x0 converted with the schedule), so DPO and the implicit reward are unchanged.
+    canonical_yaw: the input frame turns each cloud to its canonical yaw (``policy.normalize``); set by
+        ``for_task`` where the target turns with the object (rope, T-shirt), never for the pile's fixed T.
     """
 
     n_points: int = 3000
@@ -66,8 +87,17 @@ class ModelConfig:
     ff_mult: int = 2
     fourier_bands: int = 6
     condition_on_centre: bool = False
+    local_k: int = 16
+    local_dim: int = 64
+    local_scale: float = 8.0
+    prediction: str = "sample"
+    canonical_yaw: bool = False
 
     def __post_init__(self) -> None:
+        if self.prediction not in ("epsilon", "sample"):
+            raise ValueError(f"prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
+        if not 0 <= self.local_k <= self.n_points:
+            raise ValueError(f"local_k={self.local_k} must be in 0..n_points={self.n_points}")
         div = 2 ** (len(self.unet_channels) - 1)
         for axis, g in zip("xyz", self.grid, strict=True):
             if g % div:
@@ -82,8 +112,7 @@ class ModelConfig:
     @classmethod
     def for_task(cls, task: TaskSpec, **overrides) -> ModelConfig:
         """Defaults for ``task``: centre conditioning only where the target is fixed on the table."""
-        overrides.setdefault("condition_on_centre", task.align == "none")
-        return cls(**overrides)
+        return cls.preset("default", task, **overrides)
 
     @classmethod
     def small(cls, **overrides) -> ModelConfig:
@@ -98,10 +127,24 @@ class ModelConfig:
     def tiny(cls, **overrides) -> ModelConfig:
         """A very small network for tests and smoke runs (trains in seconds on a CPU)."""
         base = dict(n_points=256, grid=(8, 8, 2), unet_channels=(8, 16), point_dim=16, n_tokens=32,
-                    d_model=32, n_heads=2, enc_layers=1, dec_layers=2, fourier_bands=4)
+                    d_model=32, n_heads=2, enc_layers=1, dec_layers=2, fourier_bands=4, local_k=8, local_dim=16)
         base.update(overrides)
         return cls(**base)
 
+
+    @classmethod
+    def preset(cls, name: str, task: TaskSpec, **overrides) -> ModelConfig:
+        """A named network preset with the task's conditioning and frame choices: what ``train sl --model``,
+        ``bench fit`` and the pipeline choose from ("default", "small", "tiny")."""
+        makers = {"default": cls, "small": cls.small, "tiny": cls.tiny}
+        if name not in makers:
+            raise ValueError(f"unknown model preset {name!r}; known: {', '.join(PRESETS)}")
+        task_choices = {"condition_on_centre": task.align == "none", "canonical_yaw": task.align != "none"}
+        return makers[name](**{**task_choices, **overrides})
+
+
+#: The named network presets of ``ModelConfig.preset``.
+PRESETS = ("default", "small", "tiny")
 
 @dataclass(frozen=True)
 class DiffusionConfig:
@@ -113,7 +156,9 @@ class DiffusionConfig:
         2.0 covers the whole workspace from any cloud centre inside it for every task.
     inference_steps: default DDIM steps (a measured speed/quality trade-off, docs/ARCHITECTURE.md).
     eta: default DDIM eta (0 = deterministic given the initial noise).
-    timestep_spacing: diffusers' spacing; "trailing" starts sampling at t = T - 1.
+    timestep_spacing: where the DDIM model calls fall: "to-zero" (evenly from T - 1 down to 0, the default:
+        the last call sees an almost clean sample), or diffusers' "trailing" (the first checkpoints':
+        ends at t = T / steps - 1) or "leading".
     """
 
     train_steps: int = 100
@@ -121,9 +166,11 @@ class DiffusionConfig:
     clip_sample_range: float = 2.0
     inference_steps: int = 10
     eta: float = 0.0
-    timestep_spacing: str = "trailing"
+    timestep_spacing: str = "to-zero"
 
     def __post_init__(self) -> None:
+        if self.timestep_spacing not in ("to-zero", "trailing", "leading"):
+            raise ValueError(f"timestep_spacing must be to-zero, trailing or leading, got {self.timestep_spacing!r}")
         if not 1 <= self.inference_steps <= self.train_steps:
             raise ValueError(f"inference_steps={self.inference_steps} must be in 1..{self.train_steps}")
         if self.eta < 0:

@@ -136,6 +136,10 @@ def split_by_trial(states: Sequence[SLState], val_fraction: float, seed: int) ->
     return train, val
 
 
+#: Rotation jitter (degrees) for models whose frame already turns each cloud to its canonical yaw.
+CANONICAL_JITTER_DEG = 10.0
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     """Augmentation, applied identically to a state's cloud and all its actions.
@@ -152,9 +156,13 @@ class AugmentConfig:
     swap_unordered: bool = True
 
     @classmethod
-    def for_task(cls, task: TaskSpec) -> AugmentConfig:
-        """No rotation where the target is fixed on the table (its orientation is part of the task)."""
-        return cls(rotate_deg=0.0 if task.align == "none" else 180.0)
+    def for_task(cls, task: TaskSpec, canonical_yaw: bool = False) -> AugmentConfig:
+        """No rotation where the target is fixed on the table (its orientation is part of the task); where it
+        turns with the object, every orientation (±180°), or a small jitter (±``CANONICAL_JITTER_DEG``) when
+        the frame already turns each cloud to its canonical yaw (so the network need not learn them all)."""
+        if task.align == "none":
+            return cls(rotate_deg=0.0)
+        return cls(rotate_deg=CANONICAL_JITTER_DEG if canonical_yaw else 180.0)
 
     @classmethod
     def none(cls) -> AugmentConfig:
@@ -220,6 +228,13 @@ class Batch:
     @property
     def n_actions(self) -> int:
         return int(self.mask.sum().item())
+
+    def repeat_actions(self, k: int) -> Batch:
+        """Every labelled action ``k`` times along the action axis, so each gets ``k`` independent noise
+        draws in one pass over one encoding (the encoder is most of a step's cost)."""
+        if k <= 1:
+            return self
+        return Batch(self.xyz, self.actions.repeat(1, k, 1, 1), self.mask.repeat(1, k), self.centre)
 
 
 def collate(states: Sequence[PreparedState], n_points: int, rng: np.random.Generator,

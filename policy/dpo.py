@@ -116,7 +116,7 @@ class DPOConfig:
         return replace(self,
                        epochs=int(self.epochs if self.epochs is not None else (GPU_DEFAULT_EPOCHS if cuda else CPU_DEFAULT_EPOCHS)),
                        lr=float(self.lr if self.lr is not None else (GPU_DEFAULT_LR if cuda else CPU_DEFAULT_LR)),
-                       pairs=self.pairs or PairConfig(), augment=self.augment or AugmentConfig.for_task(policy.task))
+                       pairs=self.pairs or PairConfig(), augment=self.augment or AugmentConfig.for_task(policy.task, policy.model_config.canonical_yaw))
 
 
 def config_to_dict(cfg: DPOConfig) -> dict[str, Any]:
@@ -150,7 +150,8 @@ def pair_noise(batch: PairBatch, train_steps: int, gen: torch.Generator) -> tupl
 
 def pair_errors(nets: list[torch.nn.Module], diffusion: Diffusion, batch: PairBatch, noise: torch.Tensor,
                 t: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Per network, the ε-MSE of winners and losers (B, Q) each, all from the same x_t, ε and t."""
+    """Per network, the denoising loss of winners and losers (B, Q) each, all from the same x_t, ε and t:
+    the ε-MSE, in the units the network was trained on (``ActionDenoiser.error_weight``)."""
     q = batch.win.shape[1]
     x0 = torch.cat([batch.win, batch.lose], dim=1)
     eps = torch.cat([noise, noise], dim=1)
@@ -158,9 +159,9 @@ def pair_errors(nets: list[torch.nn.Module], diffusion: Diffusion, batch: PairBa
     x_t = diffusion.add_noise(x0, eps, tt)
     out = []
     for net in nets:
-        cfg = (net.module if hasattr(net, "module") else net).cfg
-        pred = net(batch.xyz, x_t, tt, batch.centre if cfg.condition_on_centre else None)
-        mse = (pred - eps).square().mean(dim=(-1, -2))
+        inner = net.module if hasattr(net, "module") else net
+        pred = net(batch.xyz, x_t, tt, batch.centre if inner.cfg.condition_on_centre else None)
+        mse = (pred - eps).square().mean(dim=(-1, -2)) * inner.denoiser.error_weight(tt)
         out.append((mse[:, :q], mse[:, q:]))
     return out
 

@@ -138,7 +138,7 @@ class ExplicitRewardModel:
         self.task = get_task(task) if isinstance(task, str) else task
         self.model_config = model
         self.head_layers = head_layers
-        self.normalizer = Normalizer.for_task(self.task, model.n_points)
+        self.normalizer = Normalizer.for_task(self.task, model.n_points, model.canonical_yaw)
         self.device = resolve_device(device)
         self.net = net.to(self.device).eval()
         self.sl_model_id = sl_model_id
@@ -171,7 +171,7 @@ class ExplicitRewardModel:
         self.net.eval()
         given = (encoded or {}).get(self.encoder_of) if self.encoder_of else None
         if given is not None:  # the proposer's encoding, by an encoder bitwise equal to ours
-            frame, ctx, centre = given.frame, Context(given.ctx.tokens, given.ctx.token_xyz, given.ctx.pooled), given.centre
+            frame, ctx, centre = given.frame, given.ctx.without_kv(), given.centre
         else:  # subsampled exactly as propose(cloud, seed=s) does
             xyz_np, frame = self.normalizer.prepare(cloud_points(cloud), np.random.default_rng(s))
             ctx = self.net.encoder(torch.from_numpy(xyz_np)[None].to(self.device))
@@ -297,7 +297,7 @@ def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardCo
     dev = resolve_device(cfg.device)
     sl = sl_checkpoint_or_policy if isinstance(sl_checkpoint_or_policy, DiffusionPolicy) else load_policy(
         sl_checkpoint_or_policy, device=dev)
-    cfg = replace(cfg, pairs=cfg.pairs or PairConfig(), augment=cfg.augment or AugmentConfig.for_task(sl.task))
+    cfg = replace(cfg, pairs=cfg.pairs or PairConfig(), augment=cfg.augment or AugmentConfig.for_task(sl.task, sl.model_config.canonical_yaw))
     model = ExplicitRewardModel.from_sl(sl, cfg.head_layers, cfg.seed)
     model.device = dev
     net = model.net.to(dev)

@@ -106,10 +106,11 @@ class DiffusionPolicy:
         self.task = get_task(task) if isinstance(task, str) else task
         self.model_config = model or (net.cfg if net is not None else ModelConfig.for_task(self.task))
         self.diffusion_config = diffusion or DiffusionConfig()
-        self.normalizer = Normalizer.for_task(self.task, self.model_config.n_points)
+        self.normalizer = Normalizer.for_task(self.task, self.model_config.n_points, self.model_config.canonical_yaw)
         self.diffusion = Diffusion(self.diffusion_config)
         self.device = resolve_device(device)
         self.net = (net or build_net(self.model_config, seed)).to(self.device)
+        self.net.set_schedule(self.diffusion.alphas_cumprod(self.device))
         self.net.eval()
         self._model_id: str | None = None
         self.checkpoint_meta: dict | None = None

@@ -11,6 +11,7 @@ candidates (inference) or K + 1 labels (training) share one pass without leaking
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -152,13 +153,21 @@ class Context:
     """The encoded cloud, shared by every action of a state.
 
     tokens: (B, M, d) point tokens; token_xyz: (B, M, 3) their normalised positions;
-    pooled: (B, d) global feature; kv: per denoiser block, cached cross-attention keys/values.
+    pooled: (B, d) global feature; kv: per denoiser block, cached cross-attention keys/values;
+    points / point_feats: (B, P, 3) every input point and (B, P, local_dim) its feature, for the
+    denoiser's nearest-neighbour lookup (None when the model has no local features).
     """
 
     tokens: torch.Tensor
     token_xyz: torch.Tensor
     pooled: torch.Tensor
     kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+    points: torch.Tensor | None = None
+    point_feats: torch.Tensor | None = None
+
+    def without_kv(self) -> Context:
+        """The same encoding with no cached keys/values (for another denoiser that shares the encoder)."""
+        return dataclasses.replace(self, kv=None)
 
 
 class PointCloudEncoder(nn.Module):
@@ -179,6 +188,8 @@ class PointCloudEncoder(nn.Module):
             for _ in range(cfg.enc_layers)
         )
         self.norm = nn.LayerNorm(cfg.d_model)
+        self.local = (nn.Sequential(nn.Linear(cfg.point_dim + cfg.unet_channels[0], cfg.local_dim), nn.GELU(),
+                                    nn.Linear(cfg.local_dim, cfg.local_dim)) if cfg.local_k else None)
         self.register_buffer("grid_lo", torch.tensor(cfg.grid_lo, dtype=torch.float32), persistent=False)
         self.register_buffer("grid_hi", torch.tensor(cfg.grid_hi, dtype=torch.float32), persistent=False)
 
@@ -220,7 +231,11 @@ class PointCloudEncoder(nn.Module):
         for layer in self.layers:
             h = layer(h)
         h = self.norm(h)
-        return Context(tokens=h, token_xyz=tok_xyz, pooled=h.mean(dim=1))
+        points = point_feats = None
+        if self.local is not None:  # every point's feature, for the denoiser's neighbour lookup
+            points = xyz
+            point_feats = self.local(torch.cat([pf, self.gather(vol, xyz)], dim=-1))
+        return Context(tokens=h, token_xyz=tok_xyz, pooled=h.mean(dim=1), points=points, point_feats=point_feats)
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -284,6 +299,46 @@ class DenoiserBlock(nn.Module):
         return torch.addcmul(x, g3, self.mlp(_modulate(self.n3(x), s3, sc3)))
 
 
+class LocalGeometry(nn.Module):
+    """What the cloud looks like right where an action point is now: the ``local_k`` nearest input points,
+    their features and exact offsets, pooled into one vector per action token.
+
+    Computed from the noisy point at every denoising step, so as the sample settles the lookup
+    sharpens onto the object's surface; pooled tokens of a coarse grid alone leave a sample
+    several centimetres off (measured, docs/ARCHITECTURE.md).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.k = cfg.local_k
+        self.scale = cfg.local_scale
+        self.bands = cfg.fourier_bands
+        fdim = 3 + 6 * cfg.fourier_bands
+        self.inp = nn.Linear(cfg.local_dim + fdim + 1, cfg.d_model)
+        self.mlp = nn.Sequential(nn.GELU(), nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
+                                 nn.Linear(cfg.d_model, cfg.d_model))
+        self.out = nn.Linear(cfg.d_model, cfg.d_model)
+
+    def forward(self, ctx: Context, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, A, 2, 3) noisy action points -> (B, A, 2, d) local features."""
+        if ctx.points is None or ctx.point_feats is None:
+            raise ValueError("this model looks up local geometry: the context needs points and point_feats")
+        b, a, two, _ = x.shape
+        pts, feats = ctx.points, ctx.point_feats
+        p = pts.shape[1]
+        q = x.reshape(b, a * two, 3)
+        d2 = (q.square().sum(-1, keepdim=True) - 2.0 * q @ pts.transpose(1, 2)
+              + pts.square().sum(-1)[:, None, :])
+        idx = d2.topk(min(self.k, p), dim=-1, largest=False).indices  # (B, Q, k)
+        flat = (idx + torch.arange(b, device=x.device)[:, None, None] * p).reshape(-1)
+        nb_xyz = pts.reshape(b * p, 3)[flat].reshape(*idx.shape, 3)
+        nb_f = feats.reshape(b * p, -1)[flat].reshape(*idx.shape, -1)
+        off = (nb_xyz - q[:, :, None, :]) * self.scale
+        dist = off.norm(dim=-1, keepdim=True)
+        h = self.mlp(self.inp(torch.cat([nb_f, fourier(off, self.bands), dist], dim=-1)))
+        return self.out(h.max(dim=2).values).reshape(b, a, two, -1)
+
+
 class ActionDenoiser(nn.Module):
     """Predicts the noise of A actions per state: (B, A, 2, 3) noisy points, (B, A) timesteps -> (B, A, 2, 3).
 
@@ -301,6 +356,7 @@ class ActionDenoiser(nn.Module):
         self.pool_proj = nn.Linear(d, d)
         self.centre_proj = nn.Linear(2, d) if cfg.condition_on_centre else None
         self.blocks = nn.ModuleList(DenoiserBlock(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.dec_layers))
+        self.local = LocalGeometry(cfg) if cfg.local_k else None
         # AdaLN-zero: modulations of every block plus the output layer's, all zero at the start.
         self.ada = nn.Linear(d, (9 * cfg.dec_layers + 2) * d)
         self.out_norm = nn.LayerNorm(d, elementwise_affine=False)
@@ -308,6 +364,26 @@ class ActionDenoiser(nn.Module):
         for m in (self.ada, self.out):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
+        # x0-prediction converts to ε with the schedule's cumulative alphas (set by the policy object;
+        # the default schedule until then). Not saved: the diffusion config is.
+        from policy.config import DiffusionConfig
+        from policy.diffusion import Diffusion
+
+        self.register_buffer("alphas_cumprod", Diffusion(DiffusionConfig()).alphas_cumprod("cpu").float(),
+                             persistent=False)
+
+    def set_schedule(self, alphas_cumprod: torch.Tensor) -> None:
+        self.alphas_cumprod = alphas_cumprod.detach().to(self.alphas_cumprod.device, torch.float32).clone()
+
+    def error_weight(self, t: torch.Tensor) -> torch.Tensor:
+        """Per-timestep factor that turns an ε-MSE into this model's own training loss: 1 for an
+        ε-predicting model, (1 − ᾱ_t) / ᾱ_t (= the x0-MSE) for an x0-predicting one. Diffusion-DPO and the
+        implicit reward compare models on the loss they were trained with; in ε units an x0 model's
+        errors near t = 0 are multiplied by up to ~10^4 and would drown every other draw."""
+        if self.cfg.prediction == "epsilon":
+            return torch.ones_like(t, dtype=torch.float32)
+        a = self.alphas_cumprod[t]
+        return (1.0 - a) / a
 
     def prepare(self, ctx: Context) -> Context:
         """Cache the cross-attention keys/values of every block (idempotent)."""
@@ -316,8 +392,25 @@ class ActionDenoiser(nn.Module):
         return ctx
 
     def forward(self, ctx: Context, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
+        """Predicted noise (B, A, 2, 3), whatever the output layer predicts."""
+        return self.predict(ctx, x, t, centre)[0]
+
+    def predict(self, ctx: Context, x: torch.Tensor, t: torch.Tensor,
+                centre: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(ε, x0): the noise prediction and, for an x0-predicting model, the raw clean-action prediction
+        (None for an ε-predicting one)."""
+        out = self._raw(ctx, x, t, centre)
+        if self.cfg.prediction == "epsilon":
+            return out, None
+        a = self.alphas_cumprod[t][..., None, None]  # t (B, A) or (B, 1) -> (B, A|1, 1, 1)
+        eps = (x - a.sqrt() * out) / (1.0 - a).sqrt()
+        return eps, out
+
+    def _raw(self, ctx: Context, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
         self.prepare(ctx)
         h = self.inp(fourier(x, self.cfg.fourier_bands)) + self.role
+        if self.local is not None:
+            h = h + self.local(ctx, x)
         c = self.t_mlp(timestep_embedding(t, self.cfg.d_model)) + self.pool_proj(ctx.pooled)[:, None, :]
         if self.centre_proj is not None:
             if centre is None:
@@ -344,3 +437,11 @@ class PolicyNet(nn.Module):
     def forward(self, xyz: torch.Tensor, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
         """xyz (B, P, 3) normalised clouds; x (B, A, 2, 3) noisy actions; t (B, A) timesteps -> noise (B, A, 2, 3)."""
         return self.denoiser(self.encode(xyz), x, t, centre)
+
+    def predict(self, xyz: torch.Tensor, x: torch.Tensor, t: torch.Tensor,
+                centre: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(ε, x0 or None) as ``ActionDenoiser.predict``: the training call of an x0-predicting model."""
+        return self.denoiser.predict(self.encode(xyz), x, t, centre)
+
+    def set_schedule(self, alphas_cumprod: torch.Tensor) -> None:
+        self.denoiser.set_schedule(alphas_cumprod)

@@ -145,7 +145,7 @@ class ImplicitScorer:
             if own is not None:
                 return own.ctx
             if self.shared_encoder and other is not None:  # same encoder weights: only the kv cache differs
-                return pol.net.denoiser.prepare(Context(other.ctx.tokens, other.ctx.token_xyz, other.ctx.pooled))
+                return pol.net.denoiser.prepare(other.ctx.without_kv())
             pol.net.eval()
             return pol.net.encode(base.xyz)
 
@@ -184,7 +184,8 @@ class ImplicitScorer:
         for pol, ctx in ((self.dpo, ctx_dpo), (self.sl, ctx_sl)):
             pol.net.eval()
             pred = pol.net.denoiser(ctx, x_t, t, base.centre)
-            mse.append((pred - eps).square().mean(dim=(-1, -2))[0].double().reshape(m, n).cpu().numpy())
+            err = (pred - eps).square().mean(dim=(-1, -2)) * pol.net.denoiser.error_weight(t)
+            mse.append(err[0].double().reshape(m, n).cpu().numpy())
         return mse[0], mse[1]
 
     def score_draws(self, cloud, candidates, *, seed: int | None = None, draws: int | None = None,
@@ -210,8 +211,10 @@ class ImplicitScorer:
                 mse = []
                 for pol in (self.dpo, self.sl):
                     pol.net.eval()
-                    pred = pol.net.denoiser(pol.net.encode(base.xyz), x_t[:, j:j + 1], t[:, j:j + 1], base.centre)
-                    mse.append(float((pred - eps[:, j:j + 1]).square().mean()))
+                    tj = t[:, j:j + 1]
+                    pred = pol.net.denoiser(pol.net.encode(base.xyz), x_t[:, j:j + 1], tj, base.centre)
+                    w = float(pol.net.denoiser.error_weight(tj).reshape(-1)[0])
+                    mse.append(float((pred - eps[:, j:j + 1]).square().mean()) * w)
                 out[m, i] = -self.beta_t * (mse[0] - mse[1])
         return out.mean(axis=0).astype(np.float32)
 

@@ -14,7 +14,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -72,6 +72,8 @@ class TrainConfig:
     resume: continue from ``out_dir`` when it holds a training state.
     init_from: a stage-1 checkpoint folder whose weights start the run (a warm start, e.g. SL+SL from
         the SL model); its network config must be this run's. A resumable state in ``out_dir`` wins.
+    noise_draws: noise draws (and timesteps) per labelled action in each step, all in one pass over one
+        encoding: lower-variance gradients for little extra cost (measured, docs/ARCHITECTURE.md).
     model / diffusion / augment: None = the task's defaults.
     """
 
@@ -90,6 +92,7 @@ class TrainConfig:
     progress: bool = True
     resume: bool = True
     init_from: str | None = None
+    noise_draws: int = 1
     model: ModelConfig | None = None
     diffusion: DiffusionConfig | None = None
     augment: AugmentConfig | None = None
@@ -104,7 +107,7 @@ class TrainConfig:
             lr = GPU_DEFAULT_LR if device.type == "cuda" else CPU_DEFAULT_LR
         return replace(self, epochs=int(epochs), lr=float(lr), model=self.model or ModelConfig.for_task(task),
                        diffusion=self.diffusion or DiffusionConfig(),
-                       augment=self.augment or AugmentConfig.for_task(task))
+                       augment=self.augment or AugmentConfig.for_task(task, (self.model or ModelConfig.for_task(task)).canonical_yaw))
 
 
 # -- loss --------------------------------------------------------------------------------------------
@@ -125,7 +128,18 @@ def sl_loss(net: torch.nn.Module, diffusion: Diffusion, batch: Batch, noise: tor
     """Masked ε-MSE. ``parallel``: all actions of a state in one pass over one encoder call;
     otherwise a loop over the actions, re-encoding the cloud each time (the benchmark's baseline)."""
     x_t = diffusion.add_noise(batch.actions, noise, t)
-    centre = batch.centre if _cfg(net).condition_on_centre else None
+    cfg = _cfg(net)
+    centre = batch.centre if cfg.condition_on_centre else None
+    if cfg.prediction == "sample":  # x0-MSE on the raw output (the ε it implies explodes at t -> 0)
+        inner = net.module if hasattr(net, "module") else net
+        if parallel and inner is net:
+            x0 = net.predict(batch.xyz, x_t, t, centre)[1]
+        else:  # DDP wraps forward only: the raw prediction from the ε it returns
+            eps = net(batch.xyz, x_t, t, centre)
+            a = diffusion.alphas_cumprod(eps.device)[t][..., None, None]
+            x0 = (x_t - (1.0 - a).sqrt() * eps) / a.sqrt()
+        per_action = (x0 - batch.actions).square().mean(dim=(-1, -2))
+        return (per_action * batch.mask).sum() / batch.mask.sum().clamp(min=1.0)
     if parallel:
         eps = net(batch.xyz, x_t, t, centre)
     else:
@@ -342,19 +356,27 @@ def progress_bar(enabled: bool, metric: str | None = None):
     )
 
 
-def train(states: list[SLState], task: TaskSpec | str, out_dir, config: TrainConfig | None = None) -> dict[str, Any]:
+EpochHook = Callable[[int, DiffusionPolicy], "dict[str, float] | None"]
+
+
+def train(states: list[SLState], task: TaskSpec | str, out_dir, config: TrainConfig | None = None,
+          on_epoch: EpochHook | None = None) -> dict[str, Any]:
     """Train (or resume) a stage-1 policy on ``states``; writes the checkpoint, training state and
     ``loss.png`` into ``out_dir`` and returns the training summary (also stored in policy.json).
 
-    ``states``: a sequence of ``SLState``, or an object with a ``states`` attribute (``SLDataset``)."""
+    ``states``: a sequence of ``SLState``, or an object with a ``states`` attribute (``SLDataset``).
+    ``on_epoch(epoch, policy)``: called on rank 0 after each epoch's validation with the model being
+    evaluated (the EMA); the numbers it returns join that epoch's history and the progress bar (sample
+    fidelity beside the loss, since ε-MSE alone does not say whether samples land on the object)."""
     states = list(getattr(states, "states", states))
     task = get_task(task) if isinstance(task, str) else task
     cfg0 = config or TrainConfig()
     with distributed(cfg0.device) as dd:
-        return _train(states, task, Path(out_dir), cfg0, dd)
+        return _train(states, task, Path(out_dir), cfg0, dd, on_epoch)
 
 
-def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist) -> dict[str, Any]:
+def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist,
+           on_epoch: EpochHook | None = None) -> dict[str, Any]:
     device = rank_device(cfg0.device, dd)
     if cfg0.resume and (out / TRAIN_META_FILE).exists() and (cfg0.model is None or cfg0.diffusion is None):
         # Resuming without naming a shape: continue with the checkpoint's own configs.
@@ -422,6 +444,7 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist) -> d
                 t0 = time.perf_counter()
                 rng = np.random.default_rng([cfg.seed, epoch, it, dd.rank])
                 batch = collate([prepared[i] for i in mine], cfg.model.n_points, rng, cfg.augment, scale, ordered)
+                batch = batch.repeat_actions(cfg.noise_draws)
                 noise, t = noise_and_timesteps(batch.actions.shape, cfg.diffusion.train_steps,
                                                _generator(cfg.seed, epoch, it, dd.rank, 1))
                 batch = batch.to(device)
@@ -452,9 +475,17 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist) -> d
             if ema is not None:
                 ema.copy_to(eval_net)
             val = validation_loss(eval_net, diffusion, prepared, val_idx, cfg, device, scale)
-            history.append({"epoch": epoch + 1, "step": step, "train_loss": train_loss, "val_loss": val,
-                            "lr": lr_at(max(step - 1, 0), total_steps, cfg)})
-            bar.update(job, val="-" if val is None else f"{val:.4f}")
+            entry = {"epoch": epoch + 1, "step": step, "train_loss": train_loss, "val_loss": val,
+                     "lr": lr_at(max(step - 1, 0), total_steps, cfg)}
+            extra = None
+            if on_epoch is not None and dd.main:
+                extra = on_epoch(epoch + 1, DiffusionPolicy(task, cfg.model, cfg.diffusion, net=eval_net, device=device))
+                entry.update(extra or {})
+            history.append(entry)
+            shown = "-" if val is None else f"{val:.4f}"
+            if extra:
+                shown += " " + " ".join(f"{k} {v:.3g}" for k, v in extra.items())
+            bar.update(job, val=shown)
             last = epoch + 1 == cfg.epochs
             if dd.main and (last or (epoch + 1) % max(1, cfg.save_every) == 0):
                 summary = _summary(task, cfg, history, step, epoch + 1, train_idx, val_idx, states, prior_wall + wall,

@@ -30,6 +30,7 @@ from hardware.primitives import Action
 from hardware.safety.constraints import KIND_NAMES, ConstraintSet
 from hardware.safety.constraints import Limits as CLimits
 from hardware.safety.planner import JointPlanner
+from hardware.safety.precheck import precheck
 from hardware.safety.types import CheckFailure, Plan, PlanSegment, Timings, Verdict, _issue
 from hardware.safety.world import CellWorld
 from hardware.tasks import TaskSpec, get_task
@@ -283,6 +284,8 @@ class SafetyChecker:
                 self.task.validate_action(action)
             except InvalidActionError as exc:
                 out.append(CheckFailure("workspace", str(exc)))
+        if self.task is not None and not out:
+            out.extend(precheck(action, self.task))
         return tuple(out)
 
     def _plan_primitive(self, wp: WaypointPlan, q0: np.ndarray) -> tuple[Plan, tuple[str, ...], dict[str, float]]:

@@ -56,7 +56,9 @@ class LookaheadAnnotator:
         unrankable = tuple(i for i in range(len(candidates)) if i not in ranking)
         expert = self.expert.annotate(cell, k=self.k_expert, rng=rng)
         options = [expert.a0, *expert.auxiliary]
-        option_gains = [self._gain(cell, base, a) for a in options]
+        # A vetted expert has simulated its options from this very state already.
+        option_gains = (list(expert.gains) if expert.gains is not None and len(expert.gains) == len(options)
+                        else [self._gain(cell, base, a) for a in options])
         best = int(np.argmax(option_gains))
         a0, a0_gain = options[best], option_gains[best]
         best_cand = max((gains[i] for i in ranking), default=-np.inf)

@@ -106,10 +106,15 @@ class SimCell:
 
 @dataclass(frozen=True)
 class ExpertAnnotation:
-    """A stage-1 annotation: the optimal action a0 and K auxiliary good actions."""
+    """A stage-1 annotation: the optimal action a0 and K auxiliary good actions.
+
+    gains: when the annotator simulated them, the one-step change of the task's success metric
+        (higher is better) of a0 and of each auxiliary action, in that order; else None.
+    """
 
     a0: Action
     auxiliary: tuple[Action, ...]
+    gains: tuple[float, ...] | None = None
 
 
 class Expert(Protocol):

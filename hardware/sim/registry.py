@@ -18,7 +18,20 @@ def make_cell(task_name: str, seed: int, **object_kwargs) -> SimCell:
     return SimCell(task, cls.random(task, seed, **object_kwargs), seed)
 
 
-def make_expert(task_name: str) -> Expert:
+def make_expert(task_name: str, vetted: bool = True) -> Expert:
+    """The task's scripted expert. ``vetted`` (default): its auxiliary actions are the good alternatives
+    that one-step lookahead confirms (``hardware.sim.vetted``); False: the expert's raw ranked list."""
+    inner = _raw_expert(task_name)
+    if not vetted:
+        return inner
+    from hardware.safety.precheck import feasible
+    from hardware.sim.vetted import VettedExpert
+
+    task = get_task(task_name)
+    return VettedExpert(inner, feasible=feasible(task) if task.min_grasp_separation > 0 else None)
+
+
+def _raw_expert(task_name: str) -> Expert:
     task = get_task(task_name)
     if task.name == "granular":
         from hardware.sim.granular_expert import GranularExpert as cls

@@ -95,3 +95,33 @@ def test_every_bench_has_help_and_json(bench, capsys):
         main(["bench", bench, "--help"])
     assert exc.value.code == 0
     assert "--json" in capsys.readouterr().out
+
+
+def test_bench_ceiling_json_compares_a0_with_the_mixture(capsys):
+    assert main(["bench", "ceiling", "--json", "--task", "tshirt", "--seeds", "2", "-k", "3"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["task"] == "tshirt" and data["seeds"] == 2 and data["expert"] == "vetted"
+    for rule in ("a0", "mixture"):
+        r = data[rule]
+        assert 0.0 <= r["final"] <= 1.0 and 0.0 <= r["success"] <= 1.0 and len(r["finals"]) == 2
+        assert r["final_ci95"] >= 0.0
+    assert data["a0"]["labels_per_step"] == 1.0 and data["mixture"]["labels_per_step"] >= 1.0
+    assert data["mixture_over_a0"] == pytest.approx(data["mixture"]["final"] / data["a0"]["final"])
+
+
+def test_bench_ceiling_refuses_unknown_rules(capsys):
+    assert main(["bench", "ceiling", "--json", "--task", "rope", "--seeds", "2", "--rules", "a0,best"]) == 2
+    assert "unknown rule(s) ['best']" in capsys.readouterr().err
+
+
+def test_bench_fit_json_reports_fidelity_and_the_oracle(capsys, tmp_path):
+    out = tmp_path / "fit"
+    assert main(["bench", "fit", "--json", "--task", "rope", "--states", "2", "--model", "tiny", "--epochs", "4",
+                 "--samples", "4", "--eval-every", "2", "--out", str(out)]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert {"task", "states", "epochs", "within_2cm", "median_cm", "oracle_median_cm"} <= set(data)
+    assert data["task"] == "rope" and data["states"] == 2 and data["epochs"] == 4
+    assert 0.0 <= data["within_2cm"] <= 1.0 and data["median_cm"] > 0
+    assert data["oracle_median_cm"] < 0.5  # the sampler itself keeps sub-centimetre precision
+    assert [c["epoch"] for c in data["curve"]] == [2, 4]
+    assert (out / "fit.png").stat().st_size > 0 and (out / "policy.json").exists()

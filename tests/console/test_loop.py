@@ -20,7 +20,8 @@ def test_guided_run_records_expert_annotations_and_safe_executions(store):
     assert [s.index for s in steps] == [0, 1]
     for st in steps:
         assert st.decision.kind.value == "overridden"
-        assert st.stage1 is not None and st.stage1.a0 is not None and len(st.stage1.auxiliary) == 9
+        # The vetted expert's auxiliary actions: at most K = 9, each a good alternative (lookahead).
+        assert st.stage1 is not None and st.stage1.a0 is not None and 1 <= len(st.stage1.auxiliary) <= 9
         assert st.safety and st.safety[-1].ok
         assert st.execution is not None and st.execution.ok
         assert st.metrics_after is not None and np.isfinite(st.metrics_after.emd)

@@ -58,7 +58,7 @@ def test_checkpoint_files_and_fields(saved):
     for key in ("task", "primitive", "model", "diffusion", "normalization", "weights", "training", "code_version"):
         assert key in meta
     assert meta["model_id"] == mid
-    assert meta["normalization"] == {"voxel_size": 0.0035, "xy_scale": 0.4, "n_points": 256}
+    assert meta["normalization"] == {"voxel_size": 0.0035, "xy_scale": 0.4, "n_points": 256, "canonical_yaw": False}
 
 
 def test_another_task_is_refused(saved):

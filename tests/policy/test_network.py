@@ -82,10 +82,13 @@ def test_the_cloud_conditions_the_output(policy):
 
 
 def test_output_shape_and_initial_zero_prediction():
-    net = build_net(ModelConfig.tiny())
-    out = net(torch.randn(2, 256, 3), torch.randn(2, 5, 2, 3), torch.randint(0, 100, (2, 5)))
+    xyz, x, t = torch.randn(2, 256, 3), torch.randn(2, 5, 2, 3), torch.randint(0, 100, (2, 5))
+    out = build_net(ModelConfig.tiny(prediction="epsilon"))(xyz, x, t)
     assert out.shape == (2, 5, 2, 3)
-    assert torch.count_nonzero(out) == 0  # AdaLN-zero: an untrained denoiser predicts no noise
+    assert torch.count_nonzero(out) == 0  # AdaLN-zero: an untrained ε-model predicts no noise
+    eps, x0 = build_net(ModelConfig.tiny())(xyz, x, t), build_net(ModelConfig.tiny()).predict(xyz, x, t)[1]
+    assert torch.count_nonzero(x0) == 0 and torch.count_nonzero(eps) > 0  # an x0-model predicts x0 = 0 ...
+    assert torch.allclose(build_net(ModelConfig.tiny()).denoiser.error_weight(t) > 0, torch.ones_like(t, dtype=bool))
 
 
 def test_farthest_point_sampling_spreads_tokens():

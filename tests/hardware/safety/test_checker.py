@@ -81,8 +81,22 @@ def test_an_unreachable_point_names_the_waypoint_and_the_residual(cell):
     ch.close()
 
 
-def test_fling_points_too_close_together_fail_on_arm_to_arm_distance(checkers):
+def test_fling_points_too_close_together_are_refused_by_the_precheck_before_pybullet(checkers):
     v = checkers("tshirt").check(act(TSHIRT, [[-0.02, 0.0, 0.0], [0.02, 0.0, 0.0]]))
+    assert not v.ok and len(v.reasons) == 1
+    r = v.reasons[0]
+    assert r.check == "grasp_separation" and r.distance == pytest.approx(0.04, abs=1e-6) and r.limit == 0.15
+    assert "4.0 cm apart" in r.message and "15 cm" in r.message
+    assert v.timings.n_ik == 0 and v.timings.n_configs == 0  # no IK, no collision query: geometry alone
+
+
+def test_without_the_precheck_close_fling_points_fail_on_arm_to_arm_distance(cell):
+    import dataclasses
+
+    task = dataclasses.replace(TSHIRT, min_grasp_separation=0.0)
+    ch = SafetyChecker(cell, task)
+    v = ch.check(act(task, [[-0.02, 0.0, 0.0], [0.02, 0.0, 0.0]]))
+    ch.close()
     assert not v.ok
     r = v.reasons[0]
     assert r.check == "arm_arm" and r.distance is not None and r.distance < 0.06

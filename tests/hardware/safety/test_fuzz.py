@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 N_ACTIONS = 2010  # 670 per task
-UNREACHABLE = {"reach", "ik", "joint_limits", "workspace"}  # refusals that say "the arms cannot get there"
+UNREACHABLE = {"reach", "ik", "joint_limits", "workspace", "grasp_separation"}  # "the arms cannot get there"
 
 
 def fuzz_actions(task_name: str, n: int, seed: int) -> list[np.ndarray]:

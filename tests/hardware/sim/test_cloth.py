@@ -76,7 +76,8 @@ def test_is_a_sim_object_built_by_the_registry():
     cell = make_cell("tshirt", 3)
     assert isinstance(cell.obj, TShirt)
     assert isinstance(cell.obj, SimObject)
-    assert isinstance(make_expert("tshirt"), TShirtExpert)
+    assert isinstance(make_expert("tshirt", vetted=False), TShirtExpert)
+    assert isinstance(make_expert("tshirt").inner, TShirtExpert)
 
 
 # ------------------------------------------------------------------------- crumpled initial states

@@ -219,7 +219,7 @@ def test_apply_rejects_other_primitives(pile0):
 
 @pytest.fixture(scope="module")
 def expert() -> GranularExpert:
-    ex = make_expert("granular")
+    ex = make_expert("granular", vetted=False)
     assert isinstance(ex, GranularExpert)
     return ex
 

@@ -235,7 +235,7 @@ def test_fit_circle_recovers_the_correspondence_in_either_direction():
 
 def test_expert_returns_k_plus_one_distinct_valid_actions():
     cell = make_cell("rope", 0)
-    expert = make_expert("rope")
+    expert = make_expert("rope", vetted=False)
     assert isinstance(expert, RopeExpert)
     for k in (9, 3):
         ann = expert.annotate(cell, k=k)

@@ -1,0 +1,187 @@
+"""Can the network place an action on the cloud? Sample fidelity on the states it was trained on.
+
+ε-MSE falling is no proof that samples land where the annotations are (measured: validation
+loss halved while samples stayed worse than a cloud-blind sampler). This module measures what
+matters for the robot: the share of samples whose two points both lie within 2 cm of one
+annotated action of the same state, and the median distance to the nearest one. The sampler
+driven by the exact denoiser of those actions (``exact_denoiser``) gives the floor that the
+schedule alone allows, so a schedule change that costs precision shows up without training.
+
+States come from the simulated cell through the real observation path (fake camera, open3d
+segmentation), annotated by the vetted expert, as guided collection records them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hardware.tasks import TaskSpec, get_task
+from policy.config import ModelConfig
+from policy.data import SLSample, state_actions
+from policy.diffusion import exact_denoiser
+from policy.model import DiffusionPolicy
+
+WITHIN_M = 0.02
+
+
+def collect_fit_states(task: TaskSpec | str, n_states: int, seed: int = 0, per_trial: int = 2, k: int = 9,
+                       progress: Callable[[int], None] | None = None) -> list[SLSample]:
+    """``n_states`` annotated states: the expert's trajectories from seeds ``seed, seed + 1, …``, the first
+    ``per_trial`` steps of each, observed by the fake camera and segmented by open3d."""
+    from hardware.cell import load_cell
+    from hardware.segmentation import Open3DSegmenter
+    from hardware.sim.camera import FakeCamera
+    from hardware.sim.registry import make_cell, make_expert
+
+    task = get_task(task) if isinstance(task, str) else task
+    expert = make_expert(task.name)
+    segmenter = Open3DSegmenter(task, load_cell())
+    out: list[SLSample] = []
+    s = seed
+    while len(out) < n_states:
+        cell = make_cell(task.name, s)
+        camera = FakeCamera(cell, seed=s)
+        camera.connect()
+        rng = np.random.default_rng([s, 17])
+        for _ in range(per_trial):
+            if len(out) == n_states or cell.is_success():
+                break
+            cloud = segmenter.segment(camera.capture()).cloud.points
+            ann = expert.annotate(cell, k=k, rng=rng)
+            out.append(SLSample.from_actions(cloud, [ann.a0.points, *(a.points for a in ann.auxiliary)],
+                                             trial=s, session="fit", split="train"))
+            if progress:
+                progress(len(out))
+            cell.step(ann.a0, with_emd=False)
+        camera.disconnect()
+        s += 1
+    return out
+
+
+def nearest_label_distance(samples: np.ndarray, labels: np.ndarray, ordered: bool) -> np.ndarray:
+    """For samples (n, 2, 3) and labels (L, 2, 3): each sample's distance (m) to its nearest label, where
+    the distance of two actions is the larger of their two point distances (both points must be close);
+    for unordered primitives either order of the label counts."""
+    return nearest_label(samples, labels, ordered)[0]
+
+
+def nearest_label(samples: np.ndarray, labels: np.ndarray, ordered: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(distance (n,), per-point distances (n, 2)) of each sample to its nearest label, as above."""
+    per = np.linalg.norm(samples[:, None] - labels[None], axis=-1)  # (n, L, 2)
+    if not ordered:
+        swapped = np.linalg.norm(samples[:, None] - labels[None, :, ::-1], axis=-1)
+        per = np.where(swapped.max(-1, keepdims=True) < per.max(-1, keepdims=True), swapped, per)
+    d = per.max(-1)
+    best = d.argmin(axis=1)
+    rows = np.arange(len(samples))
+    return d[rows, best], per[rows, best]
+
+
+@dataclass(frozen=True)
+class Fidelity:
+    """How close samples land to the annotations. within: share within ``WITHIN_M`` of one label;
+    median_cm: median distance to the nearest label; n: samples measured."""
+
+    within: float
+    median_cm: float
+    n: int
+    point_median_cm: tuple[float, float] = (float("nan"), float("nan"))
+
+    def to_dict(self) -> dict[str, float]:
+        return {"within_2cm": self.within, "median_cm": self.median_cm, "n": self.n,
+                "point_median_cm": list(self.point_median_cm)}
+
+
+def _summarise(found: list[tuple[np.ndarray, np.ndarray]]) -> Fidelity:
+    if not found:
+        return Fidelity(float("nan"), float("nan"), 0)
+    d = np.concatenate([f[0] for f in found])
+    per = np.concatenate([f[1] for f in found])
+    return Fidelity(float(np.mean(d <= WITHIN_M)), float(np.median(d) * 100), int(len(d)),
+                    (float(np.median(per[:, 0]) * 100), float(np.median(per[:, 1]) * 100)))
+
+
+def sample_fidelity(policy: DiffusionPolicy, states, n: int = 32, seed: int = 0, steps: int | None = None) -> Fidelity:
+    """The policy's ``n`` proposals per state against that state's labels (world frame, after clipping)."""
+    ordered = policy.task.primitive.ordered
+    dists = []
+    for i, st in enumerate(states):
+        cands = policy.propose(st.points, n=n, seed=seed + i, steps=steps)
+        dists.append(nearest_label(cands.points, state_actions(st), ordered))
+    return _summarise(dists)
+
+
+def oracle_fidelity(policy: DiffusionPolicy, states, n: int = 32, seed: int = 0, steps: int | None = None) -> Fidelity:
+    """The same measure for the policy's sampler driven by the exact denoiser of each state's labels:
+    the precision the schedule allows a perfect network."""
+    ordered = policy.task.primitive.ordered
+    dists = []
+    for i, st in enumerate(states):
+        labels = state_actions(st)
+        frame = policy.normalizer.frame(np.asarray(st.points, dtype=np.float32))
+        modes = torch.from_numpy(frame.to_norm(labels).astype(np.float32))[None]
+        gen = torch.Generator().manual_seed(seed + i)
+        noise = torch.randn((1, n, 2, 3), generator=gen)
+        x = policy.diffusion.sample(exact_denoiser(policy.diffusion, modes), noise, steps=steps, generator=gen)[0]
+        world = policy.task.clip_to_workspace(frame.to_world(x.numpy()))
+        dists.append(nearest_label(world, labels, ordered))
+    return _summarise(dists)
+
+
+def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, model: str = "small",
+              out_dir: str | Path | None = None, seed: int = 0, n_samples: int = 32, eval_every: int = 0,
+              train_overrides: dict[str, Any] | None = None, model_overrides: dict[str, Any] | None = None,
+              progress: bool = True, states=None) -> dict[str, Any]:
+    """Train on ``n_states`` states and measure sample fidelity on those same states (``deformpam bench fit``)."""
+    import tempfile
+
+    from policy.train_sl import TrainConfig, train
+
+    task = get_task(task) if isinstance(task, str) else task
+    t0 = time.perf_counter()
+    states = states if states is not None else collect_fit_states(task, n_states, seed=seed)
+    collect_s = time.perf_counter() - t0
+    mcfg = ModelConfig.preset(model, task, **(model_overrides or {}))
+    tmp = None
+    if out_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="deformpam-fit-")
+        out_dir = tmp.name
+    curve: list[dict[str, float]] = []
+
+    def on_epoch(epoch: int, pol: DiffusionPolicy) -> dict[str, float] | None:
+        if eval_every and (epoch % eval_every == 0):
+            f = sample_fidelity(pol, states, n=n_samples, seed=seed + 1000)
+            curve.append({"epoch": epoch, **f.to_dict()})
+            return {"within_2cm": f.within, "median_cm": f.median_cm}
+        return None
+
+    cfg = TrainConfig(epochs=epochs, batch_size=len(states), model=mcfg, seed=seed, progress=progress,
+                      resume=False, save_every=max(epochs, 1), val_fraction=0.0)
+    if train_overrides:
+        cfg = replace(cfg, **train_overrides)
+    t1 = time.perf_counter()
+    summary = train(states, task, out_dir, cfg, on_epoch=on_epoch if eval_every else None)
+    train_s = time.perf_counter() - t1
+    policy = DiffusionPolicy.load(out_dir, task=task, device="cpu")
+    fid = sample_fidelity(policy, states, n=n_samples, seed=seed + 1000)
+    oracle = oracle_fidelity(policy, states, n=n_samples, seed=seed + 1000)
+    if tmp is not None:
+        tmp.cleanup()
+    return {
+        "task": task.name, "states": len(states), "epochs": epochs, "steps": summary["steps"], "model": model,
+        "within_2cm": fid.within, "median_cm": fid.median_cm, "point_median_cm": list(fid.point_median_cm),
+        "roles": list(task.primitive.roles),
+        "oracle_median_cm": oracle.median_cm, "oracle_within_2cm": oracle.within,
+        "labels_per_state": float(np.mean([len(state_actions(s)) for s in states])),
+        "ddim_steps": policy.diffusion_config.inference_steps,
+        "timestep_spacing": policy.diffusion_config.timestep_spacing,
+        "final_train_loss": summary["final_train_loss"], "collect_s": collect_s, "train_s": train_s,
+        "curve": curve,
+    }

@@ -1,0 +1,56 @@
+"""The vetted expert: auxiliary actions are good alternatives (lookahead), distinct, and a0 is the expert's."""
+
+import numpy as np
+import pytest
+
+from hardware.sim.ceiling import RULES, run_rule
+from hardware.sim.registry import make_cell, make_expert
+from hardware.sim.vetted import VettedExpert, VettingConfig, action_distance, lookahead_gain
+
+
+@pytest.mark.parametrize("task_name,seed", [("rope", 3), ("granular", 5)])
+def test_auxiliary_actions_make_at_least_half_of_a0s_progress_and_lie_apart(task_name, seed):
+    cell = make_cell(task_name, seed)
+    before = cell.obj.state_arrays()
+    vetted = make_expert(task_name)
+    assert isinstance(vetted, VettedExpert)
+    ann = vetted.annotate(cell, k=9, rng=np.random.default_rng(0))
+    after = cell.obj.state_arrays()
+    assert all(np.array_equal(before[k], after[k]) for k in before)  # vetting simulated on clones only
+
+    raw = make_expert(task_name, vetted=False).annotate(cell, k=9, rng=np.random.default_rng(0))
+    assert np.array_equal(ann.a0.points, raw.a0.points)  # a0 stays the expert's own choice
+    assert ann.gains is not None and len(ann.gains) == 1 + len(ann.auxiliary) >= 3
+    g0 = ann.gains[0]
+    assert g0 == pytest.approx(lookahead_gain(cell, ann.a0))
+    need = vetted.threshold(g0)
+    for g, a in zip(ann.gains[1:], ann.auxiliary, strict=True):
+        assert g >= need
+        assert g == pytest.approx(lookahead_gain(cell, a))
+    pts = [ann.a0.points, *(a.points for a in ann.auxiliary)]
+    sep = VettingConfig().min_separation
+    for i in range(len(pts)):
+        for j in range(i):
+            assert action_distance(pts[i], pts[j], cell.task.primitive.ordered) >= sep - 1e-6
+    # Better labels than the expert's raw list, which is what stage 1 learned from before.
+    raw_gains = [lookahead_gain(cell, a) for a in raw.auxiliary]
+    assert np.mean(ann.gains[1:]) > np.mean(raw_gains)
+
+
+def test_k0_is_just_the_experts_a0_and_feasibility_filters_labels():
+    cell = make_cell("rope", 2)
+    inner = make_expert("rope", vetted=False)
+    a = VettedExpert(inner).annotate(cell, k=0, rng=np.random.default_rng(0))
+    assert a.auxiliary == () and np.array_equal(a.a0.points, inner.annotate(cell, k=0).a0.points)
+    none_pass = VettedExpert(inner, feasible=lambda action: False).annotate(cell, k=5, rng=np.random.default_rng(0))
+    assert none_pass.auxiliary == () and len(none_pass.gains) == 1
+
+
+def test_ceiling_rules_run_a_trial_and_refuse_unknown_rules():
+    tr = run_rule("tshirt", 100000, "mixture", k=3)
+    assert 1 <= tr.steps <= 10 and tr.labels >= 1 and np.isfinite(tr.final)
+    a0 = run_rule("tshirt", 100000, "a0")
+    assert a0.labels == 1.0 and a0.success  # the T-shirt expert's first fling succeeds
+    assert set(RULES) == {"a0", "mixture", "auxiliary"}
+    with pytest.raises(ValueError, match="unknown rule"):
+        run_rule("tshirt", 1, "best")

@@ -1,0 +1,68 @@
+"""Canonical-yaw frames, x0-prediction and the first checkpoints' meaning under the new defaults."""
+
+import numpy as np
+import pytest
+import torch
+
+from hardware.tasks import get_task
+from policy.config import ModelConfig, from_dict, to_dict
+from policy.model import DiffusionPolicy
+from policy.normalize import Normalizer, canonical_yaw
+
+
+def strip(angle: float, n: int = 4000, seed: int = 0) -> np.ndarray:
+    """An L-shaped strip (no symmetry), turned by ``angle`` about z."""
+    rng = np.random.default_rng(seed)
+    a = rng.uniform([-0.25, -0.02, 0], [0.25, 0.02, 0.02], size=(n // 2, 3))
+    b = rng.uniform([0.15, 0.0, 0], [0.25, 0.15, 0.02], size=(n // 2, 3))
+    pts = np.concatenate([a, b])
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return (pts @ rot.T + np.array([0.05, -0.03, 0])).astype(np.float32)
+
+
+def test_canonical_frame_undoes_a_turn_of_the_object():
+    norm = Normalizer.for_task(get_task("rope"), canonical_yaw=True)
+    base = norm.frame(strip(0.0)).to_norm(strip(0.0))
+    for angle in (0.7, -2.0, 3.0):
+        turned = strip(angle)
+        frame = norm.frame(turned)
+        assert abs(np.angle(np.exp(1j * (frame.yaw - canonical_yaw(strip(0.0)[:, :2]) - angle)))) < 1e-6
+        # The same object in any orientation looks the same to the network (up to the bbox centre's shift).
+        got = frame.to_norm(turned)
+        assert np.abs((got - got.mean(0)) - (base - base.mean(0))).max() < 1e-5
+        acts = turned[:6].reshape(3, 2, 3)
+        np.testing.assert_allclose(frame.to_world(frame.to_norm(acts)), acts, atol=1e-6)
+
+
+def test_x0_model_returns_the_noise_its_x0_implies():
+    pol = DiffusionPolicy("rope", ModelConfig.preset("tiny", get_task("rope")), device="cpu", seed=1)
+    assert pol.model_config.prediction == "sample" and pol.model_config.canonical_yaw
+    with torch.no_grad():
+        for p in pol.net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    xyz = torch.randn(2, pol.model_config.n_points, 3) * 0.3
+    x = torch.randn(2, 5, 2, 3)
+    t = torch.randint(0, 100, (2, 5))
+    with torch.no_grad():
+        eps, x0 = pol.net.predict(xyz, x, t)
+        a = pol.diffusion.alphas_cumprod("cpu")[t][..., None, None]
+        assert torch.allclose((x - (1 - a).sqrt() * eps) / a.sqrt(), x0, atol=1e-4)
+        assert torch.allclose(pol.net(xyz, x, t), eps)
+
+
+def test_first_checkpoints_keep_their_meaning(tmp_path):
+    legacy = {k: v for k, v in to_dict(ModelConfig.tiny()).items()
+              if k not in ("local_k", "prediction", "canonical_yaw")}
+    cfg = from_dict(ModelConfig, legacy)
+    assert (cfg.local_k, cfg.prediction, cfg.canonical_yaw) == (0, "epsilon", False)
+    from pathlib import Path
+
+    import policy
+
+    shipped = Path(policy.__file__).parent / "checkpoints" / "tshirt" / "sl"
+    if not (shipped / "policy.json").exists():
+        pytest.skip("no shipped T-shirt checkpoint")
+    pol = DiffusionPolicy.load(shipped, device="cpu")
+    assert pol.model_config.local_k == 0 and pol.model_config.prediction == "epsilon"
+    assert pol.diffusion_config.timestep_spacing == "trailing" and not pol.normalizer.canonical_yaw
