@@ -28,6 +28,7 @@ def to_dict(cfg) -> dict[str, Any]:
 LEGACY_VALUES: dict[str, dict[str, Any]] = {
     "ModelConfig": {"local_k": 0, "prediction": "epsilon", "canonical_yaw": False},
     "DiffusionConfig": {},
+    "TrainConfig": {"noise_draws": 1},
 }
 
 

@@ -92,7 +92,7 @@ class TrainConfig:
     progress: bool = True
     resume: bool = True
     init_from: str | None = None
-    noise_draws: int = 1
+    noise_draws: int = 4
     model: ModelConfig | None = None
     diffusion: DiffusionConfig | None = None
     augment: AugmentConfig | None = None
