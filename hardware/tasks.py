@@ -36,11 +36,10 @@ class TaskSpec:
     success_metric / success_threshold: the trial ends successfully once reached.
     voxel_size: de-duplication voxel of the policy's input cloud (m).
     xy_scale: the policy divides re-centred xy by this (m), so inputs are about unit size.
-    min_grasp_separation: for a dual-arm fling, the least distance (m) between the two grasps along the
-        axis between the arms (x); closer grasps put the two hands in each other's way (measured on the
-        default cell: none of 125 random fling pairs under 10 cm passed the full check, 18 % at 10-15 cm,
-        all above 15 cm). 0 = no such limit. The safety checker's geometric pre-check refuses closer ones
-        before any PyBullet work, and the vetted expert never labels them.
+    min_grasp_separation: for a dual-arm fling, the least xy distance (m) between the two grasps; closer
+        grasps put the two hands in each other's way (measured on the default cell: none of 122 random
+        fling pairs under 15 cm passed the full check, 34 % at 15-20 cm, 90 % at 25-30 cm). 0 = no limit.
+        The safety checker's geometric pre-check refuses closer ones before any PyBullet work.
     """
 
     name: str

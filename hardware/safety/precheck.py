@@ -7,6 +7,8 @@ costs microseconds instead of an IK search, and the operator reads why at once.
 
 from __future__ import annotations
 
+import numpy as np
+
 from hardware.primitives import Action, PrimitiveKind
 from hardware.safety.types import CheckFailure
 from hardware.tasks import TaskSpec
@@ -16,16 +18,30 @@ def precheck(action: Action, task: TaskSpec) -> tuple[CheckFailure, ...]:
     """Geometric reasons why ``action`` cannot pass the full check in the task's cell; () if none."""
     out: list[CheckFailure] = []
     if action.primitive is PrimitiveKind.FLING and task.min_grasp_separation > 0:
-        dx = abs(float(action.points[0, 0]) - float(action.points[1, 0]))
+        d = float(np.linalg.norm(np.asarray(action.points[0, :2]) - np.asarray(action.points[1, :2])))
         need = task.min_grasp_separation
-        if dx < need:
+        if d < need:
             out.append(CheckFailure(
                 "grasp_separation",
-                f"fling grasps are {100 * dx:.1f} cm apart along the arms' axis (x); the two hands need at least "
-                f"{100 * need:.0f} cm", distance=dx, limit=need))
+                f"fling grasps are {100 * d:.1f} cm apart on the table; the two hands need at least "
+                f"{100 * need:.0f} cm between them", distance=d, limit=need))
     return tuple(out)
 
 
-def feasible(task: TaskSpec):
-    """A predicate for labels and candidates: True when ``precheck`` finds nothing."""
-    return lambda action: not precheck(action, task)
+def feasible(task: TaskSpec, cell=None):
+    """A predicate for labels: True when ``precheck`` finds nothing and the full safety check of ``cell``
+    (the default cell file when None; built on first use) accepts the action from home. Labels must be
+    executable; the pre-check alone is deliberately permissive (it only refuses what never passes)."""
+    holder: dict = {}
+
+    def ok(action) -> bool:
+        if precheck(action, task):
+            return False
+        if "checker" not in holder:
+            from hardware.cell import load_cell
+            from hardware.safety.checker import SafetyChecker
+
+            holder["checker"] = SafetyChecker(cell or load_cell(), task)
+        return bool(holder["checker"].check(action).ok)
+
+    return ok

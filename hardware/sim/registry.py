@@ -28,6 +28,8 @@ def make_expert(task_name: str, vetted: bool = True) -> Expert:
     from hardware.sim.vetted import VettedExpert
 
     task = get_task(task_name)
+    # Fling labels must be executable by the two arms (the raw T-shirt expert's a0 failed the full
+    # safety check in at least 9 of 40 crumpled states, on arm-arm distance): check them, as a person would.
     return VettedExpert(inner, feasible=feasible(task) if task.min_grasp_separation > 0 else None)
 
 

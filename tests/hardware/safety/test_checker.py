@@ -87,6 +87,8 @@ def test_fling_points_too_close_together_are_refused_by_the_precheck_before_pybu
     r = v.reasons[0]
     assert r.check == "grasp_separation" and r.distance == pytest.approx(0.04, abs=1e-6) and r.limit == 0.15
     assert "4.0 cm apart" in r.message and "15 cm" in r.message
+    far_in_y = checkers("tshirt").check(act(TSHIRT, [[0.0, -0.2, 0.0], [0.02, 0.2, 0.0]]))
+    assert all(x.check != "grasp_separation" for x in far_in_y.reasons)  # 40 cm apart: for PyBullet to judge
     assert v.timings.n_ik == 0 and v.timings.n_configs == 0  # no IK, no collision query: geometry alone
 
 

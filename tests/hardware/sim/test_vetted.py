@@ -54,3 +54,18 @@ def test_ceiling_rules_run_a_trial_and_refuse_unknown_rules():
     assert set(RULES) == {"a0", "mixture", "auxiliary"}
     with pytest.raises(ValueError, match="unknown rule"):
         run_rule("tshirt", 1, "best")
+
+
+def test_tshirt_labels_are_flings_the_two_arms_can_execute():
+    from hardware.cell import load_cell
+    from hardware.safety.checker import SafetyChecker
+
+    cell = make_cell("tshirt", 306)  # a crumpled state where the raw expert's a0 collides the hands
+    raw = make_expert("tshirt", vetted=False).annotate(cell, k=9, rng=np.random.default_rng(0))
+    ann = make_expert("tshirt").annotate(cell, k=9, rng=np.random.default_rng(0))
+    checker = SafetyChecker(load_cell(), cell.task)
+    assert not checker.check(raw.a0).ok
+    assert len(ann.auxiliary) >= 1
+    for a in (ann.a0, *ann.auxiliary):
+        assert checker.check(a).ok
+    checker.close()
