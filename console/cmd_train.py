@@ -84,6 +84,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="network preset: default (the paper-sized network), small (the CPU preset that "
                         "'bench pipeline' trains), tiny (smoke tests); default: the checkpoint's own when "
                         "resuming, else 'default'")
+    s.add_argument("--fidelity-every", type=int, default=0, metavar="E",
+                   help="every E epochs, also measure sample fidelity on the validation states (share of 32 "
+                        "samples within 2 cm of a label, median distance): in the history and on loss.png")
     s.add_argument("--noise-draws", type=int, default=None, metavar="D",
                    help="noise draws per labelled action and step, in one pass (default: TrainConfig's)")
     s.set_defaults(func=train_sl)
@@ -124,6 +127,21 @@ def _given(args: argparse.Namespace, **names: str) -> dict:
     return {field: getattr(args, opt) for field, opt in names.items() if getattr(args, opt) is not None}
 
 
+def fidelity_hook(states, every: int, n: int = 32):
+    """An ``on_epoch`` hook measuring sample fidelity on ``states`` every ``every`` epochs."""
+    from policy.bench_fit import sample_fidelity
+
+    states = list(states)
+
+    def hook(epoch: int, policy) -> dict[str, float] | None:
+        if epoch % every:
+            return None
+        f = sample_fidelity(policy, states, n=n, seed=epoch)
+        return {"within_2cm": f.within, "median_cm": f.median_cm}
+
+    return hook
+
+
 def train_sl(args: argparse.Namespace) -> int:
     from policy.train_sl import TrainConfig, train
 
@@ -140,7 +158,8 @@ def train_sl(args: argparse.Namespace) -> int:
     if args.model is not None:
         kw["model"] = ModelConfig.preset(args.model, get_task(args.task))
     cfg = TrainConfig(seed=args.seed, device=args.device, resume=not args.no_resume, progress=True, **kw)
-    summary = train(data, get_task(args.task), args.out, cfg)
+    on_epoch = fidelity_hook(data.validation or data.train, args.fidelity_every) if args.fidelity_every else None
+    summary = train(data, get_task(args.task), args.out, cfg, on_epoch=on_epoch)
     if args.json:
         print(json.dumps(summary, default=str))
     else:

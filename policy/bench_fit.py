@@ -32,9 +32,10 @@ WITHIN_M = 0.02
 
 
 def collect_fit_states(task: TaskSpec | str, n_states: int, seed: int = 0, per_trial: int = 2, k: int = 9,
-                       progress: Callable[[int], None] | None = None) -> list[SLSample]:
+                       progress: Callable[[int], None] | None = None, cells: list | None = None) -> list[SLSample]:
     """``n_states`` annotated states: the expert's trajectories from seeds ``seed, seed + 1, …``, the first
-    ``per_trial`` steps of each, observed by the fake camera and segmented by open3d."""
+    ``per_trial`` steps of each, observed by the fake camera and segmented by open3d. With ``cells`` (a
+    list), a clone of each state's simulated cell is appended to it, for lookahead gains of samples."""
     from hardware.cell import load_cell
     from hardware.segmentation import Open3DSegmenter
     from hardware.sim.camera import FakeCamera
@@ -57,6 +58,8 @@ def collect_fit_states(task: TaskSpec | str, n_states: int, seed: int = 0, per_t
             ann = expert.annotate(cell, k=k, rng=rng)
             out.append(SLSample.from_actions(cloud, [ann.a0.points, *(a.points for a in ann.auxiliary)],
                                              trial=s, session="fit", split="train"))
+            if cells is not None:
+                cells.append(cell.clone())
             if progress:
                 progress(len(out))
             cell.step(ann.a0, with_emd=False)
@@ -135,6 +138,24 @@ def oracle_fidelity(policy: DiffusionPolicy, states, n: int = 32, seed: int = 0,
     return _summarise(dists)
 
 
+def sample_gains(policy: DiffusionPolicy, states, cells, n: int = 8, seed: int = 0) -> dict[str, float]:
+    """Mean one-step lookahead gain (the task's success metric) of the policy's samples and of the labelled
+    a0 on the same simulated states: what the fidelity figures mean for the task."""
+    from hardware.sim.vetted import lookahead_gain
+
+    got, ref, failed = [], [], 0
+    for i, (st, cell) in enumerate(zip(states, cells, strict=True)):
+        cands = policy.propose(st.points, n=n, seed=seed + i)
+        for a in cands.actions():
+            try:
+                got.append(lookahead_gain(cell, a))
+            except ValueError:
+                failed += 1
+        ref.append(lookahead_gain(cell, policy.task.make_action(state_actions(st)[0])))
+    return {"sample_gain": float(np.mean(got)) if got else float("nan"), "a0_gain": float(np.mean(ref)),
+            "samples_refused_by_task": failed}
+
+
 def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, model: str = "small",
               out_dir: str | Path | None = None, seed: int = 0, n_samples: int = 32, eval_every: int = 0,
               train_overrides: dict[str, Any] | None = None, model_overrides: dict[str, Any] | None = None,
@@ -146,7 +167,8 @@ def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, mo
 
     task = get_task(task) if isinstance(task, str) else task
     t0 = time.perf_counter()
-    states = states if states is not None else collect_fit_states(task, n_states, seed=seed)
+    cells: list | None = [] if states is None else None
+    states = states if states is not None else collect_fit_states(task, n_states, seed=seed, cells=cells)
     collect_s = time.perf_counter() - t0
     mcfg = ModelConfig.preset(model, task, **(model_overrides or {}))
     tmp = None
@@ -172,6 +194,7 @@ def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, mo
     policy = DiffusionPolicy.load(out_dir, task=task, device="cpu")
     fid = sample_fidelity(policy, states, n=n_samples, seed=seed + 1000)
     oracle = oracle_fidelity(policy, states, n=n_samples, seed=seed + 1000)
+    gains = sample_gains(policy, states, cells, seed=seed + 2000) if cells else {}
     if tmp is not None:
         tmp.cleanup()
     return {
@@ -183,5 +206,5 @@ def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, mo
         "ddim_steps": policy.diffusion_config.inference_steps,
         "timestep_spacing": policy.diffusion_config.timestep_spacing,
         "final_train_loss": summary["final_train_loss"], "collect_s": collect_s, "train_s": train_s,
-        "curve": curve,
+        "curve": curve, **gains,
     }

@@ -12,10 +12,15 @@ def test_collect_train_and_run(tmp_path, capsys):
                  "--sessions", root, "--json"]) == 0
     collected = json.loads(capsys.readouterr().out)
     assert len(collected["steps"]) == 4
-    assert main(["train", "sl", "--task", "rope", "--data", root, "--out", str(ck), "--epochs", "1", "--json"]) == 0
-    capsys.readouterr()
+    assert main(["train", "sl", "--task", "rope", "--data", root, "--out", str(ck), "--epochs", "2", "--model", "tiny",
+                 "--fidelity-every", "1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
     meta = json.loads((ck / "policy.json").read_text())
     assert meta["task"] == "rope" and (ck / "model.safetensors").stat().st_size > 0
+    assert meta["model"]["n_points"] == 256 and meta["model"]["canonical_yaw"]  # the tiny preset, for the rope
+    assert summary["config"]["noise_draws"] == 4
+    hist = json.loads((ck / "train_state.json").read_text())["history"]
+    assert [h["epoch"] for h in hist] == [1, 2] and all(0.0 <= h["within_2cm"] <= 1.0 for h in hist)
     assert main(["run", "--task", "rope", "--mode", "autonomous", "--policy", str(ck), "--headless", "--steps", "1",
                  "--sessions", root, "--json"]) == 0
     run = json.loads(capsys.readouterr().out)
