@@ -26,7 +26,7 @@ def to_dict(cfg) -> dict[str, Any]:
 #: Values of fields added after a config was first written: a file without the field was written by
 #: code that behaved as this value does, so old checkpoints keep their meaning under new defaults.
 LEGACY_VALUES: dict[str, dict[str, Any]] = {
-    "ModelConfig": {"local_k": 0, "prediction": "epsilon", "canonical_yaw": False},
+    "ModelConfig": {"local_k": 0, "prediction": "epsilon", "canonical_yaw": False, "self_condition": False},
     "DiffusionConfig": {},
     "TrainConfig": {"noise_draws": 1},
 }
@@ -70,6 +70,10 @@ class ModelConfig:
     prediction: what the output layer predicts: "epsilon" (the noise) or "sample" (the clean action x0,
         trained with x0-MSE, as the paper's public code's base configuration). The denoiser returns ε
         either way (x0 converted with the schedule), so DPO and the implicit reward are unchanged.
+    self_condition: the denoiser also sees its own previous estimate of the clean action (self-conditioning:
+        the previous DDIM step's x0 at inference; in training, half the batches first run a no-grad pass for
+        it), and looks up local geometry there rather than at the noisy point, which is far from the object
+        at mid noise.
     canonical_yaw: the input frame turns each cloud to its canonical yaw (``policy.normalize``); set by
         ``for_task`` where the target turns with the object (rope, T-shirt), never for the pile's fixed T.
     """
@@ -93,6 +97,7 @@ class ModelConfig:
     local_scale: float = 8.0
     prediction: str = "sample"
     canonical_yaw: bool = False
+    self_condition: bool = False
 
     def __post_init__(self) -> None:
         if self.prediction not in ("epsilon", "sample"):

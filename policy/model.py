@@ -151,8 +151,13 @@ class DiffusionPolicy:
         self.net.eval()
         noise = noise.to(self.device, torch.float32)[None]
 
+        prev: dict[str, torch.Tensor | None] = {"x0": None}
+
         def denoise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return self.net.denoiser(state.ctx, x, t, state.centre)
+            eps, x0 = self.net.denoiser.predict(state.ctx, x, t, state.centre, prev["x0"])
+            if self.model_config.self_condition:  # the next step sees this step's clean-action estimate
+                prev["x0"] = x0.clamp(-self.diffusion_config.clip_sample_range, self.diffusion_config.clip_sample_range)
+            return eps
 
         return self.diffusion.sample(denoise, noise, steps=steps, eta=eta, generator=generator)[0]
 

@@ -357,6 +357,9 @@ class ActionDenoiser(nn.Module):
         self.centre_proj = nn.Linear(2, d) if cfg.condition_on_centre else None
         self.blocks = nn.ModuleList(DenoiserBlock(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.dec_layers))
         self.local = LocalGeometry(cfg) if cfg.local_k else None
+        if cfg.self_condition:  # the previous clean-action estimate, and whether there is one
+            self.sc_inp = nn.Linear(3 + 6 * cfg.fourier_bands, d)
+            self.sc_flag = nn.Parameter(torch.zeros(d))
         # AdaLN-zero: modulations of every block plus the output layer's, all zero at the start.
         self.ada = nn.Linear(d, (9 * cfg.dec_layers + 2) * d)
         self.out_norm = nn.LayerNorm(d, elementwise_affine=False)
@@ -391,26 +394,33 @@ class ActionDenoiser(nn.Module):
             ctx.kv = [blk.context_kv(ctx.tokens) for blk in self.blocks]
         return ctx
 
-    def forward(self, ctx: Context, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, ctx: Context, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None,
+                x0_prev: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted noise (B, A, 2, 3), whatever the output layer predicts."""
-        return self.predict(ctx, x, t, centre)[0]
+        return self.predict(ctx, x, t, centre, x0_prev)[0]
 
-    def predict(self, ctx: Context, x: torch.Tensor, t: torch.Tensor,
-                centre: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(ε, x0): the noise prediction and, for an x0-predicting model, the raw clean-action prediction
-        (None for an ε-predicting one)."""
-        out = self._raw(ctx, x, t, centre)
-        if self.cfg.prediction == "epsilon":
-            return out, None
+    def predict(self, ctx: Context, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None,
+                x0_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ε, x0): the noise prediction and the clean-action prediction it implies (the raw output of an
+        x0-predicting model). ``x0_prev``: a self-conditioning model's previous estimate (None: none yet)."""
+        out = self._raw(ctx, x, t, centre, x0_prev)
         a = self.alphas_cumprod[t][..., None, None]  # t (B, A) or (B, 1) -> (B, A|1, 1, 1)
+        if self.cfg.prediction == "epsilon":
+            return out, (x - (1.0 - a).sqrt() * out) / a.sqrt()
         eps = (x - a.sqrt() * out) / (1.0 - a).sqrt()
         return eps, out
 
-    def _raw(self, ctx: Context, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
+    def _raw(self, ctx: Context, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None,
+             x0_prev: torch.Tensor | None = None) -> torch.Tensor:
         self.prepare(ctx)
         h = self.inp(fourier(x, self.cfg.fourier_bands)) + self.role
+        where = x
+        if self.cfg.self_condition and x0_prev is not None:
+            x0_prev = x0_prev.detach().expand_as(x)
+            h = h + self.sc_inp(fourier(x0_prev, self.cfg.fourier_bands)) + self.sc_flag
+            where = x0_prev
         if self.local is not None:
-            h = h + self.local(ctx, x)
+            h = h + self.local(ctx, where)
         c = self.t_mlp(timestep_embedding(t, self.cfg.d_model)) + self.pool_proj(ctx.pooled)[:, None, :]
         if self.centre_proj is not None:
             if centre is None:
@@ -434,14 +444,21 @@ class PolicyNet(nn.Module):
     def encode(self, xyz: torch.Tensor) -> Context:
         return self.denoiser.prepare(self.encoder(xyz))
 
-    def forward(self, xyz: torch.Tensor, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None) -> torch.Tensor:
-        """xyz (B, P, 3) normalised clouds; x (B, A, 2, 3) noisy actions; t (B, A) timesteps -> noise (B, A, 2, 3)."""
-        return self.denoiser(self.encode(xyz), x, t, centre)
+    def forward(self, xyz: torch.Tensor, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None,
+                self_condition: bool = False) -> torch.Tensor:
+        """xyz (B, P, 3) normalised clouds; x (B, A, 2, 3) noisy actions; t (B, A) timesteps -> noise (B, A, 2, 3).
+        ``self_condition``: first estimate x0 without gradient and condition on it (training half the time)."""
+        return self.predict(xyz, x, t, centre, self_condition)[0]
 
-    def predict(self, xyz: torch.Tensor, x: torch.Tensor, t: torch.Tensor,
-                centre: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(ε, x0 or None) as ``ActionDenoiser.predict``: the training call of an x0-predicting model."""
-        return self.denoiser.predict(self.encode(xyz), x, t, centre)
+    def predict(self, xyz: torch.Tensor, x: torch.Tensor, t: torch.Tensor, centre: torch.Tensor | None = None,
+                self_condition: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ε, x0) as ``ActionDenoiser.predict``, one encoder pass; the training call."""
+        ctx = self.encode(xyz)
+        x0_prev = None
+        if self_condition and self.cfg.self_condition:
+            with torch.no_grad():
+                x0_prev = self.denoiser.predict(ctx, x, t, centre)[1]
+        return self.denoiser.predict(ctx, x, t, centre, x0_prev)
 
     def set_schedule(self, alphas_cumprod: torch.Tensor) -> None:
         self.denoiser.set_schedule(alphas_cumprod)

@@ -124,18 +124,20 @@ def noise_and_timesteps(shape: torch.Size, train_steps: int, gen: torch.Generato
 
 
 def sl_loss(net: torch.nn.Module, diffusion: Diffusion, batch: Batch, noise: torch.Tensor, t: torch.Tensor,
-            parallel: bool = True) -> torch.Tensor:
-    """Masked ε-MSE. ``parallel``: all actions of a state in one pass over one encoder call;
-    otherwise a loop over the actions, re-encoding the cloud each time (the benchmark's baseline)."""
+            parallel: bool = True, self_condition: bool = False) -> torch.Tensor:
+    """Masked ε-MSE (x0-MSE for an x0-predicting model). ``parallel``: all actions of a state in one pass
+    over one encoder call; otherwise a loop over the actions, re-encoding the cloud each time (the
+    benchmark's baseline). ``self_condition``: this batch conditions on a no-grad first estimate."""
     x_t = diffusion.add_noise(batch.actions, noise, t)
     cfg = _cfg(net)
     centre = batch.centre if cfg.condition_on_centre else None
     if cfg.prediction == "sample":  # x0-MSE on the raw output (the ε it implies explodes at t -> 0)
         inner = net.module if hasattr(net, "module") else net
         if parallel and inner is net:
-            x0 = net.predict(batch.xyz, x_t, t, centre)[1]
+            x0 = net.predict(batch.xyz, x_t, t, centre, self_condition)[1]
         else:  # DDP wraps forward only: the raw prediction from the ε it returns
-            eps = net(batch.xyz, x_t, t, centre)
+            eps = (net(batch.xyz, x_t, t, centre, self_condition) if parallel else
+                   torch.cat([net(batch.xyz, x_t[:, k:k + 1], t[:, k:k + 1], centre) for k in range(x_t.shape[1])], dim=1))
             a = diffusion.alphas_cumprod(eps.device)[t][..., None, None]
             x0 = (x_t - (1.0 - a).sqrt() * eps) / a.sqrt()
         per_action = (x0 - batch.actions).square().mean(dim=(-1, -2))
@@ -457,7 +459,8 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist,
                 batch = batch.to(device)
                 for g in opt.param_groups:
                     g["lr"] = lr_at(step, total_steps, cfg)
-                loss = sl_loss(model, diffusion, batch, noise.to(device), t.to(device))
+                sc = cfg.model.self_condition and bool(np.random.default_rng([cfg.seed, epoch, it, 3]).random() < 0.5)
+                loss = sl_loss(model, diffusion, batch, noise.to(device), t.to(device), self_condition=sc)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip:

@@ -66,3 +66,40 @@ def test_first_checkpoints_keep_their_meaning(tmp_path):
     pol = DiffusionPolicy.load(shipped, device="cpu")
     assert pol.model_config.local_k == 0 and pol.model_config.prediction == "epsilon"
     assert pol.diffusion_config.timestep_spacing == "trailing" and not pol.normalizer.canonical_yaw
+
+
+def test_self_conditioning_model_samples_without_leaks():
+    from policy.toy import toy_states
+
+    cfg = ModelConfig.preset("tiny", get_task("rope"), self_condition=True)
+    pol = DiffusionPolicy("rope", cfg, device="cpu", seed=2)
+    with torch.no_grad():
+        for p in pol.net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    cloud = toy_states("rope", 1, seed=0)[0].points
+    state = pol.encode(cloud, seed=0)
+    g = torch.Generator().manual_seed(0)
+    noise = torch.randn(6, 2, 3, generator=g)
+    base = pol.sample(state, noise)
+    changed = noise.clone()
+    changed[2] = torch.randn(2, 3, generator=g) * 3
+    out = pol.sample(state, changed)
+    others = [i for i in range(6) if i != 2]
+    assert torch.max(torch.abs(out[others] - base[others])) <= 1e-5  # the estimates fed back stay per action
+    # The estimate fed back matters: conditioning on another x0 changes the prediction.
+    x, t = torch.randn(1, 3, 2, 3), torch.full((1, 1), 40)
+    a = pol.net.denoiser(state.ctx, x, t, None, torch.zeros(1, 3, 2, 3))
+    b = pol.net.denoiser(state.ctx, x, t, None, torch.ones(1, 3, 2, 3) * 0.3)
+    assert torch.max(torch.abs(a - b)) > 1e-4
+
+
+def test_self_conditioning_training_runs_and_is_deterministic(tmp_path):
+    from policy.toy import toy_states
+    from policy.train_sl import TrainConfig, train
+
+    cfg = TrainConfig(epochs=3, batch_size=2, model=ModelConfig.preset("tiny", get_task("rope"), self_condition=True),
+                      progress=False, val_fraction=0.0, device="cpu")
+    states = toy_states("rope", 4, n_points=300, seed=0)
+    s1 = train(states, "rope", tmp_path / "a", cfg)
+    s2 = train(states, "rope", tmp_path / "b", cfg)
+    assert s1["net_digest"] == s2["net_digest"] and np.isfinite(s1["final_train_loss"])
