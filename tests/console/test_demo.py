@@ -30,6 +30,6 @@ def test_demo_runs_the_deformpam_method_on_the_shipped_checkpoints(tmp_path, cap
 
 def test_demo_names_the_missing_checkpoint(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(shipped, "ROOT", tmp_path / "none")
-    assert main(["demo", "--headless", "--task", "rope", "--out", str(tmp_path)]) == 2
+    assert main(["demo", "--headless", "--task", "granular", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "no shipped checkpoint for task 'rope'" in err and "bench pipeline --task rope" in err
+    assert "no shipped checkpoint for task 'granular'" in err and "bench pipeline --task granular" in err
