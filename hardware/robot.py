@@ -194,6 +194,9 @@ class RobotBase(ABC):
             raise UnsafePlanError(f"the plan is for joints {plan.joint_names[:2]}..., this robot has "
                                   f"{self.joint_names[:2]}...: it was checked against another cell")
         q_now, _ = self._read_joints()
+        if not (np.all(np.isfinite(q_now)) and np.all(np.isfinite(plan.positions))):
+            where = "the robot's joint reading" if not np.all(np.isfinite(q_now)) else "the plan"
+            raise UnsafePlanError(f"{where} holds a non-finite value (NaN or inf): nothing is executed")
         off = np.abs(plan.start - q_now)
         if off.max() > START_TOLERANCE:
             j = int(np.argmax(off))

@@ -114,6 +114,9 @@ class SafetyChecker:
         t0 = time.perf_counter()
         self._reset_stats()
         q0 = self.world.home.copy() if start is None else np.asarray(start, dtype=np.float64).reshape(14)
+        bad = self._joint_state_problems(q0, "start")
+        if bad:  # a broken joint reading never gets a plan
+            return self._verdict(False, action, bad, t0)
         reasons = self._bounds(action)
         if reasons:
             return self._verdict(False, action, reasons, t0)
@@ -137,6 +140,9 @@ class SafetyChecker:
         self._reset_stats()
         w = self.world
         q = np.asarray(current, dtype=np.float64).reshape(14)
+        bad = self._joint_state_problems(q, "current")
+        if bad:
+            return self._verdict(False, None, bad, t0)
         tool_cfg = self.cell.tools[tool] if tool else self.cell.tool_for(next(iter(self.cell.primitive_tools)))
         moving = tuple(i for i in range(2) if not np.allclose(q[7 * i:7 * i + 7], w.home[7 * i:7 * i + 7], atol=1e-9))
         w.set_tool(tool_cfg, arms=moving or (0, 1))
@@ -259,6 +265,13 @@ class SafetyChecker:
         self._probes0 = self.world.n_probes
         self._exact0 = self.world.n_exact
         self._last_clear: dict[str, float] = {}
+
+    def _joint_state_problems(self, q: np.ndarray, what: str) -> tuple[CheckFailure, ...]:
+        """A refusal for every joint of ``q`` that is not a finite number (NaN or ±inf readings)."""
+        names = [f"{arm.name}/{j}" for arm in self.cell.arms for j in arm.joints]
+        return tuple(CheckFailure("joint_state", f"the {what} configuration's joint {names[i]} reads {q[i]}: "
+                                  "not a finite angle, so no plan can start there", arm=names[i].split("/")[0])
+                     for i in np.flatnonzero(~np.isfinite(q)))
 
     def _verdict(self, ok: bool, action, reasons, t0, plan=None, arms=(), planned=(), clearance=None) -> Verdict:
         s = self._stats

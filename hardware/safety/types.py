@@ -27,7 +27,7 @@ _SEAL = object()
 class CheckFailure:
     """One failed check, for a person: ``message`` says what, where and by how much.
 
-    check: "bounds", "workspace", "reach", "ik", "joint_limits", "arm_table", "tool_table",
+    check: "bounds", "workspace", "grasp_separation", "joint_state", "reach", "ik", "joint_limits", "arm_table", "tool_table",
     "arm_arm", "self_collision" or "planning". arm / waypoint / link: where (when known).
     distance / limit: metres (or radians for joint limits) found and required.
     """

@@ -146,3 +146,18 @@ def test_stop_from_another_thread_interrupts_a_running_execute(rope_rig, checker
     assert sim.steps_taken == 0
     robot.time_scale = 0.0
     assert robot.home().ok
+
+
+def test_a_robot_reporting_a_nan_joint_executes_nothing(rope_rig, checker):
+    from hardware.errors import UnsafePlanError
+
+    robot, _, sim = rope_rig
+    p = plan(checker)
+    before = sim.obj.state_arrays()
+    robot._q[3] = np.nan  # a broken encoder reading
+    with pytest.raises(UnsafePlanError, match="non-finite"):
+        robot.execute(p)
+    assert robot.executed == []
+    after = sim.obj.state_arrays()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+    robot._q[3] = checker.world.home[3]

@@ -167,3 +167,16 @@ def test_an_unsafe_home_is_a_cell_error(checkers):
     d["arms"][0]["home"] = [float(v) for v in in_the_table(checkers("rope"))[:7]]
     with pytest.raises(CellConfigError, match="home configuration is not safe"):
         SafetyChecker(cell_from_dict(d))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("joint", [0, 3, 7, 13])
+def test_a_non_finite_joint_reading_never_gets_a_plan(checkers, bad, joint):
+    ch = checkers("rope")
+    q = ch.world.home.copy()
+    q[joint] = bad
+    v = ch.check(act(ROPE, PICK_OK), start=q)
+    assert not v.ok and v.plan is None and v.reasons[0].check == "joint_state"
+    assert "not a finite angle" in v.reasons[0].message and str(bad) in v.reasons[0].message
+    h = ch.plan_home(q)
+    assert not h.ok and h.plan is None and h.reasons[0].check == "joint_state"
