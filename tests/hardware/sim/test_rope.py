@@ -127,7 +127,7 @@ def test_clone_is_independent_and_replays_identically(rope0):
 
 def test_cell_clone_carries_the_step_count():
     cell = make_cell("rope", 2)
-    cell.step(make_expert("rope").annotate(cell).a0, with_emd=False)
+    cell.step(make_expert("rope", vetted=False).annotate(cell).a0, with_emd=False)
     c2 = cell.clone()
     assert c2.steps_taken == 1
     assert c2.obj is not cell.obj
@@ -256,7 +256,7 @@ def test_expert_returns_k_plus_one_distinct_valid_actions():
 
 def test_expert_is_deterministic():
     cell = make_cell("rope", 1)
-    expert = make_expert("rope")
+    expert = make_expert("rope", vetted=False)
     a = expert.annotate(cell)
     b = expert.annotate(cell, rng=np.random.default_rng(5))
     assert np.array_equal(a.a0.points, b.a0.points)
@@ -267,7 +267,7 @@ def test_expert_a0_moves_the_worst_stretch_towards_the_circle():
     x = rope.x.copy()
     x[20:25, :2] *= 0.6  # dent one stretch inwards
     cell = SimCell(ROPE, Rope(ROPE, x), seed=0)
-    a0 = make_expert("rope").annotate(cell).a0
+    a0 = make_expert("rope", vetted=False).annotate(cell).a0
     pick = int(np.argmin(np.linalg.norm(x - a0.points[0], axis=1)))
     assert 19 <= pick <= 25
     assert np.linalg.norm(a0.points[1][:2]) > np.linalg.norm(a0.points[0][:2]) + 0.04  # outwards
@@ -276,7 +276,7 @@ def test_expert_a0_moves_the_worst_stretch_towards_the_circle():
 @pytest.mark.parametrize("seed", [0, 5])
 def test_expert_untangles_and_improves_iou(seed):
     cell = make_cell("rope", seed)
-    expert = make_expert("rope")
+    expert = make_expert("rope", vetted=False)
     start = cell.metrics(with_emd=False).iou
     ious = []
     for _ in range(10):
