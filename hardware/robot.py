@@ -198,7 +198,7 @@ class RobotBase(ABC):
             where = "the robot's joint reading" if not np.all(np.isfinite(q_now)) else "the plan"
             raise UnsafePlanError(f"{where} holds a non-finite value (NaN or inf): nothing is executed")
         off = np.abs(plan.start - q_now)
-        if off.max() > START_TOLERANCE:
+        if not off.max() <= START_TOLERANCE:  # NaN fails
             j = int(np.argmax(off))
             raise UnsafePlanError(f"the plan starts {off[j]:.3f} rad away from the robot at {self.joint_names[j]} "
                                   f"(tolerance {START_TOLERANCE} rad): check again from the current state")

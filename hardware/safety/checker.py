@@ -29,6 +29,7 @@ from hardware.errors import CellConfigError, InvalidActionError
 from hardware.primitives import Action
 from hardware.safety.constraints import KIND_NAMES, ConstraintSet
 from hardware.safety.constraints import Limits as CLimits
+from hardware.safety.jointstate import JointProblem, joint_state_problems
 from hardware.safety.planner import JointPlanner
 from hardware.safety.precheck import precheck
 from hardware.safety.types import CheckFailure, Plan, PlanSegment, Timings, Verdict, _issue
@@ -113,10 +114,10 @@ class SafetyChecker:
         """The verdict for ``action`` starting (and ending) at ``start`` (default: home)."""
         t0 = time.perf_counter()
         self._reset_stats()
-        q0 = self.world.home.copy() if start is None else np.asarray(start, dtype=np.float64).reshape(14)
-        bad = self._joint_state_problems(q0, "start")
+        bad = () if start is None else self._joint_state_problems(start, "start")
         if bad:  # a broken joint reading never gets a plan
             return self._verdict(False, action, bad, t0)
+        q0 = self.world.home.copy() if start is None else np.asarray(start, dtype=np.float64).reshape(14)
         reasons = self._bounds(action)
         if reasons:
             return self._verdict(False, action, reasons, t0)
@@ -139,10 +140,10 @@ class SafetyChecker:
         t0 = time.perf_counter()
         self._reset_stats()
         w = self.world
-        q = np.asarray(current, dtype=np.float64).reshape(14)
-        bad = self._joint_state_problems(q, "current")
+        bad = self._joint_state_problems(current, "current")
         if bad:
             return self._verdict(False, None, bad, t0)
+        q = np.asarray(current, dtype=np.float64).reshape(14)
         tool_cfg = self.cell.tools[tool] if tool else self.cell.tool_for(next(iter(self.cell.primitive_tools)))
         moving = tuple(i for i in range(2) if not np.allclose(q[7 * i:7 * i + 7], w.home[7 * i:7 * i + 7], atol=1e-9))
         w.set_tool(tool_cfg, arms=moving or (0, 1))
@@ -214,7 +215,7 @@ class SafetyChecker:
                         sel = cs.kind == kind
                         if sel.any():
                             mins[KIND_NAMES[kind]] = min(mins.get(KIND_NAMES[kind], np.inf), float(d[sel].min()))
-                    bad = np.flatnonzero(d < cs.limit - 1e-6)
+                    bad = np.flatnonzero(~(d >= cs.limit - 1e-6))  # NaN is a violation
                     if len(bad):
                         r = int(bad[np.argmin(d[bad])])
                         a_, b_ = cs.names(r)
@@ -223,13 +224,13 @@ class SafetyChecker:
                 w.clear_cache()
                 cs.clear()
         excess = float(np.max(np.concatenate([self.lower - plan.positions, plan.positions - self.upper])))
-        if excess > 1e-9:
+        if not excess <= 1e-9:
             violations.append(f"joint limit exceeded by {excess:.4f} rad (margin included)")
         dt = np.diff(plan.times)
         vel = np.abs(np.diff(plan.positions, axis=0)) / np.maximum(dt, 1e-12)[:, None]
         vmax = w.vmax * self.cell.limits.velocity_scale
         ratio = float(np.max(vel / vmax)) if len(vel) else 0.0
-        if ratio > 1.0 + 1e-6:
+        if not ratio <= 1.0 + 1e-6:
             violations.append(f"joint velocity {ratio:.2f} x the limit")
         return RecheckReport(tuple(violations), mins, n, excess, ratio)
 
@@ -266,12 +267,15 @@ class SafetyChecker:
         self._exact0 = self.world.n_exact
         self._last_clear: dict[str, float] = {}
 
-    def _joint_state_problems(self, q: np.ndarray, what: str) -> tuple[CheckFailure, ...]:
-        """A refusal for every joint of ``q`` that is not a finite number (NaN or ±inf readings)."""
-        names = [f"{arm.name}/{j}" for arm in self.cell.arms for j in arm.joints]
-        return tuple(CheckFailure("joint_state", f"the {what} configuration's joint {names[i]} reads {q[i]}: "
-                                  "not a finite angle, so no plan can start there", arm=names[i].split("/")[0])
-                     for i in np.flatnonzero(~np.isfinite(q)))
+    def joint_state_problems(self, q, what: str = "joint reading") -> tuple[JointProblem, ...]:
+        """Why ``q`` is not a configuration these arms can be in (wrong length, NaN/inf, beyond
+        the URDF limits by more than ``LIMIT_TOLERANCE``); () when it is one."""
+        return joint_state_problems(q, self.world.joint_names, self.world.lower, self.world.upper, what)
+
+    def _joint_state_problems(self, q, what: str) -> tuple[CheckFailure, ...]:
+        """A ``joint_state`` refusal for every problem of ``q`` (naming the joint and its value)."""
+        return tuple(CheckFailure("joint_state", p.message, arm=p.arm)
+                     for p in self.joint_state_problems(q, f"{what} configuration"))
 
     def _verdict(self, ok: bool, action, reasons, t0, plan=None, arms=(), planned=(), clearance=None) -> Verdict:
         s = self._stats
@@ -290,7 +294,7 @@ class SafetyChecker:
             if not (-hx <= p[0] <= hx and -hy <= p[1] <= hy):
                 out.append(CheckFailure("bounds", f"point '{role}' ({p[0]:+.3f}, {p[1]:+.3f}) m is off the table "
                                         f"(x in ±{hx:.2f}, y in ±{hy:.2f})", waypoint=role))
-            elif p[2] < t.top_z - 0.02:
+            elif not p[2] >= t.top_z - 0.02:
                 out.append(CheckFailure("bounds", f"point '{role}' z={p[2]:+.3f} m is below the table top", waypoint=role))
         if self.task is not None and not out:
             try:
@@ -368,7 +372,7 @@ class SafetyChecker:
     def _reach_precheck(self, k: int, pos: np.ndarray, label: str) -> None:
         a = self.world.arms[k]
         d = float(np.linalg.norm(pos - a.axis1_origin))
-        if d > a.reach:
+        if not d <= a.reach:
             raise _Fail(CheckFailure("reach", f"{a.name} arm cannot reach waypoint '{label}': {d:.2f} m from its "
                                      f"first joint, beyond its {a.reach:.2f} m reach", arm=a.name, waypoint=label))
 
@@ -417,7 +421,7 @@ class SafetyChecker:
                 prev = q_seed[7 * k:7 * k + 7]
                 qk = self._solve(k, pos, rot, [prev], f"{label} ({tag})", extra_seeds=False)
                 jump = float(np.max(np.abs(qk - prev)))
-                if jump > max_jump:
+                if not jump <= max_jump:
                     raise _Fail(CheckFailure("ik", f"{self.world.arms[k].name} arm cannot follow the straight line "
                                              f"to '{label}': the joints jump {jump:.2f} rad at {tag} "
                                              f"(near a singularity or a joint limit)", arm=self.world.arms[k].name,
@@ -430,9 +434,9 @@ class SafetyChecker:
             for k in targets:
                 pos, rot = pose(k, fm)
                 got, grot = self.world.tcp_pose(k, qm)
-                if np.linalg.norm(got - pos) > lim.ik_position_tolerance:
+                if not np.linalg.norm(got - pos) <= lim.ik_position_tolerance:
                     return False
-                if quat_angle(quat_from_matrix(grot), quat_from_matrix(rot)) > lim.ik_orientation_tolerance:
+                if not quat_angle(quat_from_matrix(grot), quat_from_matrix(rot)) <= lim.ik_orientation_tolerance:
                     return False
             return True
 
@@ -461,7 +465,7 @@ class SafetyChecker:
                 fm = (f0 + f1) / 2
                 if (f1 - f0) <= max_frac + 1e-12 and straight_enough(q0, q1, fm) or f1 - f0 < 1e-3:
                     jump = float(np.max(np.abs(q1 - q0)))
-                    if jump > max(MAX_JUMP, per_metre * length * (f1 - f0)):
+                    if not jump <= max(MAX_JUMP, per_metre * length * (f1 - f0)):
                         raise _Fail(CheckFailure("ik", f"the arms cannot follow the straight line to '{label}': the "
                                                  f"joints jump {jump:.2f} rad at {100 * f1:.0f}% (near a singularity "
                                                  f"or a joint limit)", waypoint=label))
@@ -540,7 +544,7 @@ class SafetyChecker:
     def _config_problems(self, q: np.ndarray, arms: tuple[int, ...], where: str, contact: bool) -> list[str]:
         cs = self._constraints(arms, contact)
         d = cs.distances(np.asarray(q, dtype=np.float64), cs.limit)
-        bad = np.flatnonzero(d < cs.limit)
+        bad = np.flatnonzero(~(d >= cs.limit))  # NaN is a violation
         out, seen = [], set()
         for r in bad[np.argsort(d[bad])]:
             kind = cs.kind_name(r)
@@ -580,10 +584,10 @@ class SafetyChecker:
                     db = cs.distances(qb, radius, idx)
                     low = np.minimum(da, db)
                     np.minimum.at(low_seen, idx, low)
-                    open_ = low < need
+                    open_ = ~(low >= need)  # NaN stays open, and is refused below
                     if not open_.any():
                         continue
-                    bad = (da < lim[idx]) | (db < lim[idx]) | (open_ & (bound < 1e-5))
+                    bad = ~(da >= lim[idx]) | ~(db >= lim[idx]) | (open_ & ~(bound >= 1e-5))
                     if bad.any():
                         j = int(np.flatnonzero(bad)[np.argmin(low[bad])])
                         r = int(idx[j])

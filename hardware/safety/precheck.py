@@ -20,7 +20,7 @@ def precheck(action: Action, task: TaskSpec) -> tuple[CheckFailure, ...]:
     if action.primitive is PrimitiveKind.FLING and task.min_grasp_separation > 0:
         d = float(np.linalg.norm(np.asarray(action.points[0, :2]) - np.asarray(action.points[1, :2])))
         need = task.min_grasp_separation
-        if d < need:
+        if not d >= need:  # NaN fails
             out.append(CheckFailure(
                 "grasp_separation",
                 f"fling grasps are {100 * d:.1f} cm apart on the table; the two hands need at least "

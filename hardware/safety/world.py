@@ -478,7 +478,7 @@ class CellWorld:
                 q = np.where(q > hi_m, q - two_pi * np.ceil((q - hi_m) / two_pi), q)
                 q = np.where(q < lo_m, q + two_pi * np.ceil((lo_m - q) / two_pi), q)
                 over = np.maximum(lo_m - q, q - hi_m)
-                clamped = int(np.argmax(over)) if over.max() > 0 else None
+                clamped = None if over.max() <= 0 else int(np.argmax(np.where(np.isnan(over), np.inf, over)))
                 pb.resetJointStatesMultiDof(a.body, a.joints, [[v] for v in q], physicsClientId=self.cid)
                 st = pb.getLinkState(a.body, a.ee, computeForwardKinematics=True, physicsClientId=self.cid)
                 pos_err = float(np.linalg.norm(np.array(st[4]) - hand_pos))

@@ -180,3 +180,54 @@ def test_a_non_finite_joint_reading_never_gets_a_plan(checkers, bad, joint):
     assert "not a finite angle" in v.reasons[0].message and str(bad) in v.reasons[0].message
     h = ch.plan_home(q)
     assert not h.ok and h.plan is None and h.reasons[0].check == "joint_state"
+
+
+@pytest.mark.parametrize("n", [0, 7, 13, 15, 28])
+def test_a_start_of_the_wrong_length_is_refused_not_a_traceback(checkers, n):
+    ch = checkers("rope")
+    q = np.resize(ch.world.home, n)
+    v = ch.check(act(ROPE, PICK_OK), start=q)
+    assert not v.ok and v.reasons[0].check == "joint_state"
+    assert f"has {n} values" in v.reasons[0].message and "14 joints" in v.reasons[0].message
+    h = ch.plan_home(q)
+    assert not h.ok and h.reasons[0].check == "joint_state"
+
+
+@pytest.mark.parametrize(("joint", "side"), [(0, -1), (3, +1), (8, +1), (13, -1)])
+def test_a_start_beyond_a_joint_limit_is_refused_naming_the_joint_and_value(checkers, joint, side):
+    from hardware.safety.jointstate import LIMIT_TOLERANCE
+
+    ch = checkers("rope")
+    w = ch.world
+    q = w.home.copy()
+    q[joint] = (w.upper[joint] if side > 0 else w.lower[joint]) + side * 3 * LIMIT_TOLERANCE
+    for v in (ch.check(act(ROPE, PICK_OK), start=q), ch.plan_home(q)):
+        assert not v.ok and v.plan is None
+        (r,) = v.reasons
+        assert r.check == "joint_state" and r.arm == w.joint_names[joint].split("/")[0]
+        assert w.joint_names[joint] in r.message and f"{q[joint]:+.4f}" in r.message and "beyond its limits" in r.message
+    # Within the tolerance of a limit is a reading the arms can give (at a hard stop): not refused as a state.
+    q[joint] = (w.upper[joint] if side > 0 else w.lower[joint]) + side * LIMIT_TOLERANCE / 2
+    assert all(r.check != "joint_state" for r in ch.check(act(ROPE, PICK_OK), start=q).reasons)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")
+def test_nan_fails_every_clearance_comparison(checkers):
+    """A NaN distance (a broken geometry query) is a violation, never a pass."""
+    ch = checkers("rope")
+    cs = ch._constraints((0, 1), False)
+    real = cs.distances
+
+    def nan_distances(q, radius, rows=None):
+        d = real(q, radius, rows)
+        d[0] = np.nan
+        return d
+    cs.distances = nan_distances
+    try:
+        assert ch._config_problems(ch.world.home, (0, 1), "at home", contact=False)
+        q = ch.world.home.copy()
+        q[1] += 0.05
+        with pytest.raises(Exception, match="clearance|collision"):
+            ch._certify_rows([ch.world.home, q], (0, 1), "probe", contact=False)
+    finally:
+        del cs.distances
