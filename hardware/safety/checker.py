@@ -148,7 +148,8 @@ class SafetyChecker:
         moving = tuple(i for i in range(2) if not np.allclose(q[7 * i:7 * i + 7], w.home[7 * i:7 * i + 7], atol=1e-9))
         w.set_tool(tool_cfg, arms=moving or (0, 1))
         if not moving:
-            plan = self._seal(None, [q, w.home.copy()], [("home", "free", 0, 1, ())], tool_cfg.name, 0.25)
+            plan = self._seal(None, [q, w.home.copy()], [("home", "free", 0, 1, ())], tool_cfg.name, 0.25,
+                              tool_arms=(0, 1))
             return self._verdict(True, None, (), t0, plan=plan, arms=())
         try:
             rows = [q]
@@ -169,7 +170,7 @@ class SafetyChecker:
             segs.append(("home", kind, len(rows) - 1, len(rows) - 1 + len(home_rows), moving))
             rows += home_rows
             clear = self._last_clear
-            plan = self._seal(None, rows, segs, tool_cfg.name, 0.25)
+            plan = self._seal(None, rows, segs, tool_cfg.name, 0.25, tool_arms=moving)
         except _Fail as f:
             return self._verdict(False, None, (f.failure,), t0)
         planned = tuple(s[0] for s in segs if s[1] == "planned")
@@ -189,8 +190,13 @@ class SafetyChecker:
         w = self.world
         tool_cfg = self.cell.tools[plan.tool]
         moving = tuple(self.cell.arm_names.index(a) for a in plan.moving_arms()) or (0, 1)
-        w.set_tool(tool_cfg, board_width=plan.action.params.board_width if plan.action else None, arms=moving)
+        holders = tuple(self.cell.arm_names.index(a) for a in plan.tool_arms)
+        w.set_tool(tool_cfg, board_width=plan.action.params.board_width if plan.action else None, arms=holders)
         violations: list[str] = []
+        for seg in plan.segments:
+            for k in _moved_arms(plan.positions[seg.start:seg.stop + 1], ()):
+                if self.cell.arm_names[k] not in seg.arms:
+                    violations.append(f"{seg.label}: moves the {self.cell.arm_names[k]} arm without naming it")
         mins: dict[str, float] = {}
         n = 0
         for seg in plan.segments:
@@ -345,9 +351,10 @@ class SafetyChecker:
                          {cell.arm_names[k]: x.gripper.get(cell.arm_names[k], "open") for k in moving}])
             rows += new
             prev_poses = {k: x.poses[cell.arm_names[k]] for k in moving}
-        # Home at the end.
-        segs.append(["home", "free", len(rows) - 1, len(rows), moving, {}])
+        # Home at the end: for every arm away from home, the idle one too (it started elsewhere),
+        # so the way home is declared and certified (table, self, arm-arm) with each arm it moves.
         rows.append(w.home.copy())
+        segs.append(["home", "free", len(rows) - 2, len(rows) - 1, _moved_arms(rows[-2:], moving), {}])
         # Certify segment by segment; free segments that collide are planned around.
         out_rows: list[np.ndarray] = [rows[0]]
         out_segs: list[tuple] = []
@@ -366,7 +373,7 @@ class SafetyChecker:
                 planned.append(label)
             out_segs.append((label, kind, len(out_rows) - 1, len(out_rows) - 1 + len(new_rows), arms, grip))
             out_rows += list(new_rows)
-        plan = self._seal(wp.action, out_rows, out_segs, wp.tool.name, wp.action.params.speed)
+        plan = self._seal(wp.action, out_rows, out_segs, wp.tool.name, wp.action.params.speed, tool_arms=moving)
         return plan, tuple(planned), clear
 
     def _reach_precheck(self, k: int, pos: np.ndarray, label: str) -> None:
@@ -615,8 +622,9 @@ class SafetyChecker:
         self._last_clear = clear
 
     # -- time parameterisation and sealing -------------------------------------------------------
-    def _seal(self, action, rows, segs, tool: str, tcp_speed: float) -> Plan:
-        """Time-parameterise (trapezoidal along each segment, at rest between segments) and seal."""
+    def _seal(self, action, rows, segs, tool: str, tcp_speed: float, tool_arms: tuple[int, ...]) -> Plan:
+        """Time-parameterise (trapezoidal along each segment, at rest between segments) and seal.
+        Refuses a segment that moves an arm it does not name (it was not certified for it)."""
         w = self.world
         lim = self.cell.limits
         vmax = w.vmax * lim.velocity_scale
@@ -628,6 +636,11 @@ class SafetyChecker:
         for seg in segs:
             label, kind, a, b, arms = seg[:5]
             grip = seg[5] if len(seg) > 5 else {}
+            unnamed = set(_moved_arms(pos[a:b + 1], ())) - set(arms)
+            if unnamed:
+                names = ", ".join(self.cell.arm_names[k] for k in sorted(unnamed))
+                raise _Fail(CheckFailure("planning", f"'{label}' moves the {names} arm, which it was not certified "
+                                         "for: refused", waypoint=label))
             d = np.diff(pos[a:b + 1], axis=0)
             tau = np.max(np.abs(d) / vmax, axis=1) if len(d) else np.zeros(0)
             if kind == "linear" and len(d):
@@ -649,7 +662,15 @@ class SafetyChecker:
             if times[j] <= times[j - 1]:
                 times[j] = times[j - 1] + 1e-3
         return _issue(action=action, arms=self.cell.arm_names, joint_names=w.joint_names, positions=pos,
-                      times=times, segments=tuple(segments), tool=tool)
+                      times=times, segments=tuple(segments), tool=tool,
+                      tool_arms=tuple(self.cell.arm_names[k] for k in tool_arms))
+
+
+def _moved_arms(rows, declared: tuple[int, ...]) -> tuple[int, ...]:
+    """``declared`` plus every arm (index) whose joints change anywhere in ``rows`` (T, 14)."""
+    r = np.asarray(rows, dtype=np.float64)
+    return tuple(k for k in range(r.shape[1] // 7)
+                 if k in declared or not np.all(r[:, 7 * k:7 * k + 7] == r[0, 7 * k:7 * k + 7]))
 
 
 def _trapezoid_time(s: float, total: float, acc: float) -> float:

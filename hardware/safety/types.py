@@ -76,14 +76,16 @@ class Plan:
 
     positions: float64 (T, 14), rad, the left arm's seven joints then the right arm's
     (``joint_names``); times: float64 (T,), seconds from the start, increasing; segments:
-    what each stretch does. Arrays are read-only, and ``verify_plan`` checks they are unchanged.
+    what each stretch does (every arm whose joints change in a segment is named in it, and was
+    certified in it); tool: the tool mounted on ``tool_arms`` (the other arms: an open gripper).
+    Arrays are read-only, and ``verify_plan`` checks they are unchanged.
     """
 
-    __slots__ = ("action", "arms", "joint_names", "positions", "times", "segments", "tool", "_digest")
+    __slots__ = ("action", "arms", "joint_names", "positions", "times", "segments", "tool", "tool_arms", "_digest")
 
     def __init__(self, *, action: Action | None, arms: tuple[str, ...], joint_names: tuple[str, ...],
                  positions: np.ndarray, times: np.ndarray, segments: tuple[PlanSegment, ...], tool: str,
-                 _seal: object = None):
+                 tool_arms: tuple[str, ...] | None = None, _seal: object = None):
         if _seal is not _SEAL:
             raise UnsafePlanError("a Plan can only be made by the safety checker (SafetyChecker.check)")
         pos = np.array(positions, dtype=np.float64)
@@ -93,6 +95,7 @@ class Plan:
         for name, value in (("action", action), ("arms", tuple(arms)), ("joint_names", tuple(joint_names)),
                             ("positions", pos), ("times", t), ("segments", tuple(segments)), ("tool", tool)):
             object.__setattr__(self, name, value)
+        object.__setattr__(self, "tool_arms", self.moving_arms() if tool_arms is None else tuple(tool_arms))
         object.__setattr__(self, "_digest", _digest(self))
 
     def __setattr__(self, name, value):
@@ -143,7 +146,7 @@ def _digest(plan: Plan) -> bytes:
     h = hmac.new(_KEY, digestmod=hashlib.sha256)
     h.update(plan.positions.tobytes())
     h.update(plan.times.tobytes())
-    h.update(repr((plan.arms, plan.joint_names, plan.tool)).encode())
+    h.update(repr((plan.arms, plan.joint_names, plan.tool, plan.tool_arms)).encode())
     h.update(repr([(s.label, s.kind, s.start, s.stop, s.arms, sorted(s.gripper.items())) for s in plan.segments]).encode())
     if plan.action is not None:
         h.update(plan.action.primitive.value.encode())

@@ -231,3 +231,25 @@ def test_nan_fails_every_clearance_comparison(checkers):
             ch._certify_rows([ch.world.home, q], (0, 1), "probe", contact=False)
     finally:
         del cs.distances
+
+
+def test_an_idle_arm_away_from_home_is_named_and_certified_on_its_way_home(checkers):
+    """The arm that does not act starts elsewhere; the final home segment brings it home too, so that
+    segment names it and certifies its motion (table, self, arm-arm): a straight way home that is not
+    safe for it is planned around or refused, never accepted unchecked."""
+    ch = checkers("rope")
+    w = ch.world
+    (q,) = planning_starts(ch, 0, 1, seed=1)  # the left arm: safe where it is, not on the straight way home
+    v = ch.check(act(ROPE, PICK_OK), start=q)
+    assert v.ok and v.arms == ("right",), v.summary()
+    plan = v.plan
+    home = plan.segments[-1]
+    assert home.label == "home" and set(home.arms) == {"left", "right"}
+    assert home.kind == "planned"  # the straight move does not certify for the left arm
+    for s in plan.segments:  # every arm whose joints change in a segment is named in it
+        for k, arm in enumerate(plan.arms):
+            if not np.all(plan.positions[s.start:s.stop + 1, 7 * k:7 * k + 7] == plan.positions[s.start, 7 * k:7 * k + 7]):
+                assert arm in s.arms, (s.label, arm)
+    assert plan.tool_arms == ("right",) and set(plan.moving_arms()) == {"left", "right"}
+    assert np.allclose(plan.end, w.home)
+    assert ch.recheck(plan, max_motion=0.01).violations == ()

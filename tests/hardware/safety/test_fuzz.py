@@ -120,3 +120,90 @@ def test_fuzz_zero_unsafe_accepts_and_most_reachable_actions_accepted(tmp_path):
         assert v["accepted"] > 0.3 * v["in_workspace"], (t, v)
         assert v["accepted_share_of_reachable"] >= 0.85, (t, v)
     (tmp_path / "fuzz.json").write_text(json.dumps(summary))
+
+
+N_STARTS = 24  # actions per task fuzzed from other starts (counts, not durations)
+
+
+def invalid_starts(checker, rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
+    """Broken joint readings: NaN / ±inf at a random joint, a wrong length, a joint beyond its limit."""
+    from hardware.safety.jointstate import LIMIT_TOLERANCE
+
+    w = checker.world
+    out = []
+    for bad in (np.nan, np.inf, -np.inf):
+        q = w.home.copy()
+        q[rng.integers(14)] = bad
+        out.append((f"{bad} joint", q))
+    out.append(("13 values", w.home[:13].copy()))
+    out.append(("15 values", np.append(w.home, 0.0)))
+    j = int(rng.integers(14))
+    q = w.home.copy()
+    q[j] = w.upper[j] + 5 * LIMIT_TOLERANCE if rng.random() < 0.5 else w.lower[j] - 5 * LIMIT_TOLERANCE
+    out.append((f"joint {j} beyond its limit", q))
+    return out
+
+
+def idle_start(checker, idle: int, rng: np.random.Generator) -> np.ndarray | None:
+    """Home, but the idle arm somewhere random inside its limits where it is itself safe."""
+    for _ in range(200):
+        q = checker.world.home.copy()
+        cols = slice(7 * idle, 7 * idle + 7)
+        q[cols] = rng.uniform(checker.lower[cols], checker.upper[cols])
+        if not checker._config_problems(q, (0, 1), "", contact=False):
+            return q
+    return None
+
+
+def test_fuzz_invalid_starts_are_refused_and_idle_arms_away_from_home_are_certified():
+    """Every broken start is refused as a joint_state before any planning; from starts with the idle
+    arm away from home, every accepted plan names each arm in every segment that moves it, ends at
+    home, and passes the dense re-check."""
+    from hardware.cell import load_cell
+    from hardware.primitives import Action
+    from hardware.safety import SafetyChecker
+    from hardware.tasks import get_task
+
+    unsafe: list[str] = []
+    counts = collections.Counter()
+    for seed, name in enumerate(("granular", "rope")):
+        task = get_task(name)
+        checker = SafetyChecker(load_cell(), task=task)
+        rng = np.random.default_rng(4000 + seed)
+        for pts in fuzz_actions(name, 2 * N_STARTS, 4100 + seed)[::2]:  # the in-workspace half
+            a = Action(task.primitive, pts, task.params)
+            for what, q in invalid_starts(checker, rng):
+                v = checker.check(a, start=q)
+                counts["invalid"] += 1
+                if v.ok or v.reasons[0].check != "joint_state":
+                    unsafe.append(f"{name} start with {what}: {v.summary()}")
+            home = checker.check(a)
+            if not home.ok:
+                continue
+            idle = 1 - checker.cell.arm_names.index(home.arms[0])
+            q = idle_start(checker, idle, rng)
+            if q is None:
+                continue
+            v = checker.check(a, start=q)
+            counts["idle_tried"] += 1
+            if not v.ok:
+                continue
+            counts["idle_accepted"] += 1
+            plan = v.plan
+            for s in plan.segments:
+                for k, arm in enumerate(plan.arms):
+                    cols = plan.positions[s.start:s.stop + 1, 7 * k:7 * k + 7]
+                    if not np.all(cols == cols[0]) and arm not in s.arms:
+                        unsafe.append(f"{name} {a.describe()}: segment {s.label!r} moves {arm} without naming it")
+            if checker.cell.arm_names[idle] not in plan.segments[-1].arms:
+                unsafe.append(f"{name} {a.describe()}: the way home does not name the idle arm")
+            if not np.allclose(plan.end, checker.world.home):
+                unsafe.append(f"{name} {a.describe()}: the plan does not end at home")
+            report = checker.recheck(plan, max_motion=0.02, measured=True)
+            if report.violations:
+                unsafe.append(f"{name} {a.describe()} from an idle-arm start: {report.violations[:3]}")
+        checker.close()
+    print(json.dumps(counts))
+    assert unsafe == [], unsafe[:5]
+    assert counts["invalid"] >= 2 * N_STARTS * 6
+    assert counts["idle_accepted"] >= 5, counts  # not vacuous: plans that bring an idle arm home were audited
