@@ -10,6 +10,7 @@ the field or file.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import tempfile
 from datetime import UTC, datetime
@@ -23,14 +24,18 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 
 from hardware.tasks import TaskSpec, get_task
-from policy.config import DiffusionConfig, ModelConfig, from_dict, to_dict
+from policy.config import DiffusionConfig, ModelConfig, read_config, to_dict
 from policy.model import DiffusionPolicy, build_net, digest, weights_bytes
 from policy.normalize import Normalizer
 
 FORMAT = "deformpam-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: every config field is written (1: fields added later may be absent, LEGACY_VALUES)
+READABLE_VERSIONS = (1, 2)
 META_FILE = "policy.json"
 WEIGHTS_FILE = "model.safetensors"
+
+
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(ValueError):
@@ -108,12 +113,31 @@ def read_meta(directory) -> dict[str, Any]:
         raise CheckpointError(f"{path} is corrupt or truncated (not valid JSON: {exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a {FORMAT} file (field 'format' is {meta.get('format') if isinstance(meta, dict) else None!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: field 'format_version' is {meta.get('format_version')!r}, this code reads {FORMAT_VERSION}")
+    if meta.get("format_version") not in READABLE_VERSIONS:
+        raise CheckpointError(f"{path}: field 'format_version' is {meta.get('format_version')!r}, this code reads "
+                              f"{', '.join(map(str, READABLE_VERSIONS))}")
     for key in ("task", "model", "diffusion", "normalization", "weights"):
         if key not in meta:
             raise CheckpointError(f"{path} lacks the field '{key}'")
+    if not isinstance(meta["weights"], dict):
+        raise CheckpointError(f"{path}: field 'weights' is not a table (file, bytes, sha256)")
     return meta
+
+
+def folder_file(directory, name: object, field: str, default: str) -> Path:
+    """The file ``name`` (from field ``field``; ``default`` when absent) inside the checkpoint folder.
+    Only a plain file name is accepted: a path, '..', or a link that leaves the folder is refused
+    before anything is opened, so a checkpoint can never make the loader read another file."""
+    name = default if name is None else name
+    if (not isinstance(name, str) or name in ("", ".", "..") or "/" in name or "\\" in name or "\0" in name
+            or Path(name).name != name):
+        raise CheckpointError(f"{Path(directory) / META_FILE}: field '{field}' is {name!r}, not a plain file name "
+                              f"inside the checkpoint folder (e.g. {default!r}): refused")
+    folder = Path(directory).resolve()
+    path = Path(directory) / name
+    if path.is_symlink() and not path.resolve().is_relative_to(folder):
+        raise CheckpointError(f"{path} (field '{field}') links outside the checkpoint folder {folder}: refused")
+    return path
 
 
 def compare(expected: dict[str, Any], found: dict[str, Any], prefix: str, where: str) -> None:
@@ -140,7 +164,7 @@ def check_compatible(meta: dict[str, Any], task: TaskSpec | None, model: ModelCo
         compare(norm, found, "normalization", where)
     if model is not None:
         try:  # through the config class, so a field added since the checkpoint reads as its legacy value
-            found = to_dict(from_dict(ModelConfig, meta["model"]))
+            found = to_dict(read_config(ModelConfig, meta["model"], "model", meta.get("format_version") == 1)[0])
         except (ValueError, TypeError):
             found = meta["model"]
         compare(to_dict(model), found, "model", where)
@@ -149,7 +173,7 @@ def check_compatible(meta: dict[str, Any], task: TaskSpec | None, model: ModelCo
 def read_weights(directory, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
     """The weights as tensors, after size and sha256 checks (safetensors: no code runs on load)."""
     w = meta["weights"]
-    path = Path(directory) / w.get("file", WEIGHTS_FILE)
+    path = folder_file(directory, w.get("file"), "weights.file", WEIGHTS_FILE)
     if not path.is_file():
         raise CheckpointError(f"weights file {path} is missing")
     blob = path.read_bytes()
@@ -185,12 +209,17 @@ def load_policy(directory, task: TaskSpec | str | None = None, *, model: ModelCo
     meta = read_meta(directory)
     want = get_task(task) if isinstance(task, str) else task
     check_compatible(meta, want, model, where)
+    legacy = meta["format_version"] == 1
     try:
         task_spec = get_task(meta["task"])
-        mcfg = from_dict(ModelConfig, meta["model"])
-        dcfg = from_dict(DiffusionConfig, meta["diffusion"])
+        mcfg, used_m = read_config(ModelConfig, meta["model"], "model", legacy)
+        dcfg, used_d = read_config(DiffusionConfig, meta["diffusion"], "diffusion", legacy)
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{where}: {exc}") from None
+    used = {k: v for k, v in (("model", used_m), ("diffusion", used_d)) if v}
+    if used:  # recorded, not silent: which fields this (format 1) file lacked and what was assumed
+        meta = {**meta, "defaults_used": used}
+        log.info("%s predates fields %s: their legacy values were used", where, used)
     if want is None:
         check_compatible(meta, task_spec, None, where)
     tensors = read_weights(directory, meta)

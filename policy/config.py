@@ -25,8 +25,11 @@ def to_dict(cfg) -> dict[str, Any]:
 
 #: Values of fields added after a config was first written: a file without the field was written by
 #: code that behaved as this value does, so old checkpoints keep their meaning under new defaults.
+#: (``local_dim`` and ``local_scale`` came with ``local_k`` and mean nothing while it is 0.) A policy checkpoint
+#: of format version 2 or later writes every field, so only version-1 files may lack these.
 LEGACY_VALUES: dict[str, dict[str, Any]] = {
-    "ModelConfig": {"local_k": 0, "prediction": "epsilon", "canonical_yaw": False, "self_condition": False},
+    "ModelConfig": {"local_k": 0, "local_dim": 64, "local_scale": 8.0, "prediction": "epsilon",
+                    "canonical_yaw": False, "self_condition": False},
     "DiffusionConfig": {},
     "TrainConfig": {"noise_draws": 1},
 }
@@ -42,6 +45,23 @@ def from_dict(cls, data: dict[str, Any]):
     tup = _tuple_fields(cls)
     data = {**{k: v for k, v in LEGACY_VALUES.get(cls.__name__, {}).items() if k not in data}, **data}
     return cls(**{k: (tuple(v) if k in tup else v) for k, v in data.items()})
+
+
+def read_config(cls, data: dict[str, Any], section: str, legacy: bool) -> tuple[Any, dict[str, Any]]:
+    """Build ``cls`` from a file's ``section``, refusing a missing field by name: a silent default would
+    build another network than the one trained. With ``legacy`` (the file's format predates the fields),
+    fields added later (``LEGACY_VALUES``) may be absent; they take their legacy value, returned with the
+    config (field -> value used) so the caller records it."""
+    if not isinstance(data, dict):
+        raise ValueError(f"section '{section}' is {type(data).__name__}, not a table of fields")
+    later = LEGACY_VALUES.get(cls.__name__, {}) if legacy else {}
+    missing = [f.name for f in fields(cls) if f.name not in data]
+    refused = [k for k in missing if k not in later]
+    if refused:
+        raise ValueError(f"section '{section}' lacks field(s) {refused}: the file does not say how the model was "
+                         "built, so no default is assumed (re-save it, or add the field(s) with the trained values)")
+    used = {k: later[k] for k in missing}
+    return from_dict(cls, data), used
 
 
 @dataclass(frozen=True)

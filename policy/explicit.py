@@ -33,10 +33,11 @@ from policy.checkpoint import (
     atomic_write,
     check_compatible,
     code_version,
+    folder_file,
     load_policy,
     load_state_checked,
 )
-from policy.config import ModelConfig, from_dict, to_dict
+from policy.config import ModelConfig, read_config, to_dict
 from policy.data import AugmentConfig
 from policy.model import DiffusionPolicy, digest, resolve_device
 from policy.network import Context, DenoiserBlock, PointCloudEncoder, fourier
@@ -216,7 +217,7 @@ class ExplicitRewardModel:
         try:
             task_spec = want or get_task(meta["task"])
             check_compatible(meta, task_spec, None, where)
-            mcfg = from_dict(ModelConfig, meta["model"])
+            mcfg = read_config(ModelConfig, meta["model"], "model", legacy=True)[0]
         except (KeyError, ValueError, TypeError) as exc:
             if isinstance(exc, CheckpointError):
                 raise
@@ -232,7 +233,7 @@ class ExplicitRewardModel:
 def _read_weights(directory, meta: dict) -> dict[str, torch.Tensor]:
     """The head's tensors after size and sha256 checks against reward.json (safetensors: no code runs)."""
     w = meta.get("weights") or {}
-    path = Path(directory) / w.get("file", WEIGHTS_FILE)
+    path = folder_file(directory, w.get("file"), "weights.file", WEIGHTS_FILE)
     if not path.is_file():
         raise CheckpointError(f"weights file {path} is missing")
     blob = path.read_bytes()

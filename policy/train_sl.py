@@ -36,7 +36,7 @@ from policy.checkpoint import (
     read_meta,
     save_policy,
 )
-from policy.config import DiffusionConfig, ModelConfig, from_dict, to_dict
+from policy.config import DiffusionConfig, ModelConfig, from_dict, read_config, to_dict
 from policy.data import AugmentConfig, Batch, SLState, collate, prepare_states, split_by_trial, trial_of
 from policy.diffusion import Diffusion
 from policy.model import DiffusionPolicy, build_net, resolve_device, weights_bytes
@@ -390,8 +390,10 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist,
     if cfg0.resume and (out / TRAIN_META_FILE).exists() and (cfg0.model is None or cfg0.diffusion is None):
         # Resuming without naming a shape: continue with the checkpoint's own configs.
         meta = read_meta(out)
-        cfg0 = replace(cfg0, model=cfg0.model or from_dict(ModelConfig, meta["model"]),
-                       diffusion=cfg0.diffusion or from_dict(DiffusionConfig, meta["diffusion"]))
+        legacy = meta["format_version"] == 1
+        cfg0 = replace(cfg0, model=cfg0.model or read_config(ModelConfig, meta["model"], "model", legacy)[0],
+                       diffusion=cfg0.diffusion or read_config(DiffusionConfig, meta["diffusion"], "diffusion",
+                                                               legacy)[0])
     cfg = cfg0.resolved(task, device)
     if not states:
         raise ValueError("no training states given")

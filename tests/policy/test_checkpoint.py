@@ -124,3 +124,77 @@ def test_corrupt_json_and_missing_folder(saved, tmp_path):
         load_policy(c)
     with pytest.raises(CheckpointError, match="not a policy checkpoint"):
         load_policy(tmp_path / "nowhere")
+
+
+def _edit_meta(c, edit):
+    meta = json.loads((c / "policy.json").read_text())
+    edit(meta)
+    (c / "policy.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("ref", ["../../../../etc/hostname", "/etc/hostname", "sub/model.safetensors", "..", "",
+                                 "..\\\\model.safetensors", 7])
+def test_a_weights_reference_outside_the_folder_is_refused_before_opening(saved, tmp_path, monkeypatch, ref):
+    from pathlib import Path
+
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+    _edit_meta(c, lambda m: m["weights"].__setitem__("file", ref))
+    opened = []
+    real = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda self: (opened.append(self), real(self))[1])
+    with pytest.raises(CheckpointError, match=r"weights\.file.*not a plain file name"):
+        load_policy(c)
+    assert opened == []
+
+
+def test_a_weights_link_that_leaves_the_folder_is_refused(saved, tmp_path):
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+    outside = tmp_path / "elsewhere.safetensors"
+    outside.write_bytes((c / "model.safetensors").read_bytes())
+    (c / "link.safetensors").symlink_to(outside)
+    _edit_meta(c, lambda m: m["weights"].__setitem__("file", "link.safetensors"))
+    with pytest.raises(CheckpointError, match="links outside the checkpoint folder"):
+        load_policy(c)
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_missing_model_field_is_refused_by_name(saved, tmp_path, version):
+    _, d, _ = saved
+    c = _copy(d, tmp_path / "c")
+
+    def edit(m):
+        m["format_version"] = version
+        del m["model"]["n_tokens"]
+    _edit_meta(c, edit)
+    with pytest.raises(CheckpointError, match=r"section 'model' lacks field\(s\) \['n_tokens'\]"):
+        load_policy(c)
+
+
+def test_fields_added_later_take_their_legacy_value_only_in_old_files_and_it_is_recorded(tmp_path):
+    pol = DiffusionPolicy("rope", ModelConfig.tiny(local_k=0, prediction="epsilon"), device="cpu", seed=1)
+    d = tmp_path / "new"
+    pol.save(d)
+    later = ("local_k", "local_dim", "local_scale", "prediction", "self_condition")
+
+    def strip(m):
+        for k in later:
+            del m["model"][k]
+    _edit_meta(d, strip)
+    with pytest.raises(CheckpointError, match="lacks field"):  # a version-2 file writes every field
+        load_policy(d)
+    _edit_meta(d, lambda m: m.__setitem__("format_version", 1))  # a first-format file predates them
+    back = load_policy(d, device="cpu")
+    used = back.checkpoint_meta["defaults_used"]["model"]
+    assert sorted(used) == sorted(later) and used["local_k"] == 0 and used["prediction"] == "epsilon"
+    assert back.model_config.local_k == 0 and back.model_config.prediction == "epsilon"
+
+
+def test_new_checkpoints_are_written_in_the_current_format(saved):
+    from policy.checkpoint import FORMAT_VERSION
+
+    _, d, _ = saved
+    meta = json.loads((d / "policy.json").read_text())
+    assert meta["format_version"] == FORMAT_VERSION == 2
+    assert "defaults_used" not in load_policy(d, device="cpu").checkpoint_meta
