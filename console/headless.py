@@ -133,7 +133,8 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     With ``states``, trials go on (new seeds) until that many steps are recorded, the last trial
     cut short if needed: data collection is sized in states, as in the paper. A segmentation failure
     (the object cannot be found in the frame) ends its trial as ``failed``, logged as a
-    ``perception_failed`` event with the segmenter's message; the run goes on with the next trial."""
+    ``perception_failed`` event with the segmenter's message; the run goes on with the next trial. An
+    emergency stop (e.g. an invalid joint reading) ends its trial as ``stopped`` and the run."""
     spec = get_task(task)
     choose = choose or CHOOSERS[str(session_mode(mode))]()
     setup = build_sim_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer, method=method,
@@ -183,6 +184,9 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
             report.trials.append(list(loop.history))
             report.outcomes.append(str(outcome))
             t += 1
+            if loop.halted is not None:  # an emergency stop: no further trial without a person
+                report.errors.append(f"trial {t - 1}: emergency stop: {loop.halted}")
+                break
     finally:
         setup.close()
     return report

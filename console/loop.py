@@ -18,6 +18,7 @@ import numpy as np
 
 from hardware.annotation import RankingAnnotation
 from hardware.cloud import PointCloud, RGBDFrame
+from hardware.errors import InvalidJointStateError
 from hardware.metrics import Metrics
 from hardware.primitives import Action
 from hardware.robot import ExecutionResult, ExecutionStatus, Robot
@@ -148,6 +149,8 @@ class CellLoop:
     them (a real cell scores the new segmented cloud against its captured target).
     record_frames: also store the raw RGB-D frame with each step (about 1 MB a step at 640 x 480;
     the segmented cloud, which training reads, is always stored).
+    halted: why the robot was last emergency-stopped (None: it was not); scripted front ends end
+    their run on it, since going on after an emergency stop is a person's decision.
     """
 
     task: TaskSpec
@@ -167,6 +170,7 @@ class CellLoop:
     trial: int | None = None
     step_index: int = 0
     history: list[StepOutcome] = field(default_factory=list)
+    halted: str | None = None
 
     @property
     def proposes(self) -> bool:
@@ -221,10 +225,37 @@ class CellLoop:
         timings = {k: v / 1e3 for k, v in scored.timings_ms.items()}
         return Proposal(actions, rewards, scorer, tuple(scored.order), timings, self.method.name, scored.seed)
 
-    def check(self, action: Action) -> Verdict:
-        """The safety verdict for ``action`` from where the arms are now."""
+    def check(self, action: Action, start: np.ndarray | None = None) -> Verdict:
+        """The safety verdict for ``action`` from ``start`` (default: where the arms are now,
+        read through ``robot_state``, which stops the robot on an invalid reading)."""
         self.task.validate_action(action)
-        return self.checker.check(action, start=self.robot.joint_state().positions)
+        return self.checker.check(action, start=self.robot_state() if start is None else start)
+
+    def robot_state(self) -> np.ndarray:
+        """The arms' joint positions (14,), validated before anything is planned from them. A
+        reading that is not a configuration (the driver's own check, or the checker's: wrong
+        length, NaN/inf, beyond a joint limit) stops the robot through ``emergency_stop`` and
+        raises ``InvalidJointStateError``: a broken sensor must halt the cell, not be planned from."""
+        try:
+            q = self.robot.joint_state().positions
+            problems = self.checker.joint_state_problems(q) if hasattr(self.checker, "joint_state_problems") else ()
+            if problems:
+                raise InvalidJointStateError("; ".join(p.message for p in problems))
+        except InvalidJointStateError as exc:
+            self.emergency_stop(str(exc), cause="invalid_joint_state")
+            raise
+        return q
+
+    def emergency_stop(self, reason: str, cause: str = "operator") -> None:
+        """Stop the robot now (``Robot.stop``) and record it as an ``emergency_stop`` event with
+        its cause and reason (and the stop's own error, if it raised one)."""
+        payload = {"cause": cause, "reason": reason}
+        self.halted = reason
+        try:
+            self.robot.stop()
+        except Exception as exc:  # the event must be recorded whatever the driver does
+            payload["stop_error"] = f"{type(exc).__name__}: {exc}"
+        self.store.log_event(self.session_id, "emergency_stop", payload, trial=self.trial, step=self.step_index)
 
     def execute(self, verdict: Verdict, timeout_s: float | None = None) -> ExecutionResult:
         """Run an approved plan. Refuses anything but an ok verdict before the robot is touched."""
@@ -233,9 +264,11 @@ class CellLoop:
         return self.robot.execute(verdict.plan, timeout_s=timeout_s)
 
     # -- one whole step ------------------------------------------------------------------------
-    def checked_choice(self, choice: Choice, proposal: Proposal) -> tuple[int | None, Action | None, Verdict | None,
-                                                                            tuple[SafetyRecord, ...]]:
-        """Check the chosen action, then each fallback candidate in order, until one is safe."""
+    def checked_choice(self, choice: Choice, proposal: Proposal, start: np.ndarray | None = None
+                       ) -> tuple[int | None, Action | None, Verdict | None, tuple[SafetyRecord, ...]]:
+        """Check the chosen action, then each fallback candidate in order, until one is safe
+        (all from ``start``, default: the arms' state read once, validated)."""
+        start = self.robot_state() if start is None else start
         records: list[SafetyRecord] = []
         tries: list[tuple[int | None, Action]] = []
         if choice.action is not None:
@@ -243,7 +276,7 @@ class CellLoop:
         tries += [(i, proposal.candidates[i]) for i in choice.fallbacks if i != choice.decision.candidate]
         for idx, action in tries:
             try:
-                verdict = self.check(action)
+                verdict = self.check(action, start=start)
             except ValueError as exc:  # off the table / wrong primitive: refused before any planning
                 records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=idx))
                 continue
@@ -254,7 +287,9 @@ class CellLoop:
 
     def finish_step(self, observed: Observed, proposal: Proposal, choice: Choice,
                     timeout_s: float | None = None) -> StepOutcome:
-        """Check (with fallbacks), execute, score and record one decided step."""
+        """Check (with fallbacks), execute, score and record one decided step. An invalid joint
+        reading stops the robot instead (``robot_state``): the step is recorded as stopped, with
+        the reading's problem as its safety refusal, and nothing is planned."""
         if self.trial is None:
             self.start_trial(seed=self.seed)
         timings = dict(observed.timings) | dict(proposal.timings)
@@ -264,7 +299,14 @@ class CellLoop:
         decision = choice.decision
         if choice.action is not None:
             t0 = time.perf_counter()
-            chosen, action, verdict, records = self.checked_choice(choice, proposal)
+            try:
+                start = self.robot_state()
+            except InvalidJointStateError as exc:
+                start = None
+                records = (SafetyRecord(ok=False, reasons=(str(exc),), candidate=decision.candidate),)
+                execution = ExecutionResult(ExecutionStatus.STOPPED, f"emergency stop, nothing planned: {exc}")
+            if start is not None:
+                chosen, action, verdict, records = self.checked_choice(choice, proposal, start)
             timings["check"] = time.perf_counter() - t0
             if verdict is not None:
                 if chosen is not None and chosen != decision.candidate:

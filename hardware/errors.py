@@ -39,6 +39,12 @@ class UnsafePlanError(RuntimeError):
     or an approved plan was altered or does not start where the robot is."""
 
 
+class InvalidJointStateError(RuntimeError):
+    """A robot reported a joint state that is not a configuration its arms can be in (wrong
+    length, NaN or inf, beyond a joint limit): a sensor, calibration or driver fault. Nothing
+    may be planned from it: stop the robot and have the reading looked at."""
+
+
 class SegmentationError(ValueError):
     """The segmenter could not return exactly one object cloud; never a silent wrong cloud."""
 

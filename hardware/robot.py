@@ -22,7 +22,14 @@ import numpy as np
 
 from hardware.cell import CellConfig, load_cell
 from hardware.cloud import CameraIntrinsics, RGBDFrame
-from hardware.errors import CellConfigError, MissingDriverError, RobotNotConnectedError, UnsafePlanError
+from hardware.errors import (
+    CellConfigError,
+    InvalidJointStateError,
+    MissingDriverError,
+    RobotNotConnectedError,
+    UnsafePlanError,
+)
+from hardware.safety.jointstate import joint_state_problems
 from hardware.safety.types import Plan, verify_plan
 
 if TYPE_CHECKING:
@@ -181,22 +188,33 @@ class RobotBase(ABC):
 
     # -- motion --------------------------------------------------------------------------------
     def joint_state(self) -> JointState:
+        """Both arms now. Raises ``InvalidJointStateError`` for a reading that is not a
+        configuration (wrong length, NaN/inf, beyond a joint limit by more than a tolerance)."""
         self._require_connected()
-        q, grippers = self._read_joints()
+        q, grippers = self._read_valid()
         return JointState(self.joint_names, q, grippers, time.time())
+
+    def _read_valid(self) -> tuple[np.ndarray, np.ndarray]:
+        """``_read_joints``, validated: every reading a driver takes goes through here."""
+        q, grippers = self._read_joints()
+        w = self.checker.world
+        problems = joint_state_problems(q, self.joint_names, w.lower, w.upper, what=f"{type(self).__name__}'s reading")
+        if problems:
+            raise InvalidJointStateError("; ".join(p.message for p in problems))
+        return np.asarray(q, dtype=np.float64).reshape(len(self.joint_names)), grippers
 
     def execute(self, plan: Plan, timeout_s: float | None = None) -> ExecutionResult:
         """Run an approved plan. Raises ``UnsafePlanError`` for anything the safety checker
-        did not issue (or that was altered), or a plan that does not start where the arms are."""
+        did not issue (or that was altered), or a plan that does not start where the arms are,
+        and ``InvalidJointStateError`` when the arms' reading is not a configuration."""
         self._require_connected()
         plan = verify_plan(plan)
         if plan.joint_names != self.joint_names:
             raise UnsafePlanError(f"the plan is for joints {plan.joint_names[:2]}..., this robot has "
                                   f"{self.joint_names[:2]}...: it was checked against another cell")
-        q_now, _ = self._read_joints()
-        if not (np.all(np.isfinite(q_now)) and np.all(np.isfinite(plan.positions))):
-            where = "the robot's joint reading" if not np.all(np.isfinite(q_now)) else "the plan"
-            raise UnsafePlanError(f"{where} holds a non-finite value (NaN or inf): nothing is executed")
+        q_now, _ = self._read_valid()
+        if not np.all(np.isfinite(plan.positions)):
+            raise UnsafePlanError("the plan holds a non-finite value (NaN or inf): nothing is executed")
         off = np.abs(plan.start - q_now)
         if not off.max() <= START_TOLERANCE:  # NaN fails
             j = int(np.argmax(off))
@@ -215,7 +233,7 @@ class RobotBase(ABC):
     def home(self, timeout_s: float | None = None) -> ExecutionResult:
         """Go home from wherever the arms are, on a path the safety checker plans and approves."""
         self._require_connected()
-        q_now, _ = self._read_joints()
+        q_now, _ = self._read_valid()
         verdict = self.checker.plan_home(q_now, tool=self._tool)
         if not verdict.ok:
             return ExecutionResult(ExecutionStatus.REFUSED, verdict.summary(), joint_state=self.joint_state())

@@ -65,6 +65,7 @@ class FakeRobot(RobotBase):
         self._q = np.concatenate([np.asarray(a.home, dtype=np.float64) for a in cell.arms])
         self._grippers = np.full(len(cell.arms), OPEN)
         self._faults: list[Fault] = []
+        self._bad_readings: dict[int, float] = {}
         self.executed: list[Plan] = []
         self.sim_steps: list = []
 
@@ -75,8 +76,14 @@ class FakeRobot(RobotBase):
             raise ValueError(f"fault.at must be in [0, 1], got {fault.at}")
         self._faults.append(fault)
 
+    def corrupt_reading(self, joint: int, value: float) -> None:
+        """From now on, joint ``joint`` (0..13) reads ``value`` (a broken encoder, e.g. NaN)
+        while the simulated arm stays where it is; ``clear_faults`` repairs it."""
+        self._bad_readings[int(joint)] = float(value)
+
     def clear_faults(self) -> None:
         self._faults.clear()
+        self._bad_readings.clear()
 
     # -- driver hooks --------------------------------------------------------------------------
     def _connect(self) -> None:
@@ -87,7 +94,10 @@ class FakeRobot(RobotBase):
 
     def _read_joints(self) -> tuple[np.ndarray, np.ndarray]:
         self._require_connected()
-        return self._q.copy(), self._grippers.copy()
+        q = self._q.copy()
+        for j, v in self._bad_readings.items():
+            q[j] = v
+        return q, self._grippers.copy()
 
     def _halt(self) -> None:
         pass  # the simulated arms stop on the next tick, where _follow sees the stop flag

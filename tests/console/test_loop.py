@@ -205,3 +205,36 @@ def test_a_run_that_never_sees_the_object_gives_up_with_the_reason(store, monkey
     monkeypatch.setattr(Open3DSegmenter, "segment", blind)
     with pytest.raises(SegmentationError, match="5 trials in a row could not see the object.*no rope here"):
         run_headless("rope", "guided", store, states=10, seed=0)
+
+
+@pytest.mark.parametrize(("joint", "value", "words"), [(3, float("nan"), "not a finite angle"),
+                                                     (12, 9.0, "beyond its limits")])
+def test_an_invalid_joint_reading_stops_the_robot_and_is_recorded_not_planned_from(store, joint, value, words):
+    setup = build_sim_loop("rope", store, "guided", seed=0)
+    try:
+        loop, robot = setup.loop, setup.loop.robot
+        before = setup.sim.obj.state_arrays()
+        observed = loop.observe()
+        stops = []
+        real_stop = robot.stop
+        robot.stop = lambda: (stops.append(True), real_stop())[1]
+        checks = []
+        real_check = loop.checker.check
+        loop.checker.check = lambda *a, **k: (checks.append(a), real_check(*a, **k))[1]
+        robot.corrupt_reading(joint, value)  # a broken encoder
+        pick = Action(loop.task.primitive, [[0.15, -0.05, 0.01], [0.25, 0.15, 0.01]], loop.task.params)
+        out = loop.finish_step(observed, Proposal((), None, None, (), {}), Choice(Decision.overridden(pick), pick))
+        assert out.stopped and not out.executed and out.execution.status.value == "stopped"
+        assert stops == [True] and checks == [] and robot.executed == []  # stopped, nothing planned or moved
+        name = robot.joint_names[joint]
+        assert words in out.verdicts[0].reasons[0] and name in out.verdicts[0].reasons[0]
+        after = setup.sim.obj.state_arrays()
+        assert all(np.array_equal(before[k], after[k]) for k in before)
+        (ev,) = [e for e in store.events(loop.session_id) if e.kind == "emergency_stop"]
+        assert ev.payload["cause"] == "invalid_joint_state" and name in ev.payload["reason"]
+        assert ev.trial == loop.trial and ev.step == 0
+        stored = next(iter(store.steps(loop.session_id))).record
+        assert stored.execution is not None and not stored.execution.ok and not stored.safety[0].ok
+        assert loop.halted is not None and words in loop.halted
+    finally:
+        setup.close()

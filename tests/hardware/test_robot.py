@@ -148,16 +148,80 @@ def test_stop_from_another_thread_interrupts_a_running_execute(rope_rig, checker
     assert robot.home().ok
 
 
-def test_a_robot_reporting_a_nan_joint_executes_nothing(rope_rig, checker):
-    from hardware.errors import UnsafePlanError
+@pytest.mark.parametrize(("joint", "value", "words"), [(3, np.nan, "not a finite angle"),
+                                                     (9, -np.inf, "not a finite angle"),
+                                                     (1, 2.5, "beyond its limits")])
+def test_a_robot_reporting_an_invalid_joint_executes_nothing(rope_rig, checker, joint, value, words):
+    from hardware.errors import InvalidJointStateError
 
     robot, _, sim = rope_rig
     p = plan(checker)
     before = sim.obj.state_arrays()
-    robot._q[3] = np.nan  # a broken encoder reading
-    with pytest.raises(UnsafePlanError, match="non-finite"):
-        robot.execute(p)
+    robot.corrupt_reading(joint, value)  # a broken encoder reading
+    name = robot.joint_names[joint]
+    for call in (robot.joint_state, lambda: robot.execute(p), robot.home):
+        with pytest.raises(InvalidJointStateError, match=words) as err:
+            call()
+        assert name in str(err.value)
     assert robot.executed == []
     after = sim.obj.state_arrays()
     assert all(np.array_equal(before[k], after[k]) for k in before)
-    robot._q[3] = checker.world.home[3]
+    robot.clear_faults()
+    assert robot.home().ok
+
+
+class _FakeRDK:
+    """Just enough of flexivrdk 1.x for the adapter to connect and read joints."""
+
+    class Mode:
+        NRT_JOINT_POSITION = "nrt_joint_position"
+
+    def __init__(self, readings):
+        self.readings = readings
+        rdk = self
+
+        class Robot:
+            def __init__(self, serial):
+                self.serial = serial
+
+            def fault(self):
+                return False
+
+            def Enable(self):
+                pass
+
+            def operational(self):
+                return True
+
+            def SwitchMode(self, mode):
+                pass
+
+            def Stop(self):
+                pass
+
+            def states(self):
+                return type("States", (), {"q": rdk.readings[self.serial]})()
+
+        self.Robot = Robot
+
+
+@pytest.mark.parametrize(("bad", "words"), [([0.0, np.nan, 0.0, -2.0, 0.0, 2.0, 0.7], "not a finite angle"),
+                                            ([0.0, 0.3, 0.0, -2.0, 0.0, 2.0], "has 13 values")])
+def test_the_flexiv_driver_validates_every_reading(monkeypatch, checker, bad, words):
+    import sys
+
+    from hardware.cell import cell_from_dict
+    from hardware.errors import InvalidJointStateError
+
+    d = load_cell().to_dict()
+    for i, a in enumerate(d["arms"]):
+        a["serial"] = f"arm-{i}"
+    cell = cell_from_dict(d)
+    good = [float(v) for v in cell.arms[1].home]
+    monkeypatch.setitem(sys.modules, "flexivrdk", _FakeRDK({"arm-0": bad, "arm-1": good}))
+    robot = make_robot(cell, driver="flexiv", checker=checker)
+    with robot:
+        with pytest.raises(InvalidJointStateError, match=words):
+            robot.joint_state()
+        with pytest.raises(InvalidJointStateError):
+            robot.execute(plan(checker))
