@@ -94,7 +94,7 @@ def _m(d: dict | None, name: str, scale: float = 1.0) -> str:
 def cmd_list(args: argparse.Namespace) -> int:
     root = default_root(args.sessions_root)
     try:
-        store = open_store(root, create=False)
+        store = open_store(root, create=False, read_only=True)
     except StoreNotFoundError:
         if args.json:
             print("[]")
@@ -167,7 +167,7 @@ def _print_summary(console: Console, s: SessionSummary) -> None:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    with open_store(args.sessions_root, create=False) as store:
+    with open_store(args.sessions_root, create=False, read_only=True) as store:
         sid = store.resolve_session_id(args.id)
         s = summarize(store, sid, check_blobs=args.check_blobs)
         steps = list(store.steps(sid, trial=args.trial, problems=[]))
@@ -197,7 +197,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_stats(args: argparse.Namespace) -> int:
     root = default_root(args.sessions_root)
     try:
-        store = open_store(root, create=False)
+        store = open_store(root, create=False, read_only=True)
     except StoreNotFoundError:
         result = []
     else:
@@ -226,7 +226,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    with open_store(args.sessions_root, create=False) as store:
+    with open_store(args.sessions_root, create=False, read_only=True) as store:
         rep = export_session(store, store.resolve_session_id(args.id), args.dir)
     if args.json:
         print(json.dumps({"session": rep.session_id, "dir": str(rep.directory), "trials": rep.trials,

@@ -30,7 +30,9 @@ from sessions.errors import (
     SchemaVersionError,
     SessionStoreError,
     StoreCorruptError,
+    StoreLocationError,
     StoreNotFoundError,
+    StoreReadOnlyError,
     UnknownSessionError,
 )
 from sessions.portable import ExportReport, ImportReport, export_session, import_session
@@ -73,7 +75,7 @@ __all__ = [
     "InvalidRecordError", "MissingBlobError", "Observation", "PreferenceDataset", "PreferenceState", "ResumePoint",
     "SafetyRecord", "SchemaVersionError", "Selection", "SessionInfo", "SessionMode", "SessionStore", "SessionStoreError",
     "SLDataset", "SLState", "SQLiteSessionStore", "Stage1Annotation", "StepKey", "StepProblem", "StepRecord",
-    "StoreCorruptError", "StoreNotFoundError", "StoredStep", "TargetInfo", "TrialInfo", "TrialOutcome", "UnknownSessionError",
+    "StoreCorruptError", "StoreLocationError", "StoreNotFoundError", "StoreReadOnlyError", "StoredStep", "TargetInfo", "TrialInfo", "TrialOutcome", "UnknownSessionError",
     "build_preference_dataset", "build_sl_dataset", "default_root", "export_session", "file_sha256", "import_session", "open_store",
     "split_trials",
 ]

@@ -15,6 +15,16 @@ class StoreNotFoundError(SessionStoreError):
     """No store at the given root (and it was opened without ``create``)."""
 
 
+class StoreLocationError(SessionStoreError):
+    """The sessions root cannot hold a store: a file where a folder should be, or a folder that
+    cannot be created (read-only parent, no permission)."""
+
+
+class StoreReadOnlyError(SessionStoreError):
+    """The store or its folder cannot be written (read-only file system, permissions). Recording
+    needs a writable store; a read-only one can still be listed, shown and exported."""
+
+
 class StoreCorruptError(SessionStoreError):
     """The database file is not a readable deformpam session store."""
 

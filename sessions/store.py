@@ -41,7 +41,9 @@ from sessions.errors import (
     InvalidRecordError,
     SchemaVersionError,
     StoreCorruptError,
+    StoreLocationError,
     StoreNotFoundError,
+    StoreReadOnlyError,
     UnknownSessionError,
 )
 from sessions.records import (
@@ -242,20 +244,53 @@ class SQLiteSessionStore:
     """The embedded default: SQLite for records, compressed .npz files for observations.
 
     ``create=False`` refuses a root without a store (for commands that only read).
+    ``read_only=True`` opens the database read-only and never writes (no schema, no migration):
+    what list / show / export use, so a store on read-only media can still be read.
     """
 
-    def __init__(self, root: str | os.PathLike | None = None, *, create: bool = True):
+    def __init__(self, root: str | os.PathLike | None = None, *, create: bool = True, read_only: bool = False):
         self.root = default_root(root)
         self.db_path = self.root / DB_NAME
+        self.read_only = read_only
+        where = f"(--sessions DIR or ${ENV_VAR})"
+        if self.root.exists() and not self.root.is_dir():
+            raise StoreLocationError(f"{self.root} is a file, not a sessions folder: give {where} a folder "
+                                     "(new or holding a sessions.db)")
+        if self.db_path.exists() and not self.db_path.is_file():
+            raise StoreLocationError(f"{self.db_path} is not a file: {self.root} is not a session store; "
+                                     f"give {where} another folder")
         if not self.db_path.exists():
-            if not create:
+            if not create or read_only:
                 raise StoreNotFoundError(f"no session store at {self.root} (no {DB_NAME}): nothing recorded there yet")
-            ensure_dir(self.root)
+            try:
+                ensure_dir(self.root)
+            except OSError as exc:
+                raise StoreLocationError(f"cannot create the sessions folder {self.root}: {exc.strerror or exc}. "
+                                         f"Record into a writable folder {where}") from None
+        elif read_only and self.db_path.stat().st_size == 0:
+            raise StoreNotFoundError(f"{self.db_path} is empty (0 bytes): no session store was written there yet "
+                                     "(nothing was changed)")
+        if not read_only:
+            self._require_writable()
         self._lock = threading.RLock()
         self._sessions: dict[str, SessionInfo] = {}
         self._conn = self._open()
 
     # --- opening, schema ---------------------------------------------------------------------
+
+    def _require_writable(self) -> None:
+        """Refuse a writer up front, by path, where the folder or the database cannot be written
+        (read-only media, permissions): otherwise SQLite fails at the first write, mid-run."""
+        blocked = [p for p in (self.root, self.db_path) if p.exists() and not os.access(p, os.W_OK)]
+        if blocked:
+            raise self._read_only(f"{blocked[0]} is not writable")
+
+    def _read_only(self, why: str) -> StoreReadOnlyError:
+        return StoreReadOnlyError(
+            f"the session store at {self.root} is read-only ({why}): recording needs a writable store. Make it "
+            f"writable, or record into another folder (--sessions DIR or ${ENV_VAR}); a read-only store can "
+            "still be listed, shown and exported (deformpam sessions list / show / export)."
+        )
 
     def _corrupt(self, why: str) -> StoreCorruptError:
         return StoreCorruptError(
@@ -263,19 +298,35 @@ class SQLiteSessionStore:
             f"Move it aside and restore it from a backup or an export; nothing was changed."
         )
 
+    def _connect(self) -> sqlite3.Connection:
+        if not self.read_only:
+            return sqlite3.connect(self.db_path, isolation_level=None, check_same_thread=False, timeout=30)
+        uri = self.db_path.resolve().as_uri()
+        try:  # read-only; where SQLite cannot keep its WAL index beside it (read-only media), as immutable
+            conn = sqlite3.connect(f"{uri}?mode=ro", uri=True, isolation_level=None, check_same_thread=False,
+                                   timeout=30)
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            return conn
+        except sqlite3.OperationalError:
+            return sqlite3.connect(f"{uri}?mode=ro&immutable=1", uri=True, isolation_level=None,
+                                   check_same_thread=False, timeout=30)
+
     def _open(self) -> sqlite3.Connection:
         try:
-            conn = sqlite3.connect(self.db_path, isolation_level=None, check_same_thread=False, timeout=30)
+            conn = self._connect()
         except sqlite3.Error as exc:
             raise self._corrupt(str(exc)) from None
         try:
             conn.execute("PRAGMA foreign_keys = ON")
-            conn.execute("PRAGMA journal_mode = WAL").fetchone()
-            conn.execute("PRAGMA synchronous = FULL")
+            if not self.read_only:
+                conn.execute("PRAGMA journal_mode = WAL").fetchone()
+                conn.execute("PRAGMA synchronous = FULL")
             check = conn.execute("PRAGMA quick_check").fetchone()[0]
             if check != "ok":
                 raise self._corrupt(f"integrity check: {check}")
             tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if not tables and self.read_only:
+                raise self._corrupt("a SQLite file without any tables")
             if not tables:
                 tables = self._create_schema(conn)
             if "meta" not in tables:
@@ -283,6 +334,8 @@ class SQLiteSessionStore:
             row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
         except sqlite3.DatabaseError as exc:
             conn.close()
+            if "readonly" in str(exc) or "read-only" in str(exc):
+                raise self._read_only(str(exc)) from None
             raise self._corrupt(str(exc)) from None
         except StoreCorruptError:
             conn.close()
@@ -303,6 +356,11 @@ class SQLiteSessionStore:
         if version < 1:
             conn.close()
             raise SchemaVersionError(f"{self.db_path} has unknown session schema version {version}")
+        if version < SCHEMA_VERSION and self.read_only:
+            conn.close()
+            raise SchemaVersionError(f"{self.db_path} uses session schema version {version}; reading it needs the "
+                                     f"upgrade to {SCHEMA_VERSION}, which writes: open it once where it is writable "
+                                     "(any recording command upgrades it)")
         if version < SCHEMA_VERSION:
             try:
                 tables = self._migrate(conn)
@@ -373,9 +431,21 @@ class SQLiteSessionStore:
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
         with self._lock:
-            self._conn.execute("BEGIN IMMEDIATE")
+            if self.read_only:
+                raise self._read_only("it was opened read-only, for reading")
+            try:
+                self._conn.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError as exc:
+                if "readonly" in str(exc):
+                    raise self._read_only(str(exc)) from None
+                raise
             try:
                 yield self._conn
+            except sqlite3.OperationalError as exc:
+                self._conn.execute("ROLLBACK")
+                if "readonly" in str(exc):
+                    raise self._read_only(str(exc)) from None
+                raise
             except BaseException:
                 self._conn.execute("ROLLBACK")
                 raise
@@ -937,6 +1007,8 @@ def _with_observation(record: StepRecord, obs) -> StepRecord:
     return dataclasses.replace(record, observation=obs)
 
 
-def open_store(root: str | os.PathLike | None = None, *, create: bool = True) -> SQLiteSessionStore:
-    """The store at ``root`` (or ``$DEFORMPAM_SESSIONS``, or ./data/sessions)."""
-    return SQLiteSessionStore(root, create=create)
+def open_store(root: str | os.PathLike | None = None, *, create: bool = True,
+               read_only: bool = False) -> SQLiteSessionStore:
+    """The store at ``root`` (or ``$DEFORMPAM_SESSIONS``, or ./data/sessions); ``read_only`` for
+    commands that only read (never writes, works on read-only media)."""
+    return SQLiteSessionStore(root, create=create, read_only=read_only)

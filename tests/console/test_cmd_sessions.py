@@ -129,3 +129,46 @@ def test_each_subcommand_has_help(cmd, capsys):
 def test_sessions_without_subcommand_prints_help(capsys):
     assert main(["sessions"]) == 2
     assert "SUBCOMMAND" in capsys.readouterr().out
+
+
+def _deny_writes(monkeypatch, under):
+    """A read-only store as ``os.access`` reports it (chmod does not stop root)."""
+    import os
+
+    import sessions.store as store_mod
+
+    real = os.access
+    monkeypatch.setattr(store_mod.os, "access",
+                        lambda p, mode: False if mode & os.W_OK and str(p).startswith(str(under)) else real(p, mode))
+
+
+def test_a_read_only_store_is_listed_shown_and_exported_and_refuses_an_import(root, tmp_path, capsys, monkeypatch):
+    before = (root / "sessions.db").read_bytes()
+    _deny_writes(monkeypatch, root)
+    code, out, _ = run(capsys, "sessions", "--sessions", str(root), "list", "--json")
+    assert code == 0 and {s["id"] for s in json.loads(out)} == {"rope-a", "pile-b"}
+    code, out, _ = run(capsys, "sessions", "--sessions", str(root), "show", "rope-a", "--json")
+    assert code == 0 and json.loads(out)
+    code, out, _ = run(capsys, "sessions", "--sessions", str(root), "export", "rope-a", str(tmp_path / "x"), "--json")
+    assert code == 0 and json.loads(out)["steps"] == 6
+    code, _, err = run(capsys, "sessions", "--sessions", str(root), "import", str(tmp_path / "x"))
+    assert code == 2 and "read-only" in err and str(root) in err and "Traceback" not in err
+    assert (root / "sessions.db").read_bytes() == before
+
+
+def test_a_zero_byte_database_is_left_alone_by_list(tmp_path, capsys):
+    r = tmp_path / "s"
+    r.mkdir()
+    (r / "sessions.db").write_bytes(b"")
+    code, out, _ = run(capsys, "sessions", "--sessions", str(r), "list")
+    assert code == 0 and "no sessions" in out
+    assert (r / "sessions.db").stat().st_size == 0
+
+
+def test_a_regular_file_as_root_is_an_error_naming_it(tmp_path, capsys):
+    f = tmp_path / "sessions.txt"
+    f.write_text("")
+    for argv in (["list"], ["show", "x"], ["import", str(tmp_path)]):
+        code, _, err = run(capsys, "sessions", "--sessions", str(f), *argv)
+        assert code == 2 and "is a file, not a sessions folder" in err and str(f) in err, (argv, err)
+    assert f.read_text() == ""

@@ -327,3 +327,135 @@ def test_stores_opened_at_once_on_a_fresh_root_all_work(tmp_path):
     assert stores[3].get_session(sid).operator == "x"
     for s in stores:
         s.close()
+
+
+# --- places that cannot hold or write a store: messages naming the path, never tracebacks ---------------
+
+def _store_with_data(root):
+    with SQLiteSessionStore(root) as s:
+        info = s.create_session("rope", "ranking", "alice", session_id="ro-a")
+        s.start_trial(info.id, seed=1)
+        record_n(s, info.id, 2)
+    return info.id
+
+
+def _deny_writes(monkeypatch, under):
+    """What a read-only mount or missing permissions look like to ``os.access`` (root included: chmod
+    does not stop root, so the store's own check is what is exercised)."""
+    import os
+
+    import sessions.store as store_mod
+
+    real = os.access
+    under = str(under)
+    monkeypatch.setattr(store_mod.os, "access",
+                        lambda p, mode: False if mode & os.W_OK and str(p).startswith(under) else real(p, mode))
+
+
+def test_a_read_only_open_reads_everything_and_never_writes(tmp_path):
+    from sessions import StoreReadOnlyError
+
+    root = tmp_path / "s"
+    sid = _store_with_data(root)
+    before = (root / "sessions.db").read_bytes()
+    with SQLiteSessionStore(root, create=False, read_only=True) as ro:
+        assert [i.id for i in ro.list_sessions()] == [sid]
+        assert len(list(ro.steps(sid, load_observation=True))) == 2
+        with pytest.raises(StoreReadOnlyError, match="opened read-only"):
+            ro.create_session("rope", "ranking", "bob")
+    assert (root / "sessions.db").read_bytes() == before
+
+
+def test_a_zero_byte_database_gets_no_schema_from_a_reader(tmp_path):
+    root = tmp_path / "s"
+    root.mkdir()
+    (root / "sessions.db").write_bytes(b"")
+    with pytest.raises(StoreNotFoundError, match=r"empty \(0 bytes\)"):
+        SQLiteSessionStore(root, create=False, read_only=True)
+    assert (root / "sessions.db").stat().st_size == 0
+
+
+@pytest.mark.parametrize("read_only", [False, True])
+def test_a_regular_file_as_the_sessions_root_is_named(tmp_path, read_only):
+    from sessions import StoreLocationError
+
+    f = tmp_path / "notes.txt"
+    f.write_text("hello")
+    with pytest.raises(StoreLocationError, match=r"notes\.txt is a file, not a sessions folder"):
+        SQLiteSessionStore(f, create=not read_only, read_only=read_only)
+    with pytest.raises(StoreLocationError, match=r"cannot create the sessions folder .*notes\.txt/sub"):
+        SQLiteSessionStore(f / "sub")  # a file on the way: NotADirectoryError, not a traceback
+    assert f.read_text() == "hello"
+
+
+def test_a_sessions_folder_under_a_read_only_parent_is_a_message(tmp_path, monkeypatch):
+    import errno
+    from pathlib import Path
+
+    from sessions import StoreLocationError
+
+    def erofs(self, *a, **k):
+        raise OSError(errno.EROFS, "Read-only file system", str(self))
+    monkeypatch.setattr(Path, "mkdir", erofs)
+    with pytest.raises(StoreLocationError, match=r"cannot create the sessions folder .*new.*Read-only file system"
+                                                 r".*--sessions DIR"):
+        SQLiteSessionStore(tmp_path / "ro" / "new")
+
+
+def test_recording_into_a_read_only_store_is_refused_up_front_and_it_stays_readable(tmp_path, monkeypatch):
+    from sessions import StoreReadOnlyError
+
+    root = tmp_path / "s"
+    sid = _store_with_data(root)
+    _deny_writes(monkeypatch, root)
+    with pytest.raises(StoreReadOnlyError, match=rf"store at {root} is read-only.*can\s+still be listed"):
+        SQLiteSessionStore(root)
+    with SQLiteSessionStore(root, create=False, read_only=True) as ro:
+        assert [i.id for i in ro.list_sessions()] == [sid]
+
+
+def test_an_empty_read_only_folder_is_reported_as_read_only_not_corrupt(tmp_path, monkeypatch):
+    from sessions import StoreReadOnlyError
+
+    root = tmp_path / "empty"
+    root.mkdir()
+    _deny_writes(monkeypatch, root)
+    with pytest.raises(StoreReadOnlyError, match="is read-only") as err:
+        SQLiteSessionStore(root)
+    assert "not a readable" not in str(err.value) and "move it aside" not in str(err.value).lower()
+    assert list(root.iterdir()) == []
+
+
+def test_a_database_that_turns_read_only_mid_run_gives_a_message_not_sqlite_error(tmp_path):
+    from sessions import StoreReadOnlyError
+
+    root = tmp_path / "s"
+    _store_with_data(root)
+    s = SQLiteSessionStore(root)
+    s._conn.close()  # what SQLite gives a writer whose file became read-only: writes fail, reads work
+    s._conn = sqlite3.connect((root / "sessions.db").resolve().as_uri() + "?mode=ro", uri=True,
+                              isolation_level=None, check_same_thread=False)
+    with pytest.raises(StoreReadOnlyError, match=rf"store at {root} is read-only.*readonly database"):
+        s.create_session("rope", "ranking", "bob")
+    s.close()
+
+
+def test_real_permissions_when_not_root(tmp_path):
+    import os
+
+    from sessions import StoreReadOnlyError
+
+    if os.geteuid() == 0:
+        pytest.skip("root ignores file permissions; the simulated tests above cover the same paths")
+    root = tmp_path / "s"
+    sid = _store_with_data(root)
+    (root / "sessions.db").chmod(0o444)
+    root.chmod(0o555)
+    try:
+        with pytest.raises(StoreReadOnlyError):
+            SQLiteSessionStore(root)
+        with SQLiteSessionStore(root, create=False, read_only=True) as ro:
+            assert [i.id for i in ro.list_sessions()] == [sid]
+    finally:
+        root.chmod(0o755)
+        (root / "sessions.db").chmod(0o644)
