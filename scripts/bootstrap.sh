@@ -2,6 +2,20 @@
 # Create or refresh .venv so that `make demo` and `make test` work on a fresh Debian machine.
 # The install is skipped when .venv/.stamp holds the hash of pyproject.toml already.
 set -euo pipefail
+
+# Whether the dynamic linker knows libusb-1.0. ldconfig's whole listing is read first: with
+# `ldconfig -p | grep -q` grep exits at the first match, ldconfig dies of SIGPIPE and, under
+# pipefail, the pipe fails, so libusb looked missing now and then (issue 17).
+have_libusb() {
+  local ldconfig libs
+  ldconfig=$(command -v ldconfig || echo /sbin/ldconfig)  # /sbin is not on every user's PATH
+  libs=$("$ldconfig" -p 2>/dev/null) || return 1
+  [[ $libs == *libusb-1.0.so.0* ]]
+}
+
+# Sourced (tests): define the functions only.
+[[ "${BASH_SOURCE[0]}" == "$0" ]] || return 0
+
 cd "$(dirname "$0")/.."
 
 PYTHON=${PYTHON:-python3}
@@ -10,7 +24,7 @@ STAMP="$VENV/.stamp"
 want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 
 # open3d's binary needs libusb-1.0 from the system (ImportError: libusb-1.0.so.0 otherwise).
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+if ! have_libusb; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "bootstrap: installing libusb-1.0-0 (needed by open3d)"
     apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
