@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rich.console import Console
@@ -94,13 +96,9 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
 
     report = run_headless(task.name, "autonomous", store, trials=args.trials, seed=args.seed, method=method,
                           n_candidates=args.candidates, on_step=on_step)
-    for t, trial in enumerate(report.trials):
-        steps = list(store.steps(report.session, trial=t, load_observation=True))
-        for st, out in zip(steps, trial, strict=True):
-            cloud = st.record.observation.cloud.points
-            save_topdown(pics / f"trial{t}_step_{out.index:03d}.png", cloud, task,
-                         title=f"{task.name} trial {t} step {out.index}: {method.name}", metrics=out.metrics,
-                         action=out.action, candidates=list(st.record.candidates))
+    for pic in step_pictures(store, report.session, task, method.name, pics):
+        save_topdown(pic.path, pic.points, task, title=pic.title, metrics=pic.metrics, action=pic.action,
+                     candidates=list(pic.candidates))
     table = Table(title=f"demo session {report.session}: {task.name}, {method.name}")
     for c in ("trial", "step", "chosen", "top-ranked", "reward", "safety", task.success_metric):
         table.add_column(c, justify="right")
@@ -111,3 +109,42 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
                   f"blue, executed red). Recorded in {store.root} (deformpam sessions --sessions {store.root} show "
                   f"{report.session}).")
     return 0
+
+
+@dataclass(frozen=True)
+class StepPicture:
+    """What one demo picture shows: the state a step decided on, with that step's candidates and action.
+
+    points: the recorded observation (N, 3), world frame. metrics: of the same state (the trial's
+    initial metrics at step 0, else the last metrics measured before the step), so the title never
+    describes another state than the picture; after: the metrics once the step's action ran."""
+
+    path: Path
+    trial: int
+    step: int
+    points: np.ndarray
+    metrics: Any
+    after: Any
+    action: Any
+    candidates: tuple
+    title: str
+
+
+def step_pictures(store, session: str, task, method: str, folder: Path) -> list[StepPicture]:
+    """One ``StepPicture`` per recorded step of ``session``, read back from the store."""
+    pictures = []
+    for trial in store.trials(session):
+        before = trial.initial_metrics
+        for st in store.steps(session, trial=trial.index, load_observation=True):
+            r = st.record
+            action = r.decision.action if r.decision.candidate is None else r.candidates[r.decision.candidate]
+            action = action if r.execution is not None else None  # only what ran is drawn red
+            title = f"{task.name} trial {trial.index} step {r.index}: {method}"
+            if r.metrics_after is not None:
+                title += f" ({task.success_metric} {r.metrics_after.get(task.success_metric):.3f} after it)"
+            pictures.append(StepPicture(folder / f"trial{trial.index}_step_{r.index:03d}.png", trial.index, r.index,
+                                        r.observation.cloud.points, before, r.metrics_after, action, r.candidates,
+                                        title))
+            if r.metrics_after is not None:
+                before = r.metrics_after
+    return pictures

@@ -33,3 +33,34 @@ def test_demo_names_the_missing_checkpoint(tmp_path, monkeypatch, capsys):
     assert main(["demo", "--headless", "--task", "granular", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "no shipped checkpoint for task 'granular'" in err and "bench pipeline --task granular" in err
+
+
+def test_each_picture_is_titled_with_the_metrics_of_the_state_it_shows(tmp_path):
+    """The picture draws the observation a step decided on; its title must score that state, not the
+    one after the step (issue 17: a thin strip at coverage 0.32 was titled 0.65)."""
+    from console.cmd_demo import step_pictures
+    from console.headless import run_headless
+    from console.loop import Choice
+    from hardware.metrics import evaluate
+    from hardware.sim.registry import make_expert
+    from hardware.tasks import get_task
+    from sessions import Decision
+
+    def fling(setup, observed, proposal, rng):  # the raw expert's fling: cheap, and a big change of coverage
+        a0 = make_expert("tshirt", vetted=False).annotate(setup.sim, k=0, rng=rng).a0
+        return Choice(Decision.overridden(a0), a0)
+
+    task = get_task("tshirt")
+    with open_store(tmp_path / "sessions") as store:
+        report = run_headless("tshirt", "guided", store, steps=2, seed=0, choose=fling, stop_on_success=False)
+        pictures = step_pictures(store, report.session, task, "expert", tmp_path / "pics")
+        (trial,) = store.trials(report.session)
+        records = [s.record for s in store.steps(report.session)]
+    assert [p.step for p in pictures] == [0, 1]
+    assert pictures[0].metrics == trial.initial_metrics and pictures[0].after == records[0].metrics_after
+    assert pictures[1].metrics == records[0].metrics_after  # the state step 1 started from
+    first = pictures[0]
+    shown = evaluate(first.points, task, with_emd=False).coverage  # what the picture itself shows
+    assert abs(first.after.coverage - first.metrics.coverage) > 0.2  # the fling changed the state a lot ...
+    assert abs(shown - first.metrics.coverage) < 0.06  # ... and the title describes the pictured one
+    assert f"{first.after.coverage:.3f} after it" in first.title
