@@ -131,7 +131,8 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     """Run ``trials`` trials of at most ``steps`` steps (default: the task's max) and record them.
 
     With ``states``, trials go on (new seeds) until that many steps are recorded, the last trial
-    cut short if needed: data collection is sized in states, as in the paper. A segmentation failure
+    cut short if needed (outcome ``cut_short``, as for any trial that ``steps`` ends before the task's
+    step limit): data collection is sized in states, as in the paper. A segmentation failure
     (the object cannot be found in the frame) ends its trial as ``failed``, logged as a
     ``perception_failed`` event with the segmenter's message; the run goes on with the next trial."""
     spec = get_task(task)
@@ -148,7 +149,7 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
             if t:
                 setup.sim.reset(trial_seed)
             loop.start_trial(seed=trial_seed, initial_metrics=setup.sim.metrics())
-            outcome = TrialOutcome.MAX_STEPS
+            outcome = None
             for _ in range(spec.max_steps if steps is None else steps):
                 if states is not None and recorded >= states:
                     break
@@ -178,6 +179,8 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
                 if stop_on_success and loop.is_success(result.metrics):
                     outcome = TrialOutcome.SUCCESS
                     break
+            if outcome is None:  # out of steps: the task's limit, or the run's own budget before it
+                outcome = TrialOutcome.MAX_STEPS if loop.step_index >= spec.max_steps else TrialOutcome.CUT_SHORT
             loop.end_trial(outcome)
             report.final_points.append(np.array(setup.sim.obj.object_points(), dtype=np.float32, copy=True))
             report.trials.append(list(loop.history))

@@ -53,7 +53,8 @@ class TrialOutcome(StrEnum):
     """Why a trial ended."""
 
     SUCCESS = "success"
-    MAX_STEPS = "max_steps"
+    MAX_STEPS = "max_steps"  # the task's step limit was reached without success
+    CUT_SHORT = "cut_short"  # the run's own budget (fewer steps per trial, a number of states) ended it first
     DONE = "done"
     STOPPED = "stopped"
     FAILED = "failed"

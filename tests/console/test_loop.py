@@ -25,7 +25,7 @@ def test_guided_run_records_expert_annotations_and_safe_executions(store):
         assert st.safety and st.safety[-1].ok
         assert st.execution is not None and st.execution.ok
         assert st.metrics_after is not None and np.isfinite(st.metrics_after.emd)
-    assert report.outcomes == ["max_steps"]
+    assert report.outcomes == ["cut_short"]  # 2 of the rope's 20 steps
 
 
 def test_an_unsafe_choice_never_reaches_the_robot(store):
@@ -186,13 +186,29 @@ def test_a_segmentation_failure_ends_its_trial_and_the_run_goes_on(store, monkey
 
     monkeypatch.setattr(Open3DSegmenter, "segment", flaky)
     report = run_headless("rope", "guided", store, steps=2, trials=2, seed=3)
-    assert report.outcomes == ["failed", "max_steps"]
+    assert report.outcomes == ["failed", "cut_short"]
     assert len(report.trials[0]) == 1 and len(report.trials[1]) == 2
     assert report.errors == ["trial 0 step 1: none looks like the rope (test)"]
     events = [e for e in store.events(report.session) if e.kind == "perception_failed"]
     assert len(events) == 1 and events[0].trial == 0 and "rope (test)" in events[0].payload["error"]
-    assert [t.outcome for t in store.trials(report.session)] == ["failed", "max_steps"]
+    assert [t.outcome for t in store.trials(report.session)] == ["failed", "cut_short"]
     assert len(list(store.steps(report.session))) == 3  # what was recorded before the failure is kept
+
+
+def _skip(setup, observed, proposal, rng) -> Choice:
+    return Choice(Decision.skipped())  # nothing moves: a cheap step
+
+
+def test_a_trial_ends_as_max_steps_only_at_the_tasks_step_limit(store):
+    """A trial that the run's own budget ends early is ``cut_short`` (issue 17: ``--states 5`` on the rope,
+    which allows 20 steps, was recorded as ``max_steps``)."""
+    limit = run_headless("rope", "guided", store, seed=0, choose=_skip)
+    assert [len(t) for t in limit.trials] == [20] and limit.outcomes == ["max_steps"]
+    states = run_headless("rope", "guided", store, states=5, seed=0, choose=_skip)
+    assert [len(t) for t in states.trials] == [5] and states.outcomes == ["cut_short"]
+    steps = run_headless("rope", "guided", store, steps=3, seed=0, choose=_skip)
+    assert steps.outcomes == ["cut_short"]
+    assert [t.outcome for t in store.trials(states.session)] == ["cut_short"]
 
 
 def test_a_run_that_never_sees_the_object_gives_up_with_the_reason(store, monkeypatch):
