@@ -122,6 +122,7 @@ class ConsoleApp(App):
         self._review: ReviewScreen | None = None
         self._init_key: tuple[str, int] | None = None
         self._init_metrics: Any = None
+        self.reset_pending = False  # a trial ended: the next one starts after the cell's reset
 
     # -- layout --------------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
@@ -214,7 +215,7 @@ class ConsoleApp(App):
     def _update_status(self) -> None:
         loop = self.loop
         parts = [f"task {loop.task.name}", f"session {loop.session_id}",
-                 f"trial {loop.trial if loop.trial is not None else '-'}",
+                 f"trial {loop.trial if loop.trial is not None else '- (next after the reset: n)' if self.reset_pending and not self.busy else '-'}",
                  f"step {loop.step_index}/{loop.task.max_steps}", f"mode {self.mode}"]
         if self.mode == "autonomous":
             parts.append("RAS running" if self.auto_running else "RAS paused (g)")
@@ -268,17 +269,34 @@ class ConsoleApp(App):
         if self.busy:
             self.refuse(f"new step: busy ({self.busy})")
             return
-        self.busy = "observing"
+        self.busy = "resetting" if self.loop.trial is None and self.reset_pending else "observing"
         self.observed = self.proposal = None
         self._reset_judgement()
         self._update_status()
         self.run_worker(self._observe_work, thread=True, group="cell", exit_on_error=False)
+
+    def _open_trial(self) -> None:
+        """Open the trial that the next step belongs to (a worker's job). After an ended trial the cell
+        is reset first, so a new trial never starts on the last one's object; the very first trial
+        starts on the cell as it is."""
+        loop = self.loop
+        if not self.reset_pending:
+            loop.start_trial(seed=loop.seed if loop.trial_seed is None else loop.trial_seed,
+                             initial_metrics=self._last_metrics())
+            return
+        seed = loop.next_trial_seed()
+        loop.reset_trial(seed)
+        self.reset_pending = False
+        how = "the simulated cell re-drew its initial state" if loop.reset_cell is not None else "reset by the operator"
+        self.call_from_thread(self.log_line, f"trial {loop.trial} (seed {seed}): {how}")
 
     def _reset_judgement(self) -> None:
         self.ranking, self.aux, self.a0, self.a0_better, self.safety = [], [], None, False, {}
 
     def _observe_work(self) -> None:
         try:
+            if self.loop.trial is None:  # every observation belongs to an open trial: its step counts
+                self._open_trial()
             observed = self.loop.observe()
             seed = int(self.loop.seed * 100003 + self.loop.step_index + 1000 * (self.loop.trial or 0))
             proposal = self.loop.propose(observed.cloud, seed=seed)
@@ -754,7 +772,7 @@ class ConsoleApp(App):
         store.log_event(old_id, "mode_switched", {"to_mode": mode, "to_session": new.id}, trial=ended)
         store.log_event(new.id, "mode_switched", {"from_mode": old_mode, "from_session": old_id})
         loop.session_id = new.id
-        started = loop.start_trial(seed=loop.seed, initial_metrics=last) if ended is not None else None
+        started = loop.start_trial(seed=loop.trial_seed, initial_metrics=last) if ended is not None else None
         switch = ModeSwitch(old_mode, mode, old_id, new.id, ended, started)
         self.switches.append(switch)
         self.mode = mode
@@ -811,8 +829,8 @@ class ConsoleApp(App):
 
     def _finish_work(self, observed: Observed, proposal: Proposal, choice: Choice) -> None:
         try:
-            if self.loop.trial is None:  # the previous trial ended: the next one starts from here
-                self.loop.start_trial(seed=self.loop.seed, initial_metrics=self._last_metrics())
+            if self.loop.trial is None:  # not expected (the observation opened it); never record outside one
+                self._open_trial()
             out = self.loop.finish_step(observed, proposal, choice, timeout_s=self.timeout_s)
         except Exception as exc:
             self.call_from_thread(self._work_failed, "step", exc)
@@ -856,6 +874,7 @@ class ConsoleApp(App):
             self.loop.end_trial(ended)
             self.log_line(f"trial {self.loop.trial} ended: {ended}")
             self.loop.trial = None
+            self.reset_pending = True
             self.auto_running = False
         self._update_plot()
         if nothing_safe and ended is None:
@@ -870,8 +889,10 @@ class ConsoleApp(App):
             return
         self._fill_table()
         self._update_status()
-        if not out.stopped:
-            self.action_new_step()
+        if ended is not None and self.loop.reset_cell is None and not out.stopped:
+            self.log_line("reset the object on the table, then press n to start the next trial")
+        elif not out.stopped:
+            self.action_new_step()  # after an ended trial: the cell's reset, then the next trial's step 0
 
     async def action_quit(self) -> None:
         if self.busy == "executing":

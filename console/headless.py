@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +35,9 @@ from hardware.sim.base import SimCell
 from hardware.sim.registry import make_cell, make_expert
 from hardware.tasks import TaskSpec, get_task
 from sessions import Decision, SessionMode, SessionStore, Stage1Annotation, TrialOutcome
+
+if TYPE_CHECKING:
+    from hardware.metrics import Metrics
 
 
 @dataclass
@@ -66,8 +70,14 @@ def build_sim_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode 
     if method is not None:
         policy = {"method": method.name} | dict(getattr(method, "identities", {})) | policy
     info = store.create_session(task, session_mode(str(mode)), operator, policy=policy)
+
+    def reset_cell(trial_seed: int) -> Metrics:  # the simulated cell's reset phase: a new seeded object
+        sim.reset(trial_seed)
+        return sim.metrics()
+
     loop = CellLoop(task, store, info.id, robot, camera, Open3DSegmenter(task, cell), checker,
-                    proposer=proposer, scorer=scorer, method=method, n_candidates=n_candidates, seed=seed)
+                    proposer=proposer, scorer=scorer, method=method, n_candidates=n_candidates, seed=seed,
+                    reset_cell=reset_cell)
     return SimSetup(loop, sim)
 
 
@@ -147,8 +157,9 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
         while (t < trials) if states is None else (recorded < states):
             trial_seed = seed + t
             if t:
-                setup.sim.reset(trial_seed)
-            loop.start_trial(seed=trial_seed, initial_metrics=setup.sim.metrics())
+                loop.reset_trial(trial_seed)
+            else:
+                loop.start_trial(seed=trial_seed, initial_metrics=setup.sim.metrics())
             outcome = None
             for _ in range(spec.max_steps if steps is None else steps):
                 if states is not None and recorded >= states:

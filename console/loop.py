@@ -148,6 +148,8 @@ class CellLoop:
     them (a real cell scores the new segmented cloud against its captured target).
     record_frames: also store the raw RGB-D frame with each step (about 1 MB a step at 640 x 480;
     the segmented cloud, which training reads, is always stored).
+    reset_cell: the reset phase between trials: re-draws the cell's seeded initial state and returns
+    its metrics (the simulated cell); None where a person resets the object (a real cell).
     """
 
     task: TaskSpec
@@ -164,7 +166,9 @@ class CellLoop:
     seed: int = 0
     metrics_fn: Callable[[PointCloud], Metrics] | None = None
     record_frames: bool = False
+    reset_cell: Callable[[int], Metrics | None] | None = None
     trial: int | None = None
+    trial_seed: int | None = None  # the seed the open (or last) trial was started with
     step_index: int = 0
     history: list[StepOutcome] = field(default_factory=list)
 
@@ -176,8 +180,17 @@ class CellLoop:
     # -- trial bookkeeping -------------------------------------------------------------------
     def start_trial(self, seed: int | None = None, initial_metrics: Metrics | None = None) -> int:
         info = self.store.start_trial(self.session_id, seed=seed, initial_metrics=initial_metrics)
-        self.trial, self.step_index, self.history = info.index, 0, []
+        self.trial, self.trial_seed, self.step_index, self.history = info.index, seed, 0, []
         return info.index
+
+    def next_trial_seed(self) -> int:
+        """The seed after the last trial's (trials count up from ``seed``, as in headless runs)."""
+        return (self.seed if self.trial_seed is None else self.trial_seed) + 1
+
+    def reset_trial(self, seed: int) -> int:
+        """Reset the cell to the initial state of ``seed`` (``reset_cell``) and open a trial on it."""
+        metrics = self.reset_cell(seed) if self.reset_cell is not None else None
+        return self.start_trial(seed=seed, initial_metrics=metrics)
 
     def end_trial(self, outcome: TrialOutcome | str) -> None:
         if self.trial is not None:

@@ -12,13 +12,15 @@ from hardware.sim.registry import make_expert
 
 
 class ExpertProposer:
-    """Proposes the simulated cell's expert actions: safe, fast candidates for the UI tests."""
+    """Proposes the simulated cell's expert actions: safe, fast candidates for the UI tests (the raw
+    expert: the vetted one simulates about 20 primitives a state, seconds on a loaded machine)."""
 
     def __init__(self, sim, n: int = 4):
         self.sim, self.n = sim, n
 
     def propose(self, cloud, n=8, seed=None):
-        ann = make_expert(self.sim.task.name).annotate(self.sim, k=self.n - 1, rng=np.random.default_rng(seed))
+        ann = make_expert(self.sim.task.name, vetted=False).annotate(self.sim, k=self.n - 1,
+                                                                    rng=np.random.default_rng(seed))
         return [ann.a0, *ann.auxiliary][: self.n]
 
 
@@ -34,7 +36,7 @@ async def wait_until(pilot, cond, timeout=20.0):
     t0 = time.monotonic()
     while not cond():
         if time.monotonic() - t0 > timeout:
-            raise AssertionError("timed out waiting for the app")
+            raise AssertionError("timed out waiting for the app; last messages: " + repr(getattr(pilot.app, "messages", [])[-5:]))
         await pilot.pause(0.02)
 
 
@@ -224,3 +226,31 @@ def test_run_without_headless_starts_the_viewer_and_the_app(tmp_path, monkeypatc
     assert main(["run", "--task", "rope", "--mode", "guided", "--sessions", str(tmp_path / "s")]) == 0
     assert len(started) == 1 and started[0][0] == "guided"
     assert started[0][1].startswith("http://127.0.0.1:") and started[0][1] in out.getvalue()
+
+
+@pytest.mark.asyncio
+async def test_an_ended_trial_is_followed_by_a_reset_and_a_new_trial(setup, store):
+    """Issue 17: after ``d`` the next step ran on the same, already handled object, counted as "step 1"
+    and then recorded as step 0 of a trial the header called "trial -"."""
+    from hardware.sim.registry import make_cell
+
+    app = ConsoleApp(setup.loop)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        assert setup.loop.trial == 0 and "trial 0" in str(app.status_bar.render())
+        await pilot.press("a")
+        await wait_until(pilot, lambda: len(steps(store, app)) == 1 and ready(app)())
+        handled = setup.sim.obj.state_arrays()
+        await pilot.press("d")
+        await wait_until(pilot, lambda: len(steps(store, app)) == 2 and setup.loop.trial == 1 and ready(app)())
+        status = str(app.status_bar.render())
+        assert "trial 1" in status and f"step 0/{setup.loop.task.max_steps}" in status
+        assert setup.loop.step_index == 0 and app.messages[-1].startswith("step 0:")
+        fresh = setup.sim.obj.state_arrays()
+        assert any(not np.array_equal(handled[k], fresh[k]) for k in handled)  # not the handled rope
+        await pilot.press("s")
+        await wait_until(pilot, lambda: len(steps(store, app)) == 3 and ready(app)())
+    trials = store.trials(app.loop.session_id)
+    assert [(t.index, t.seed, t.outcome) for t in trials] == [(0, 1, "done"), (1, 2, None)]
+    assert trials[1].initial_metrics == make_cell("rope", seed=2).metrics()  # seed 2's initial state
+    assert [(r.trial, r.index) for r in steps(store, app)] == [(0, 0), (0, 1), (1, 0)]
