@@ -11,6 +11,7 @@ annotation with the table (its listeners run on viser's thread, so they hand eve
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -111,6 +112,7 @@ class ConsoleApp(App):
         self.a0: Action | None = None  # ranking mode: the operator's optimal action
         self.a0_better = False  # ranking mode: a0 judged better than every candidate
         self.safety: dict[int, SafetyRecord] = {}  # this proposal's checks, by candidate
+        self.checked_all: tuple[SafetyRecord, ...] = ()  # h's checks at this state, stored with its step
         self.sort_key = "index"
         self.busy: str | None = None  # "observing" / "checking" / "executing" while a worker runs
         self.auto_running = False
@@ -292,6 +294,7 @@ class ConsoleApp(App):
 
     def _reset_judgement(self) -> None:
         self.ranking, self.aux, self.a0, self.a0_better, self.safety = [], [], None, False, {}
+        self.checked_all = ()
 
     def _observe_work(self) -> None:
         try:
@@ -665,9 +668,9 @@ class ConsoleApp(App):
         try:
             for i, action in enumerate(proposal.candidates):
                 try:
-                    records.append(SafetyRecord.from_verdict(self.loop.check(action), candidate=i))
+                    records.append(SafetyRecord.from_verdict(self.loop.check(action), candidate=i, source="check_all"))
                 except ValueError as exc:  # off the table / wrong primitive
-                    records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=i))
+                    records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=i, source="check_all"))
         except Exception as exc:
             self.call_from_thread(self._work_failed, "check", exc)
             return
@@ -679,6 +682,7 @@ class ConsoleApp(App):
             return
         for rec in records:
             self.safety[rec.candidate] = rec
+        self.checked_all = tuple(records)  # the latest check of every candidate is what the step keeps
         bad = [r for r in records if not r.ok]
         self.log_line(f"safety check: {len(records) - len(bad)} passed, {len(bad)} failed")
         for r in bad:
@@ -821,6 +825,7 @@ class ConsoleApp(App):
 
     # -- check + execute + record ----------------------------------------------------------------
     def _decide(self, choice: Choice) -> None:
+        choice = dataclasses.replace(choice, checks=self.checked_all)  # h's verdicts are kept with the step
         self.busy = "executing" if choice.action is not None else "recording"
         self._update_status()
         observed, proposal = self.observed, self.proposal
@@ -880,8 +885,9 @@ class ConsoleApp(App):
         if nothing_safe and ended is None:
             # Nothing moved: the same state and candidates stay, the refused ones greyed out.
             self.observed, self.proposal = observed, proposal
+            checked = {v.candidate: v for v in (*self.checked_all, *out.verdicts) if v.candidate is not None}
             self._reset_judgement()
-            self.safety = {v.candidate: v for v in out.verdicts if v.candidate is not None}
+            self.safety = checked  # every failure known at this state stays grey (all recorded already)
             self.log_line("the state is unchanged: choose another candidate, override (o), or observe again (n)")
             self._fill_table(keep=out.decision.candidate)  # stay on the refused one: its reason shows
             self._push_viewer()

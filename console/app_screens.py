@@ -176,7 +176,8 @@ class ReviewScreen(ModalScreen[None]):
         for v in r.safety:
             if not v.ok:
                 who = "override" if v.candidate is None else f"candidate {v.candidate}"
-                lines.append(f"safety refused {who}: {'; '.join(v.reasons)}")
+                when = " (check all)" if v.source == "check_all" else ""
+                lines.append(f"safety refused {who}{when}: {'; '.join(v.reasons)}")
         if ann is not None:
             lines.append(f"ranking {list(ann.ranking)} unrankable {list(ann.unrankable)}"
                          f" a0 {'annotated' if ann.a0 is not None else 'none'}"

@@ -91,6 +91,8 @@ class Choice:
     action: the action to execute (None for skip and done).
     stage1: a0 and auxiliary actions (guided mode); ranking: the stage-2 judgement (ranking mode).
     fallbacks: candidate indices to try in order if ``action`` fails the safety check (RAS).
+    checks: safety checks already made at this state while deciding (the console's check of every
+        candidate), recorded with the step ahead of the decision's own checks.
     """
 
     decision: Decision
@@ -98,11 +100,13 @@ class Choice:
     stage1: Stage1Annotation | None = None
     ranking: RankingAnnotation | None = None
     fallbacks: tuple[int, ...] = ()
+    checks: tuple[SafetyRecord, ...] = ()
 
 
 @dataclass(frozen=True)
 class StepOutcome:
-    """What one step did, as recorded."""
+    """What one step did, as recorded. verdicts: the decision's own checks (the record adds the
+    ``Choice.checks`` made before it)."""
 
     index: int
     decision: Decision
@@ -290,7 +294,7 @@ class CellLoop:
         step = StepRecord(
             trial=self.trial, index=self.step_index, observation=Observation(observed.cloud, frame),
             decision=decision, candidates=proposal.candidates, rewards=proposal.rewards, scorer=proposal.scorer,
-            stage1=choice.stage1, ranking=choice.ranking, safety=records,
+            stage1=choice.stage1, ranking=choice.ranking, safety=tuple(choice.checks) + tuple(records),
             execution=ExecutionRecord.from_result(execution) if execution is not None else None,
             metrics_after=metrics, timings=timings,
         )

@@ -126,11 +126,14 @@ def decision_from_json(d: dict, params: PrimitiveParams) -> Decision:
 
 
 def safety_to_json(items: tuple[SafetyRecord, ...]) -> list:
-    return [{"ok": s.ok, "reasons": list(s.reasons), "details": s.details, "candidate": s.candidate} for s in items]
+    return [{"ok": s.ok, "reasons": list(s.reasons), "details": s.details, "candidate": s.candidate,
+             "source": s.source} for s in items]
 
 
 def safety_from_json(items: list) -> tuple[SafetyRecord, ...]:
-    return tuple(SafetyRecord(bool(s["ok"]), tuple(s["reasons"]), s["details"], s.get("candidate")) for s in items)
+    # "source" came later: a check stored without one was the decision's (nothing else was recorded).
+    return tuple(SafetyRecord(bool(s["ok"]), tuple(s["reasons"]), s["details"], s.get("candidate"),
+                              s.get("source", "decision")) for s in items)
 
 
 def execution_to_json(e: ExecutionRecord | None) -> dict | None:

@@ -382,7 +382,7 @@ store with `deformpam sessions import DIR`, or read it directly with numpy and a
     `sha256` (of that file), `n_points`, `has_frame`, `created`, `candidates` ({{primitive, points:
     N x 2 x 3}}), `rewards` (N numbers or null) and `scorer` (who computed them), `decision` ({{kind:
     approved | selected | overridden | skipped | done, candidate, action}}), `safety` (every check at this
-    state: ok, reasons, details, candidate), `execution` (ok, reasons, details, duration_s), `metrics_after`
+    state: ok, reasons, details, candidate, source: decision or check_all), `execution` (ok, reasons, details, duration_s), `metrics_after`
     (iou, coverage, emd in metres; null = not computed), `timings` (seconds by phase), and the latest
     annotations: `stage1` ({{a0, auxiliary}}) and `ranking` ({{n_candidates, ranking (best first),
     unrankable, a0, a0_better}}), with their revision numbers.

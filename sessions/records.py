@@ -264,6 +264,9 @@ class Stage1Annotation:
         return ((self.a0,) if self.a0 is not None else ()) + self.auxiliary
 
 
+SAFETY_SOURCES = ("decision", "check_all")
+
+
 @dataclass(frozen=True)
 class SafetyRecord:
     """One safety check, generic so the hardware layer's Verdict converts into it.
@@ -271,12 +274,15 @@ class SafetyRecord:
     candidate: which candidate was checked (None: the operator's override).
     reasons: a human-readable line per failed check (empty when ok).
     details: JSON-serialisable extras (residuals, distances, timings, plan summary).
+    source: why the check was made: "decision" (the step's chosen action and its fallbacks, right
+        before executing) or "check_all" (the console's check of every candidate while deciding).
     """
 
     ok: bool
     reasons: tuple[str, ...] = ()
     details: dict = field(default_factory=dict)
     candidate: int | None = None
+    source: str = "decision"
 
     def __post_init__(self) -> None:
         if not isinstance(self.ok, bool):
@@ -284,14 +290,17 @@ class SafetyRecord:
         object.__setattr__(self, "reasons", tuple(str(r) for r in self.reasons))
         object.__setattr__(self, "details", check_json_dict(self.details, "safety details"))
         object.__setattr__(self, "candidate", _index(self.candidate, "safety candidate", allow_none=True))
+        if self.source not in SAFETY_SOURCES:
+            raise InvalidRecordError(f"safety source must be one of {list(SAFETY_SOURCES)}, got {self.source!r}")
 
     @classmethod
-    def from_verdict(cls, verdict, candidate: int | None = None) -> SafetyRecord:
+    def from_verdict(cls, verdict, candidate: int | None = None, source: str = "decision") -> SafetyRecord:
         """Convert any verdict-like object (``ok``, ``reasons``, optional ``details``/``to_dict()``)."""
         details = getattr(verdict, "details", None)
         if details is None and hasattr(verdict, "to_dict"):
             details = {k: v for k, v in verdict.to_dict().items() if k not in ("ok", "reasons")}
-        return cls(bool(verdict.ok), tuple(str(r) for r in getattr(verdict, "reasons", ())), details or {}, candidate)
+        return cls(bool(verdict.ok), tuple(str(r) for r in getattr(verdict, "reasons", ())), details or {}, candidate,
+                   source)
 
 
 @dataclass(frozen=True)
@@ -337,7 +346,9 @@ class StepRecord:
     candidates: the N proposed actions (the policy's (N, 2, 3) points), possibly none.
     rewards: one finite reward per candidate from ``scorer`` (e.g. "implicit:dpo@sha256:..."), or None.
     stage1 / ranking: the latest annotations (on reading) or the first revision (on recording).
-    safety: every check made at this step, in order (a RAS fallback checks several candidates).
+    safety: every check made at this step, in order: the console's check of all candidates first, when
+        the operator asked for it (source "check_all"), then the decision's (a RAS fallback checks
+        several candidates); the last one is the check of what ran, when something ran.
     metrics_after: the state's metrics after the executed action.
     timings: seconds by phase, e.g. {"propose": 0.03, "score": 0.05, "check": 0.01, "execute": 4.2}.
     created: Unix seconds; None means "now" when recorded.

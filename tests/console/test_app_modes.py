@@ -250,6 +250,30 @@ async def test_check_all_greys_the_failures_before_deciding(setup, store):
 
 
 @pytest.mark.asyncio
+async def test_the_step_keeps_every_verdict_of_check_all(setup, store):
+    """Issue 17: after h showed 3 passed and 1 failed, the stored step held only the executed one's verdict."""
+    checker = Refusing(setup.loop.checker)
+    setup.loop.checker = checker
+    app = ConsoleApp(setup.loop)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        checker.bad = [app.proposal.candidates[2].points]
+        await pilot.press("h")
+        await wait_until(pilot, lambda: app.busy is None and len(app.safety) == 4)
+        await pilot.press("down", "a")  # candidate 1, which passed
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        rec = steps(store, app)[0]
+        await pilot.press("a")  # the next state was not checked with h: only the decision's check is kept
+        await wait_until(pilot, lambda: len(setup.loop.history) == 2 and ready(app)())
+        second = steps(store, app)[1]
+    surveyed = [s for s in rec.safety if s.source == "check_all"]
+    assert [(s.candidate, s.ok) for s in surveyed] == [(0, True), (1, True), (2, False), (3, True)]
+    assert surveyed[2].reasons == (REASON,)
+    assert rec.safety[-1].source == "decision" and rec.safety[-1].candidate == 1 and rec.safety[-1].ok
+    assert rec.execution.ok and [s.source for s in second.safety] == ["decision"]
+
+
+@pytest.mark.asyncio
 async def test_review_browses_past_steps_read_only(setup, store):
     from console.viewer import Viewer
 

@@ -160,3 +160,17 @@ def test_verdict_like_objects_convert():
 
     ex = ExecutionRecord.from_result(Result(False, "lost connection", 1.25))
     assert (ex.ok, ex.reasons, ex.duration_s) == (False, ("lost connection",), 1.25)
+
+
+def test_a_safety_record_says_why_the_check_was_made_and_older_rows_read_as_the_decisions(step):
+    from sessions import codec
+
+    survey = SafetyRecord(False, ("arm-arm 4 cm < 6 cm",), candidate=3, source="check_all")
+    decided = SafetyRecord(True, candidate=0)
+    assert decided.source == "decision"
+    stored = codec.safety_to_json((survey, decided))
+    assert codec.safety_from_json(stored) == (survey, decided)
+    old = [{k: v for k, v in s.items() if k != "source"} for s in stored]  # written before "source" existed
+    assert [s.source for s in codec.safety_from_json(old)] == ["decision", "decision"]
+    with pytest.raises(InvalidRecordError, match="safety source must be one of"):
+        SafetyRecord(True, source="h")
