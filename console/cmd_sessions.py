@@ -111,18 +111,38 @@ def cmd_list(args: argparse.Namespace) -> int:
         print(json.dumps([{"id": i.id, "task": i.task, "mode": i.mode.value, "operator": i.operator,
                            "created": i.created, "trials": len(s.trials), "steps": s.steps} for i, s in rows]))
         return 0
-    t = Table(title=f"sessions in {root}")
-    t.add_column("id", no_wrap=True)
-    for c in ("task", "mode", "operator"):
-        t.add_column(c)
-    t.add_column("created", no_wrap=True)
-    for c in ("trials", "steps", "a0", "ranked"):
-        t.add_column(c, justify="right")
-    for i, s in rows:
-        t.add_row(i.id, i.task, i.mode.value, i.operator, _when(i.created), str(len(s.trials)), str(s.steps),
-                  str(s.coverage.with_a0), str(s.coverage.with_ranking))
-    Console().print(t)
+    print_list([(i.id, i.task, i.mode.value, i.operator, _when(i.created), str(len(s.trials)), str(s.steps),
+                 str(s.coverage.with_a0), str(s.coverage.with_ranking)) for i, s in rows], root, Console())
     return 0
+
+
+LIST_COLUMNS = ("id", "task", "mode", "operator", "created", "trials", "steps", "a0", "ranked")
+
+
+def print_list(rows: list[tuple[str, ...]], root, console: Console) -> None:
+    """A table where it fits a terminal; otherwise every value whole: tab-separated lines with a header
+    in a pipe (``cut -f``, ``awk``), one block per session in a narrow terminal. (A table squeezed to
+    80 columns showed every column but id and created as "…".)"""
+    from rich.measure import Measurement
+
+    t = Table(title=f"sessions in {root}")
+    for c in LIST_COLUMNS:
+        t.add_column(c, no_wrap=c in ("id", "created"), justify="right" if c in LIST_COLUMNS[5:] else "left")
+    for r in rows:
+        t.add_row(*r)
+    if not console.is_terminal:
+        for r in (LIST_COLUMNS, *rows):
+            console.file.write("\t".join(r) + "\n")
+        console.file.flush()
+    elif Measurement.get(console, console.options.update_width(10_000), t).maximum <= console.width:
+        console.print(t)
+    else:
+        console.print(f"sessions in {root}", highlight=False)
+        for r in rows:
+            named = [f"{k} {v}" for k, v in zip(LIST_COLUMNS[1:], r[1:], strict=True)]
+            console.print(f"[bold]{r[0]}[/]", highlight=False)
+            for part in (named[:3], named[3:]):  # operator / created: each line fits 80 columns
+                console.print("  " + "  ".join(part), highlight=False)
 
 
 def _step_json(st) -> dict:

@@ -129,3 +129,53 @@ def test_each_subcommand_has_help(cmd, capsys):
 def test_sessions_without_subcommand_prints_help(capsys):
     assert main(["sessions"]) == 2
     assert "SUBCOMMAND" in capsys.readouterr().out
+
+
+@pytest.fixture
+def long_ids(tmp_path):
+    """Sessions with the store's own ids (date-time-task-hex, about 30 characters), as in real use."""
+    r = tmp_path / "long"
+    with SQLiteSessionStore(r) as s:
+        for task, mode, operator in (("granular", "guided", "alice"), ("tshirt", "autonomous", "console")):
+            info = s.create_session(task, mode, operator)
+            s.start_trial(info.id)
+            s.record_step(info.id, synthetic_step(task, 0, 0, n_points=50))
+    return r
+
+
+def _expected(root) -> list[list[str]]:
+    with SQLiteSessionStore(root) as s:
+        return [[i.id, i.task, i.mode.value, i.operator] for i in s.list_sessions()]
+
+
+def test_list_in_a_pipe_keeps_every_value_whole(long_ids, capsys, monkeypatch):
+    """Issue 17: at 80 columns every column but id and created showed as "…"."""
+    monkeypatch.setenv("COLUMNS", "80")
+    code, out, _ = run(capsys, "sessions", "list", "--sessions", str(long_ids))
+    assert code == 0 and "…" not in out
+    header, *rows = [line.split("\t") for line in out.splitlines()]
+    assert header == ["id", "task", "mode", "operator", "created", "trials", "steps", "a0", "ranked"]
+    assert [r[:4] for r in rows] == _expected(long_ids)
+    assert all(r[5:] == ["1", "1", "1", "1"] for r in rows)
+
+
+def test_list_in_a_narrow_terminal_falls_back_to_blocks_and_a_wide_one_gets_the_table(long_ids):
+    import io
+
+    from rich.console import Console
+
+    from console import cmd_sessions
+
+    def render(width: int) -> str:
+        buf = io.StringIO()
+        console = Console(file=buf, width=width, force_terminal=True, color_system=None)
+        rows = [(*e, "2026-01-01 10:00", "1", "1", "1", "1") for e in _expected(long_ids)]
+        cmd_sessions.print_list(rows, long_ids, console)
+        return buf.getvalue()
+
+    narrow = render(80)
+    assert "…" not in narrow and max(len(line) for line in narrow.splitlines()) <= 80
+    for sid, task, mode, operator in _expected(long_ids):
+        assert sid in narrow and f"task {task}  mode {mode}  operator {operator}" in narrow
+    wide = render(160)
+    assert "┃ id" in wide and "…" not in wide and all(e[0] in wide for e in _expected(long_ids))
