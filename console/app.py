@@ -152,6 +152,10 @@ class ConsoleApp(App):
         with contextlib.suppress(ValueError):
             self.target = self.loop.store.latest_target(self.loop.task, self.object_name, load=False)
         self.log_line(f"session {self.loop.session_id}: {self.loop.task.name}, mode {self.mode}")
+        if self.viewer is not None:  # the URL stays on screen (status bar, title): the port may have moved
+            self.sub_title = f"viewer {self.viewer.url}"
+            note = self.viewer.port_note
+            self.log_line(f"viewer: {self.viewer.url}" + (f" (NOTE {note})" if note else ""))
         if self.mode == "autonomous":
             self.log_line("autonomous RAS: press g to confirm and start, escape to stop")
         self._update_status()
@@ -234,6 +238,9 @@ class ConsoleApp(App):
             line2 = f"last: {self.last.decision.kind.value}"
         line3 = f"sort {self.sort_key}  |  target " + (
             f"{self.target.object} #{self.target.id} ({self.target.n_points} points)" if self.target else "none captured")
+        if self.viewer is not None:
+            note = self.viewer.port_note
+            line3 += f"  |  viewer {self.viewer.url}" + (f" ({note.split(':')[0]})" if note else "")
         if self.mode == "ranking" and self.proposal is not None:
             line3 += ("  |  ranking " + (",".join(map(str, self.ranking)) or "-") + "  a0 "
                       + ("set" if self.a0 is not None else "-") + (" (better than all)" if self.a0_better else ""))

@@ -47,6 +47,8 @@ def run_console(task, mode: str, store, *, method=None, seed: int = 0, n_candida
         viewer = Viewer(host=host, port=port)
         what = f", method {method.name}" if method is not None else ""
         print(f"viewer: {viewer.url}  (session {setup.loop.session_id}{what})", flush=True)
+        if viewer.port_note:
+            print(f"viewer: NOTE {viewer.port_note}; open {viewer.url}", flush=True)
         setup.loop.start_trial(seed=seed, initial_metrics=setup.sim.metrics())
         ConsoleApp(setup.loop, viewer=viewer, mode=mode, object_name=object_name).run()
     finally:

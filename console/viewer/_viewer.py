@@ -157,6 +157,7 @@ class Viewer:
     ) -> None:
         warn_if_exposed(host)
         self._host = host
+        self.requested_port = int(port)
         self._quiet = quiet
         self._lock = threading.RLock()
         self._listeners: list[Callable[[ViewerEvent], None]] = []
@@ -197,6 +198,14 @@ class Viewer:
     def url(self) -> str:
         host = "127.0.0.1" if self._host in ("0.0.0.0", "::") else self._host
         return f"http://{host}:{self.get_port()}/"
+
+    @property
+    def port_note(self) -> str:
+        """"" on the requested port (or any, for port 0); else a sentence saying where the viewer went,
+        since a URL read elsewhere (the README, another console's) would show another cell."""
+        if self.requested_port in (0, self.get_port()):
+            return ""
+        return f"port {self.requested_port} was taken: the viewer is on port {self.get_port()}"
 
     def close(self) -> None:
         """Stop the server (idempotent)."""

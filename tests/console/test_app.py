@@ -254,3 +254,55 @@ async def test_an_ended_trial_is_followed_by_a_reset_and_a_new_trial(setup, stor
     assert [(t.index, t.seed, t.outcome) for t in trials] == [(0, 1, "done"), (1, 2, None)]
     assert trials[1].initial_metrics == make_cell("rope", seed=2).metrics()  # seed 2's initial state
     assert [(r.trial, r.index) for r in steps(store, app)] == [(0, 0), (0, 1), (1, 0)]
+
+
+@pytest.mark.asyncio
+async def test_a_moved_viewer_port_is_said_and_the_url_stays_in_the_app(setup):
+    """Issue 17: with the port taken the viewer moved on without a word, and its URL showed only
+    before the app took the screen."""
+    import socket
+
+    from console.viewer import Viewer
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        viewer = Viewer(port=port)
+    try:
+        assert viewer.get_port() != port
+        assert viewer.port_note == f"port {port} was taken: the viewer is on port {viewer.get_port()}"
+        app = ConsoleApp(setup.loop, viewer=viewer, auto_first_step=False)
+        async with app.run_test():
+            status = str(app.status_bar.render())
+            assert f"viewer {viewer.url} (port {port} was taken)" in status
+            assert app.sub_title == f"viewer {viewer.url}"
+            assert f"viewer: {viewer.url} (NOTE {viewer.port_note})" in app.messages
+    finally:
+        viewer.close()
+    with Viewer(port=0) as anywhere:
+        assert anywhere.port_note == ""
+
+
+def test_run_says_when_the_viewer_port_moved(tmp_path, monkeypatch):
+    import io
+    import socket
+    import sys
+
+    from console.cli import main
+
+    class TTY(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr(ConsoleApp, "run", lambda self: None)
+    out = TTY()
+    monkeypatch.setattr(sys, "stdin", TTY())
+    monkeypatch.setattr(sys, "stdout", out)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["run", "--task", "rope", "--mode", "guided", "--sessions", str(tmp_path / "s"),
+                     "--port", str(port)]) == 0
+    assert f"viewer: NOTE port {port} was taken: the viewer is on port " in out.getvalue()
