@@ -518,7 +518,15 @@ class ConsoleApp(App):
         except ValueError as exc:
             self.refuse(f"override: {exc}")
             return
-        self.log_line("override: pick two points on the cloud in the viewer, then confirm")
+        self.log_line(f"override: {self._pick_hint()} in the viewer, then confirm")
+
+    def _pick_hint(self) -> str:
+        """Which surface each point goes on: grasps on the object, places and sweep ends on the table."""
+        from console.viewer._state import SURFACE_WORDS, pick_surface
+
+        kind = self.loop.task.primitive
+        return "click the " + ", then the ".join(f"{kind.roles[k]} {SURFACE_WORDS[pick_surface(kind, k)]}"
+                                                 for k in (0, 1))
 
     def override(self, action: Action) -> None:
         """Execute the operator's own action instead of a candidate (refused when invalid)."""
@@ -595,7 +603,7 @@ class ConsoleApp(App):
         self._refresh()
 
     def action_annotate_a0(self) -> None:
-        """Ranking mode: pick a0's two points on the cloud in the viewer (like an override)."""
+        """Ranking mode: pick a0's two points in the viewer (like an override)."""
         if not self._require_ready("a0"):
             return
         if self.mode != "ranking":
@@ -609,7 +617,7 @@ class ConsoleApp(App):
         except ValueError as exc:
             self.refuse(f"a0: {exc}")
             return
-        self.log_line("a0: pick its two points on the cloud in the viewer, then confirm")
+        self.log_line(f"a0: {self._pick_hint()} in the viewer, then confirm")
 
     def annotate_a0(self, action: Action) -> None:
         """Set the optimal action a0 of this state (ranking mode); an invalid one is refused."""

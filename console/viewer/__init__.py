@@ -16,7 +16,13 @@ from console.viewer._events import (
     Refused,
     ViewerEvent,
 )
-from console.viewer._state import ViewerInputError, ViewerState, nearest_point_to_ray
+from console.viewer._state import (
+    ViewerInputError,
+    ViewerState,
+    nearest_point_to_ray,
+    pick_surface,
+    ray_table_point,
+)
 from console.viewer._viewer import PanelHandles, SceneHandles, Viewer
 
 __all__ = [
@@ -32,4 +38,6 @@ __all__ = [
     "ViewerInputError",
     "ViewerState",
     "nearest_point_to_ray",
+    "pick_surface",
+    "ray_table_point",
 ]

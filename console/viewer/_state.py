@@ -18,7 +18,7 @@ import numpy as np
 
 from hardware.cloud import PointCloud
 from hardware.primitives import PrimitiveKind
-from hardware.tasks import TaskSpec
+from hardware.tasks import TABLE, TaskSpec
 
 ColorMode = Literal["true", "height"]
 PickPurpose = Literal["override", "a0"]
@@ -325,15 +325,18 @@ class ViewerState:
         )
 
     def start_pick(self, purpose: PickPurpose = "override") -> ViewerState:
-        """Begin picking two cloud points (an override action or the a0 annotation)."""
+        """Begin picking two points (an override action or the a0 annotation), each on its surface."""
         if self.cloud is None or len(self.cloud) == 0:
             raise ViewerInputError("there is no cloud to pick points on")
-        roles = self.kind.roles if self.kind is not None else ("first", "second")
         return self.replace(
             picking=purpose,
             picked=np.zeros((0, 3), np.float32),
-            message=f"click the {roles[0]} point on the cloud",
+            message=f"click the {self.role(0)} point {SURFACE_WORDS[pick_surface(self.kind, 0)]}",
         )
+
+    def role(self, k: int) -> str:
+        """The name of action point ``k`` (0 or 1) of the candidates' primitive."""
+        return (self.kind.roles if self.kind is not None else ("first", "second"))[k]
 
     def add_pick(self, point: Sequence[float] | np.ndarray) -> ViewerState:
         """Add one picked point; a third is refused (confirm, undo or cancel first)."""
@@ -342,9 +345,8 @@ class ViewerState:
         if len(self.picked) >= 2:
             raise ViewerInputError("two points are picked already: confirm, undo the last or cancel")
         picked = np.concatenate([self.picked, np.asarray(point, np.float32).reshape(1, 3)])
-        roles = self.kind.roles if self.kind is not None else ("first", "second")
         msg = (
-            f"click the {roles[1]} point on the cloud"
+            f"click the {self.role(1)} point {SURFACE_WORDS[pick_surface(self.kind, 1)]}"
             if len(picked) == 1
             else "confirm or cancel the two points"
         )
@@ -358,6 +360,46 @@ class ViewerState:
     def end_pick(self, message: str = "") -> ViewerState:
         """Leave picking mode (after confirm or cancel); the picked points are cleared."""
         return self.replace(picking=None, picked=np.zeros((0, 3), np.float32), message=message)
+
+
+PickSurface = Literal["object", "table", "either"]
+SURFACE_WORDS: dict[str, str] = {
+    "object": "on the object",
+    "table": "on the table",
+    "either": "on the object or the table",
+}
+
+
+def pick_surface(kind: PrimitiveKind | None, k: int) -> PickSurface:
+    """Where action point ``k`` of ``kind`` lies: what a gripper grasps (a pick, a fling's two points) on
+    the object; a place and a sweep's end on the table, where the object goes (the rope's target ring is
+    empty table); a sweep's start on the object where the click hits it, else on the table behind it."""
+    if kind is PrimitiveKind.PICK_PLACE:
+        return "object" if k == 0 else "table"
+    if kind is PrimitiveKind.SWEEP:
+        return "either" if k == 0 else "table"
+    return "object"
+
+
+def ray_table_point(
+    origin: Sequence[float] | np.ndarray,
+    direction: Sequence[float] | np.ndarray,
+    height: float = TABLE.hi[2],
+) -> np.ndarray | None:
+    """Where a click ray meets the table top (float32 (3,)), or None when it points away from the
+    table or lands beside it."""
+    o = np.asarray(origin, dtype=np.float64).reshape(3)
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    if not np.isfinite(d).all() or d[2] == 0 or not np.isfinite(o).all():
+        return None
+    t = (height - o[2]) / d[2]
+    if t <= 0:
+        return None
+    p = o + t * d
+    p[2] = height
+    if not (TABLE.lo[0] <= p[0] <= TABLE.hi[0] and TABLE.lo[1] <= p[1] <= TABLE.hi[1]):
+        return None
+    return p.astype(np.float32)
 
 
 def nearest_point_to_ray(

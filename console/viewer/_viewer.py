@@ -34,10 +34,13 @@ from console.viewer._events import (
 )
 from console.viewer._state import (
     METRIC_NAMES,
+    SURFACE_WORDS,
     PickPurpose,
     ViewerInputError,
     ViewerState,
     nearest_point_to_ray,
+    pick_surface,
+    ray_table_point,
 )
 from hardware.primitives import PrimitiveKind
 from hardware.tasks import TABLE
@@ -372,17 +375,26 @@ class Viewer:
         return self._operate(act)
 
     def click_ray(self, origin, direction) -> ViewerState:
-        """What a click on the scene does while picking: pick the cloud point nearest the ray."""
+        """What a click on the scene does while picking: the next point on its surface
+        (``pick_surface``): the cloud point nearest the ray, or where the ray meets the table."""
 
         def act(s: ViewerState) -> tuple[ViewerState, list[ViewerEvent]]:
             if s.picking is None:
                 return s, []
             if s.cloud is None:
                 raise ViewerInputError("there is no cloud to pick points on")
-            i = nearest_point_to_ray(s.cloud.points, origin, direction)
-            if i is None:
-                raise ViewerInputError("the click missed the cloud: click on a point of the object")
-            return s.add_pick(s.cloud.points[i]), []
+            k = min(len(s.picked), 1)
+            surface = pick_surface(s.kind, k)
+            point = None
+            if surface in ("object", "either"):
+                i = nearest_point_to_ray(s.cloud.points, origin, direction)
+                point = None if i is None else s.cloud.points[i]
+            if point is None and surface in ("table", "either"):
+                point = ray_table_point(origin, direction)
+            if point is None:
+                where = "cloud: click on a point of the object" if surface == "object" else "table: click on its top"
+                raise ViewerInputError(f"the click missed the {where} for the {s.role(k)}")
+            return s.add_pick(point), []
 
         return self._operate(act)
 
@@ -941,10 +953,10 @@ def _ranking_md(s: ViewerState) -> str:
 def _pick_md(s: ViewerState) -> str:
     if s.picking is None:
         return ""
-    roles = s.kind.roles if s.kind else ("first", "second")
-    lines = [f"**Picking {s.picking}**: click the cloud for {roles[0]}, then {roles[1]}."]
+    where = [f"the {s.role(k)} {SURFACE_WORDS[pick_surface(s.kind, k)]}" for k in (0, 1)]
+    lines = [f"**Picking {s.picking}**: click {where[0]}, then {where[1]}."]
     for i, p in enumerate(s.picked):
-        lines.append(f"{roles[i]} {_fmt_point(p)}")
+        lines.append(f"{s.role(i)} {_fmt_point(p)}")
     return "  \n".join(lines)
 
 

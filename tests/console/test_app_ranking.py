@@ -85,7 +85,7 @@ async def test_without_a0_better_no_a0_pairs_are_made_and_the_best_ranked_runs(r
 
 
 @pytest.mark.asyncio
-async def test_a0_is_picked_on_the_cloud_in_the_viewer_and_drawn_there(ranking, store):
+async def test_a0_is_picked_in_the_viewer_and_drawn_there(ranking, store):
     from console.viewer import Viewer, nearest_point_to_ray
 
     viewer = Viewer(port=0)
@@ -99,7 +99,8 @@ async def test_a0_is_picked_on_the_cloud_in_the_viewer_and_drawn_there(ranking, 
             pts = app.observed.cloud.points
             rays = [(p + np.array([0, 0, 0.5]), (0.0, 0.0, -1.0))  # straight down, as a click from above
                     for p in (pts[np.argmin(pts[:, 0])], pts[np.argmax(pts[:, 0])])]
-            top = [pts[nearest_point_to_ray(pts, *ray)] for ray in rays]  # the visible surface point
+            # The pick: the visible surface point under the click; the place: the table top under it.
+            top = [pts[nearest_point_to_ray(pts, *rays[0])], rays[1][0] * np.array([1.0, 1.0, 0.0])]
             for ray in rays:
                 await asyncio.to_thread(viewer.click_ray, *ray)
             await asyncio.to_thread(viewer.confirm_pick)

@@ -212,9 +212,11 @@ def test_override_picks_the_nearest_cloud_points_and_shows_them_before_confirmin
     viewer.click_ray(*_ray_at(a + np.array([0.002, 0.0, 0.0])))
     viewer.click_ray(*_ray_at(b))
     s = viewer.state
-    assert s.picked.shape == (2, 3) and np.linalg.norm(s.picked[1] - b) < 0.006  # within a point size
+    assert s.picked.shape == (2, 3)
     assert np.linalg.norm(s.picked[0] - a) < 0.03  # the visible surface point near the click
-    assert any(np.array_equal(s.picked[0], p) for p in pts)  # always a point of the cloud
+    assert any(np.array_equal(s.picked[0], p) for p in pts)  # the pick: always a point of the cloud
+    o, d = _ray_at(b)
+    np.testing.assert_allclose(s.picked[1], o + d * (-o[2] / d[2]), atol=1e-5)  # the place: on the table
     h = viewer.handles
     assert np.allclose(h.picks.batched_positions, s.picked) and h.pick_line is not None
     assert [lbl.text for lbl in h.pick_labels] == ["pick", "place"]
@@ -244,6 +246,63 @@ def test_a_click_off_the_cloud_and_an_override_off_the_table_are_refused(viewer,
     assert viewer.state.picking == "a0" and len(viewer.state.picked) == 2  # nothing changed
     viewer.cancel_pick()
     assert isinstance(got[-1], PickCancelled) and viewer.state.picking is None
+
+
+def _empty_table_spot(points: np.ndarray, clear: float = 0.06) -> np.ndarray:
+    """A spot of the rope's workspace at least ``clear`` from every cloud point (in xy)."""
+    grid = np.stack(np.meshgrid(np.linspace(-0.35, 0.35, 29), np.linspace(-0.35, 0.35, 29)), -1).reshape(-1, 2)
+    gap = np.linalg.norm(grid[:, None, :] - points[None, :, :2], axis=2).min(axis=1)
+    return np.array([*grid[np.argmax(gap)], 0.0]) if gap.max() >= clear else pytest.skip("no empty spot")
+
+
+def test_a_place_goes_on_the_empty_table_and_a_grasp_on_the_object(viewer, rope_state):
+    """Issue 17: the rope's place point could not be put on the empty target ring ("missed the cloud")."""
+    got = events_of(viewer)
+    pts = rope_state.cloud.points
+    spot = _empty_table_spot(pts)
+    above = lambda p: (np.asarray(p, float) + [0.0, 0.0, 0.5], (0.0, 0.0, -1.0))  # noqa: E731  a click from above
+    viewer.start_pick("override")
+    assert "on the object" in viewer.state.message and "pick on the object, then the place on the table" in (
+        viewer.panel.pick.content)
+    viewer.click_ray(*above(spot))  # the pick must be on the rope
+    assert isinstance(got[-1], Refused) and "missed the cloud" in got[-1].reason and "for the pick" in got[-1].reason
+    viewer.click_ray(*above(pts[0]))
+    assert "place point on the table" in viewer.state.message
+    viewer.click_ray(*above(spot))  # the place: the empty table
+    np.testing.assert_allclose(viewer.state.picked[1], spot, atol=1e-6)
+    viewer.confirm_pick()
+    assert isinstance(got[-1], PointsPicked) and got[-1].action is not None
+    np.testing.assert_allclose(got[-1].action.points[1], spot, atol=1e-6)
+    viewer.start_pick("a0")
+    viewer.click_ray(*above(pts[0]))
+    viewer.click_ray((0.0, 0.0, 0.5), (0.0, 1.0, 0.2))  # up and away: never meets the table
+    assert isinstance(got[-1], Refused) and "missed the table" in got[-1].reason
+
+
+def test_both_fling_grasps_and_a_sweep_start_lie_on_the_object(viewer, fling_state):
+    from console.viewer import pick_surface, ray_table_point
+    from hardware.primitives import PrimitiveKind
+    from hardware.tasks import GRANULAR
+
+    assert [pick_surface(PrimitiveKind.FLING, k) for k in (0, 1)] == ["object", "object"]
+    assert [pick_surface(PrimitiveKind.SWEEP, k) for k in (0, 1)] == ["either", "table"]
+    assert ray_table_point((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)) is None  # pointing up
+    assert ray_table_point((0.0, 0.0, 1.0), (1.0, 0.0, -0.5)) is None  # lands beside the table (x = 2 m)
+    got = events_of(viewer)
+    viewer.update(fling_state)
+    viewer.start_pick("override")
+    pts = fling_state.cloud.points
+    viewer.click_ray(pts[0] + [0.0, 0.0, 0.5], (0.0, 0.0, -1.0))
+    viewer.click_ray((0.45, 0.45, 0.5), (0.0, 0.0, -1.0))  # off the shirt: a grasp needs cloth
+    assert isinstance(got[-1], Refused) and "missed the cloud" in got[-1].reason and "for the right" in got[-1].reason
+    # A sweep starts where the click hits the pile, or on the table before it.
+    viewer.update(fling_state.replace(task=GRANULAR, candidates=np.zeros((0, 2, 3), np.float32), rewards=None))
+    viewer.start_pick("override")
+    viewer.click_ray(pts[0] + [0.0, 0.0, 0.5], (0.0, 0.0, -1.0))
+    assert any(np.array_equal(viewer.state.picked[0], p) for p in pts)
+    viewer.undo_pick()
+    viewer.click_ray((0.45, 0.45, 0.5), (0.0, 0.0, -1.0))
+    np.testing.assert_allclose(viewer.state.picked[0], (0.45, 0.45, 0.0), atol=1e-6)
 
 
 def test_side_panel_shows_task_step_mode_and_metric_history(viewer, rope_state):
