@@ -11,6 +11,7 @@ annotation with the table (its listeners run on viser's thread, so they hand eve
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -111,6 +112,7 @@ class ConsoleApp(App):
         self.a0: Action | None = None  # ranking mode: the operator's optimal action
         self.a0_better = False  # ranking mode: a0 judged better than every candidate
         self.safety: dict[int, SafetyRecord] = {}  # this proposal's checks, by candidate
+        self.checked_all: tuple[SafetyRecord, ...] = ()  # h's checks at this state, stored with its step
         self.sort_key = "index"
         self.busy: str | None = None  # "observing" / "checking" / "executing" while a worker runs
         self.auto_running = False
@@ -122,6 +124,7 @@ class ConsoleApp(App):
         self._review: ReviewScreen | None = None
         self._init_key: tuple[str, int] | None = None
         self._init_metrics: Any = None
+        self.reset_pending = False  # a trial ended: the next one starts after the cell's reset
 
     # -- layout --------------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
@@ -149,6 +152,10 @@ class ConsoleApp(App):
         with contextlib.suppress(ValueError):
             self.target = self.loop.store.latest_target(self.loop.task, self.object_name, load=False)
         self.log_line(f"session {self.loop.session_id}: {self.loop.task.name}, mode {self.mode}")
+        if self.viewer is not None:  # the URL stays on screen (status bar, title): the port may have moved
+            self.sub_title = f"viewer {self.viewer.url}"
+            note = self.viewer.port_note
+            self.log_line(f"viewer: {self.viewer.url}" + (f" (NOTE {note})" if note else ""))
         if self.mode == "autonomous":
             self.log_line("autonomous RAS: press g to confirm and start, escape to stop")
         self._update_status()
@@ -214,7 +221,7 @@ class ConsoleApp(App):
     def _update_status(self) -> None:
         loop = self.loop
         parts = [f"task {loop.task.name}", f"session {loop.session_id}",
-                 f"trial {loop.trial if loop.trial is not None else '-'}",
+                 f"trial {loop.trial if loop.trial is not None else '- (next after the reset: n)' if self.reset_pending and not self.busy else '-'}",
                  f"step {loop.step_index}/{loop.task.max_steps}", f"mode {self.mode}"]
         if self.mode == "autonomous":
             parts.append("RAS running" if self.auto_running else "RAS paused (g)")
@@ -231,6 +238,9 @@ class ConsoleApp(App):
             line2 = f"last: {self.last.decision.kind.value}"
         line3 = f"sort {self.sort_key}  |  target " + (
             f"{self.target.object} #{self.target.id} ({self.target.n_points} points)" if self.target else "none captured")
+        if self.viewer is not None:
+            note = self.viewer.port_note
+            line3 += f"  |  viewer {self.viewer.url}" + (f" ({note.split(':')[0]})" if note else "")
         if self.mode == "ranking" and self.proposal is not None:
             line3 += ("  |  ranking " + (",".join(map(str, self.ranking)) or "-") + "  a0 "
                       + ("set" if self.a0 is not None else "-") + (" (better than all)" if self.a0_better else ""))
@@ -268,17 +278,35 @@ class ConsoleApp(App):
         if self.busy:
             self.refuse(f"new step: busy ({self.busy})")
             return
-        self.busy = "observing"
+        self.busy = "resetting" if self.loop.trial is None and self.reset_pending else "observing"
         self.observed = self.proposal = None
         self._reset_judgement()
         self._update_status()
         self.run_worker(self._observe_work, thread=True, group="cell", exit_on_error=False)
 
+    def _open_trial(self) -> None:
+        """Open the trial that the next step belongs to (a worker's job). After an ended trial the cell
+        is reset first, so a new trial never starts on the last one's object; the very first trial
+        starts on the cell as it is."""
+        loop = self.loop
+        if not self.reset_pending:
+            loop.start_trial(seed=loop.seed if loop.trial_seed is None else loop.trial_seed,
+                             initial_metrics=self._last_metrics())
+            return
+        seed = loop.next_trial_seed()
+        loop.reset_trial(seed)
+        self.reset_pending = False
+        how = "the simulated cell re-drew its initial state" if loop.reset_cell is not None else "reset by the operator"
+        self.call_from_thread(self.log_line, f"trial {loop.trial} (seed {seed}): {how}")
+
     def _reset_judgement(self) -> None:
         self.ranking, self.aux, self.a0, self.a0_better, self.safety = [], [], None, False, {}
+        self.checked_all = ()
 
     def _observe_work(self) -> None:
         try:
+            if self.loop.trial is None:  # every observation belongs to an open trial: its step counts
+                self._open_trial()
             observed = self.loop.observe()
             seed = int(self.loop.seed * 100003 + self.loop.step_index + 1000 * (self.loop.trial or 0))
             proposal = self.loop.propose(observed.cloud, seed=seed)
@@ -490,7 +518,15 @@ class ConsoleApp(App):
         except ValueError as exc:
             self.refuse(f"override: {exc}")
             return
-        self.log_line("override: pick two points on the cloud in the viewer, then confirm")
+        self.log_line(f"override: {self._pick_hint()} in the viewer, then confirm")
+
+    def _pick_hint(self) -> str:
+        """Which surface each point goes on: grasps on the object, places and sweep ends on the table."""
+        from console.viewer._state import SURFACE_WORDS, pick_surface
+
+        kind = self.loop.task.primitive
+        return "click the " + ", then the ".join(f"{kind.roles[k]} {SURFACE_WORDS[pick_surface(kind, k)]}"
+                                                 for k in (0, 1))
 
     def override(self, action: Action) -> None:
         """Execute the operator's own action instead of a candidate (refused when invalid)."""
@@ -567,7 +603,7 @@ class ConsoleApp(App):
         self._refresh()
 
     def action_annotate_a0(self) -> None:
-        """Ranking mode: pick a0's two points on the cloud in the viewer (like an override)."""
+        """Ranking mode: pick a0's two points in the viewer (like an override)."""
         if not self._require_ready("a0"):
             return
         if self.mode != "ranking":
@@ -581,7 +617,7 @@ class ConsoleApp(App):
         except ValueError as exc:
             self.refuse(f"a0: {exc}")
             return
-        self.log_line("a0: pick its two points on the cloud in the viewer, then confirm")
+        self.log_line(f"a0: {self._pick_hint()} in the viewer, then confirm")
 
     def annotate_a0(self, action: Action) -> None:
         """Set the optimal action a0 of this state (ranking mode); an invalid one is refused."""
@@ -647,9 +683,9 @@ class ConsoleApp(App):
         try:
             for i, action in enumerate(proposal.candidates):
                 try:
-                    records.append(SafetyRecord.from_verdict(self.loop.check(action), candidate=i))
+                    records.append(SafetyRecord.from_verdict(self.loop.check(action), candidate=i, source="check_all"))
                 except ValueError as exc:  # off the table / wrong primitive
-                    records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=i))
+                    records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=i, source="check_all"))
         except Exception as exc:
             self.call_from_thread(self._work_failed, "check", exc)
             return
@@ -661,6 +697,7 @@ class ConsoleApp(App):
             return
         for rec in records:
             self.safety[rec.candidate] = rec
+        self.checked_all = tuple(records)  # the latest check of every candidate is what the step keeps
         bad = [r for r in records if not r.ok]
         self.log_line(f"safety check: {len(records) - len(bad)} passed, {len(bad)} failed")
         for r in bad:
@@ -754,7 +791,7 @@ class ConsoleApp(App):
         store.log_event(old_id, "mode_switched", {"to_mode": mode, "to_session": new.id}, trial=ended)
         store.log_event(new.id, "mode_switched", {"from_mode": old_mode, "from_session": old_id})
         loop.session_id = new.id
-        started = loop.start_trial(seed=loop.seed, initial_metrics=last) if ended is not None else None
+        started = loop.start_trial(seed=loop.trial_seed, initial_metrics=last) if ended is not None else None
         switch = ModeSwitch(old_mode, mode, old_id, new.id, ended, started)
         self.switches.append(switch)
         self.mode = mode
@@ -803,6 +840,7 @@ class ConsoleApp(App):
 
     # -- check + execute + record ----------------------------------------------------------------
     def _decide(self, choice: Choice) -> None:
+        choice = dataclasses.replace(choice, checks=self.checked_all)  # h's verdicts are kept with the step
         self.busy = "executing" if choice.action is not None else "recording"
         self._update_status()
         observed, proposal = self.observed, self.proposal
@@ -811,8 +849,8 @@ class ConsoleApp(App):
 
     def _finish_work(self, observed: Observed, proposal: Proposal, choice: Choice) -> None:
         try:
-            if self.loop.trial is None:  # the previous trial ended: the next one starts from here
-                self.loop.start_trial(seed=self.loop.seed, initial_metrics=self._last_metrics())
+            if self.loop.trial is None:  # not expected (the observation opened it); never record outside one
+                self._open_trial()
             out = self.loop.finish_step(observed, proposal, choice, timeout_s=self.timeout_s)
         except Exception as exc:
             self.call_from_thread(self._work_failed, "step", exc)
@@ -856,13 +894,15 @@ class ConsoleApp(App):
             self.loop.end_trial(ended)
             self.log_line(f"trial {self.loop.trial} ended: {ended}")
             self.loop.trial = None
+            self.reset_pending = True
             self.auto_running = False
         self._update_plot()
         if nothing_safe and ended is None:
             # Nothing moved: the same state and candidates stay, the refused ones greyed out.
             self.observed, self.proposal = observed, proposal
+            checked = {v.candidate: v for v in (*self.checked_all, *out.verdicts) if v.candidate is not None}
             self._reset_judgement()
-            self.safety = {v.candidate: v for v in out.verdicts if v.candidate is not None}
+            self.safety = checked  # every failure known at this state stays grey (all recorded already)
             self.log_line("the state is unchanged: choose another candidate, override (o), or observe again (n)")
             self._fill_table(keep=out.decision.candidate)  # stay on the refused one: its reason shows
             self._push_viewer()
@@ -870,8 +910,10 @@ class ConsoleApp(App):
             return
         self._fill_table()
         self._update_status()
-        if not out.stopped:
-            self.action_new_step()
+        if ended is not None and self.loop.reset_cell is None and not out.stopped:
+            self.log_line("reset the object on the table, then press n to start the next trial")
+        elif not out.stopped:
+            self.action_new_step()  # after an ended trial: the cell's reset, then the next trial's step 0
 
     async def action_quit(self) -> None:
         if self.busy == "executing":

@@ -92,6 +92,8 @@ class Choice:
     action: the action to execute (None for skip and done).
     stage1: a0 and auxiliary actions (guided mode); ranking: the stage-2 judgement (ranking mode).
     fallbacks: candidate indices to try in order if ``action`` fails the safety check (RAS).
+    checks: safety checks already made at this state while deciding (the console's check of every
+        candidate), recorded with the step ahead of the decision's own checks.
     """
 
     decision: Decision
@@ -99,11 +101,13 @@ class Choice:
     stage1: Stage1Annotation | None = None
     ranking: RankingAnnotation | None = None
     fallbacks: tuple[int, ...] = ()
+    checks: tuple[SafetyRecord, ...] = ()
 
 
 @dataclass(frozen=True)
 class StepOutcome:
-    """What one step did, as recorded."""
+    """What one step did, as recorded. verdicts: the decision's own checks (the record adds the
+    ``Choice.checks`` made before it)."""
 
     index: int
     decision: Decision
@@ -151,6 +155,8 @@ class CellLoop:
     the segmented cloud, which training reads, is always stored).
     halted: why the robot was last emergency-stopped (None: it was not); scripted front ends end
     their run on it, since going on after an emergency stop is a person's decision.
+    reset_cell: the reset phase between trials: re-draws the cell's seeded initial state and returns
+    its metrics (the simulated cell); None where a person resets the object (a real cell).
     """
 
     task: TaskSpec
@@ -167,7 +173,9 @@ class CellLoop:
     seed: int = 0
     metrics_fn: Callable[[PointCloud], Metrics] | None = None
     record_frames: bool = False
+    reset_cell: Callable[[int], Metrics | None] | None = None
     trial: int | None = None
+    trial_seed: int | None = None  # the seed the open (or last) trial was started with
     step_index: int = 0
     history: list[StepOutcome] = field(default_factory=list)
     halted: str | None = None
@@ -180,8 +188,17 @@ class CellLoop:
     # -- trial bookkeeping -------------------------------------------------------------------
     def start_trial(self, seed: int | None = None, initial_metrics: Metrics | None = None) -> int:
         info = self.store.start_trial(self.session_id, seed=seed, initial_metrics=initial_metrics)
-        self.trial, self.step_index, self.history = info.index, 0, []
+        self.trial, self.trial_seed, self.step_index, self.history = info.index, seed, 0, []
         return info.index
+
+    def next_trial_seed(self) -> int:
+        """The seed after the last trial's (trials count up from ``seed``, as in headless runs)."""
+        return (self.seed if self.trial_seed is None else self.trial_seed) + 1
+
+    def reset_trial(self, seed: int) -> int:
+        """Reset the cell to the initial state of ``seed`` (``reset_cell``) and open a trial on it."""
+        metrics = self.reset_cell(seed) if self.reset_cell is not None else None
+        return self.start_trial(seed=seed, initial_metrics=metrics)
 
     def end_trial(self, outcome: TrialOutcome | str) -> None:
         if self.trial is not None:
@@ -319,7 +336,7 @@ class CellLoop:
         step = StepRecord(
             trial=self.trial, index=self.step_index, observation=Observation(observed.cloud, frame),
             decision=decision, candidates=proposal.candidates, rewards=proposal.rewards, scorer=proposal.scorer,
-            stage1=choice.stage1, ranking=choice.ranking, safety=records,
+            stage1=choice.stage1, ranking=choice.ranking, safety=tuple(choice.checks) + tuple(records),
             execution=ExecutionRecord.from_result(execution) if execution is not None else None,
             metrics_after=metrics, timings=timings,
         )

@@ -34,10 +34,13 @@ from console.viewer._events import (
 )
 from console.viewer._state import (
     METRIC_NAMES,
+    SURFACE_WORDS,
     PickPurpose,
     ViewerInputError,
     ViewerState,
     nearest_point_to_ray,
+    pick_surface,
+    ray_table_point,
 )
 from hardware.primitives import PrimitiveKind
 from hardware.tasks import TABLE
@@ -157,6 +160,7 @@ class Viewer:
     ) -> None:
         warn_if_exposed(host)
         self._host = host
+        self.requested_port = int(port)
         self._quiet = quiet
         self._lock = threading.RLock()
         self._listeners: list[Callable[[ViewerEvent], None]] = []
@@ -197,6 +201,14 @@ class Viewer:
     def url(self) -> str:
         host = "127.0.0.1" if self._host in ("0.0.0.0", "::") else self._host
         return f"http://{host}:{self.get_port()}/"
+
+    @property
+    def port_note(self) -> str:
+        """"" on the requested port (or any, for port 0); else a sentence saying where the viewer went,
+        since a URL read elsewhere (the README, another console's) would show another cell."""
+        if self.requested_port in (0, self.get_port()):
+            return ""
+        return f"port {self.requested_port} was taken: the viewer is on port {self.get_port()}"
 
     def close(self) -> None:
         """Stop the server (idempotent)."""
@@ -363,17 +375,26 @@ class Viewer:
         return self._operate(act)
 
     def click_ray(self, origin, direction) -> ViewerState:
-        """What a click on the scene does while picking: pick the cloud point nearest the ray."""
+        """What a click on the scene does while picking: the next point on its surface
+        (``pick_surface``): the cloud point nearest the ray, or where the ray meets the table."""
 
         def act(s: ViewerState) -> tuple[ViewerState, list[ViewerEvent]]:
             if s.picking is None:
                 return s, []
             if s.cloud is None:
                 raise ViewerInputError("there is no cloud to pick points on")
-            i = nearest_point_to_ray(s.cloud.points, origin, direction)
-            if i is None:
-                raise ViewerInputError("the click missed the cloud: click on a point of the object")
-            return s.add_pick(s.cloud.points[i]), []
+            k = min(len(s.picked), 1)
+            surface = pick_surface(s.kind, k)
+            point = None
+            if surface in ("object", "either"):
+                i = nearest_point_to_ray(s.cloud.points, origin, direction)
+                point = None if i is None else s.cloud.points[i]
+            if point is None and surface in ("table", "either"):
+                point = ray_table_point(origin, direction)
+            if point is None:
+                where = "cloud: click on a point of the object" if surface == "object" else "table: click on its top"
+                raise ViewerInputError(f"the click missed the {where} for the {s.role(k)}")
+            return s.add_pick(point), []
 
         return self._operate(act)
 
@@ -932,10 +953,10 @@ def _ranking_md(s: ViewerState) -> str:
 def _pick_md(s: ViewerState) -> str:
     if s.picking is None:
         return ""
-    roles = s.kind.roles if s.kind else ("first", "second")
-    lines = [f"**Picking {s.picking}**: click the cloud for {roles[0]}, then {roles[1]}."]
+    where = [f"the {s.role(k)} {SURFACE_WORDS[pick_surface(s.kind, k)]}" for k in (0, 1)]
+    lines = [f"**Picking {s.picking}**: click {where[0]}, then {where[1]}."]
     for i, p in enumerate(s.picked):
-        lines.append(f"{roles[i]} {_fmt_point(p)}")
+        lines.append(f"{s.role(i)} {_fmt_point(p)}")
     return "  \n".join(lines)
 
 
