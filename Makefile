@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test test-full lint bench venv clean
 
 venv:
 	@bash scripts/bootstrap.sh
@@ -15,6 +15,11 @@ test:
 	@bash scripts/bootstrap.sh --test
 	@$(PY) -m ruff check --quiet .
 	@$(PY) -m pytest -q 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
+
+# make test plus the full-size versions of the count-sized heavy tests (the fuzz at 2010 actions).
+test-full:
+	@bash scripts/bootstrap.sh --test
+	@$(PY) -m pytest -q --full 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
 
 lint: venv
 	@$(PY) -m ruff check .

@@ -1,7 +1,40 @@
-"""Fixtures shared by every test package."""
+"""Fixtures and hooks shared by every test package."""
+
+import os
 
 import pytest
 import torch
+
+from tests.waiting import slowdown
+
+FULL_ENV = "DEFORMPAM_TEST_FULL"
+
+
+def pytest_addoption(parser):
+    parser.addoption("--full", action="store_true",
+                     help=f"also run the full-size versions of the count-sized heavy tests (or {FULL_ENV}=1)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "full: the full-size version of a count-sized heavy test (skipped unless "
+                            f"--full or {FULL_ENV}=1; 'make test-full' runs them)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip the full-size tests unless asked for, and scale every pytest-timeout by the slowdown factor
+    (tests/waiting.py): a timeout is a safety net against hangs, never a speed assertion."""
+    full = config.getoption("--full") or os.environ.get(FULL_ENV) == "1"
+    factor = slowdown()
+    default = config.getoption("timeout", None) or config.getini("timeout")
+    for item in items:
+        if item.get_closest_marker("full") and not full:
+            item.add_marker(pytest.mark.skip(reason=f"full-size version: run with --full or {FULL_ENV}=1"))
+        if factor == 1.0:
+            continue
+        mark = item.get_closest_marker("timeout")
+        base = (mark.args[0] if mark.args else mark.kwargs.get("timeout")) if mark else default
+        if base:
+            item.add_marker(pytest.mark.timeout(float(base) * factor), append=False)
 
 
 @pytest.fixture(scope="module")
