@@ -1,10 +1,13 @@
-"""Fuzz: 2000+ seeded random actions in and around every task's workspace. Every accepted
+"""Fuzz: seeded random actions in and around every task's workspace. Every accepted
 plan is re-checked densely and independently of the certification (``recheck``'s cheap
 path: samples no link is seen to move more than 2 cm between, every clearance measured at
 each, joint limits, velocities): zero unsafe accepts. Reports the share of reachable
 in-workspace actions accepted (reachable: not refused for reach, IK, joint limits or the
 arms' boxes; the rest are refused only for clearances or planning).
 
+Sized by counts, never by time: ``make test`` checks the first 200 actions per task (600 in all);
+the full 670 per task (2010) run with ``--full`` (``make test-full``) and give the figures in
+docs/BENCHMARKS.md. The timeout is a safety net against hangs, generous even on a loaded machine.
 Runs in two worker processes (one PyBullet world each) to use both cores.
 """
 
@@ -16,8 +19,10 @@ import multiprocessing as mp
 import time
 
 import numpy as np
+import pytest
 
-N_ACTIONS = 2010  # 670 per task
+PER_TASK = 200  # make test: the first 200 of each task's seeded actions
+FULL_PER_TASK = 670  # --full: 2010 actions in all, the benchmark's size
 UNREACHABLE = {"reach", "ik", "joint_limits", "workspace", "grasp_separation"}  # "the arms cannot get there"
 
 
@@ -87,9 +92,12 @@ def run_slice(args: tuple[str, int, int, int]) -> dict:
             "check_s": t_check, "recheck_s": t_recheck}
 
 
-def test_fuzz_zero_unsafe_accepts_and_most_reachable_actions_accepted(tmp_path):
+@pytest.mark.parametrize("per_task", [
+    pytest.param(PER_TASK, marks=pytest.mark.timeout(900)),  # ~15 s on a quiet machine: hangs only
+    pytest.param(FULL_PER_TASK, marks=[pytest.mark.full, pytest.mark.timeout(2400)]),
+])
+def test_fuzz_zero_unsafe_accepts_and_most_reachable_actions_accepted(tmp_path, per_task):
     tasks = ("granular", "rope", "tshirt")
-    per_task = N_ACTIONS // len(tasks)
     jobs = [(t, per_task, 1000 + i, part) for i, t in enumerate(tasks) for part in (0, 1)]
     t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(2) as pool:
@@ -114,7 +122,7 @@ def test_fuzz_zero_unsafe_accepts_and_most_reachable_actions_accepted(tmp_path):
                       "recheck_s": round(sum(r["recheck_s"] for r in rs), 1)}
     total = sum(v["actions"] for v in summary.values())
     print(json.dumps({"wall_s": round(wall, 1), "per_task": summary}, indent=1))
-    assert total >= 2000
+    assert total == per_task * len(tasks)  # every action was checked
     assert all_unsafe == [], all_unsafe[:5]
     for t, v in summary.items():
         assert v["accepted"] > 0.3 * v["in_workspace"], (t, v)
