@@ -5,6 +5,10 @@ and records steps as fast as it can, and kills it at a random moment: mostly mid
 while it is still opening the store. After every kill the store must open, every step the writer
 reported as committed must be there, every stored step must be complete and identical to what was
 recorded, and recording resumes at the next step.
+
+The moments follow the writer's progress, not the clock: a mid-recording round waits until the
+writer has reported k commits (k random), then kills it a random fraction of one of its own steps
+later, inside the step in flight. A slow machine thus tests the same thing, only more slowly.
 """
 
 from __future__ import annotations
@@ -23,11 +27,13 @@ from sessions import SQLiteSessionStore, StepKey
 from sessions.blobs import TEMP_MARK
 from tests.sessions.conftest import assert_same_step
 from tests.sessions.crash_writer import aux_for, expected_step
+from tests.waiting import deadline
 
 ROOT = Path(__file__).resolve().parents[2]
 WRITER = Path(__file__).with_name("crash_writer.py")
 PER_TRIAL = 6
 ROUNDS = 24
+COMMITS = (1, 4)  # a mid-recording round kills after k commits, k drawn from this range (inclusive)
 
 
 def _check_store(root: Path, sid: str, committed: set, revised: set, checked: set) -> int:
@@ -64,16 +70,17 @@ def _check_store(root: Path, sid: str, committed: set, revised: set, checked: se
         return len(keys)
 
 
-def _wait_for(path: Path, text: str, timeout: float = 20.0) -> None:
-    end = time.monotonic() + timeout
+def _wait_for(path: Path, prefix: str, count: int = 1) -> None:
+    """Wait until the writer's log has ``count`` lines starting with ``prefix`` (a hang fails)."""
+    end = time.monotonic() + deadline(120)
     while time.monotonic() < end:
-        if path.exists() and text in path.read_text():
+        if path.exists() and sum(ln.startswith(prefix) for ln in path.read_text().splitlines()) >= count:
             return
         time.sleep(0.002)
-    raise AssertionError(f"writer never logged {text!r}")
+    raise AssertionError(f"writer never logged {count} x {prefix!r}")
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(600)
 def test_sigkill_at_random_moments_loses_at_most_the_step_in_flight(tmp_path):
     rng = np.random.default_rng(2024)
     root = tmp_path / "store"
@@ -85,7 +92,7 @@ def test_sigkill_at_random_moments_loses_at_most_the_step_in_flight(tmp_path):
     committed: set = set()
     revised: set = set()
     checked: set = set()
-    counts, mid_write = [], 0
+    counts, mid_write, least = [], 0, 0
     try:
         assert zygote.stdout.readline().strip() == "zygote ready"
         for rnd in range(ROUNDS):
@@ -97,8 +104,12 @@ def test_sigkill_at_random_moments_loses_at_most_the_step_in_flight(tmp_path):
                 time.sleep(rng.uniform(0.0, 0.02))
             else:
                 _wait_for(log, "ready")
-                time.sleep(rng.uniform(0.0, 0.25))
+                t_ready, k = time.monotonic(), int(rng.integers(COMMITS[0], COMMITS[1] + 1))
+                _wait_for(log, "step ", k)
+                per_step = (time.monotonic() - t_ready) / k  # this writer's own pace, on this machine
+                time.sleep(rng.uniform(0.0, 1.0) * per_step)
                 mid_write += 1
+                least += k
             os.kill(pid, signal.SIGKILL)
             status = zygote.stdout.readline().split()
             assert status[0] == "exited" and os.WIFSIGNALED(int(status[1])), f"writer died on its own: {status}"
@@ -112,9 +123,9 @@ def test_sigkill_at_random_moments_loses_at_most_the_step_in_flight(tmp_path):
             counts.append(_check_store(root, sid, committed, revised, checked))
     finally:
         zygote.stdin.close()
-        zygote.wait(timeout=10)
-    assert mid_write >= 20
-    assert counts[-1] >= 30, f"the writers got too little done to test anything: {counts}"
+        zygote.wait(timeout=deadline(60))
+    assert mid_write >= 20 and least >= 40  # the seeded draws: enough commits for trials to end and restart
+    assert counts[-1] >= least, f"fewer steps stored than the writers reported: {counts}"
     # After the last kill, recording continues at the next step and crash leftovers are gone.
     with SQLiteSessionStore(root) as store:
         rp = store.resume(sid)
