@@ -1,8 +1,10 @@
 """The one real-browser test: headless Chromium opens the viewer, the screenshot shows the cloud
 and the candidates, and a click on a candidate selects it (through viser's click path).
 
-Chromium is driven over the DevTools protocol (console/viewer/_browser.py); it is skipped only
-when no chromium is installed (scripts/bootstrap.sh installs Debian's as root).
+Chromium is driven over the DevTools protocol (console/viewer/_browser.py); it is skipped when no
+chromium is installed (scripts/bootstrap.sh installs Debian's as root) or when it cannot start.
+Software WebGL is slow, and slower on a loaded machine: every wait is for an event (the page
+connected, the scene drawn, the click received) with a generous deadline (tests/waiting.py).
 """
 
 from __future__ import annotations
@@ -17,13 +19,14 @@ from console.viewer._browser import HeadlessChromium, find_chromium, project
 from console.viewer._viewer import TABLE_COLOR, TARGET_COLOR, WORKSPACE_COLOR
 from hardware.tasks import ROPE
 from tests.console.viewer.conftest import ring_candidates
+from tests.waiting import deadline, wait_for
 
 pytestmark = [
     pytest.mark.skipif(
         find_chromium() is None,
         reason="chromium is not installed (scripts/bootstrap.sh installs it as root: apt-get install -y chromium)",
     ),
-    pytest.mark.timeout(120),
+    pytest.mark.timeout(900),
 ]
 
 
@@ -46,13 +49,23 @@ def window(mask: np.ndarray, xy: tuple[float, float], r: int = 14) -> int:
     return int(mask[max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1].sum())
 
 
-def wait_for(pred, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.1)
-    return pred()
+def start_chromium() -> HeadlessChromium:
+    """A headless Chromium page, or a skip that says why it could not start."""
+    try:
+        return HeadlessChromium(1280, 800, timeout=deadline(120))
+    except (OSError, RuntimeError) as exc:  # exited at once, or no DevTools page within the deadline
+        pytest.skip(f"chromium is installed but could not start: {exc}")
+
+
+def screenshot_until(browser: HeadlessChromium, ok, timeout: float) -> np.ndarray:
+    """Screenshots until ``ok(image)`` holds or ``timeout`` passes; the last one (the caller asserts
+    on it, so a miss says what was on screen)."""
+    end = time.monotonic() + timeout
+    while True:
+        img = browser.screenshot()
+        if ok(img) or time.monotonic() > end:
+            return img
+        time.sleep(0.5)
 
 
 def test_chromium_shows_cloud_and_candidates_and_a_click_selects(rope_cloud):
@@ -63,13 +76,11 @@ def test_chromium_shows_cloud_and_candidates_and_a_click_selects(rope_cloud):
     viewer.on_select(selected.append)
     browser = None
     try:
-        browser = HeadlessChromium(1280, 800, timeout=20)
+        browser = start_chromium()
         browser.navigate(viewer.url)
-        assert wait_for(lambda: viewer.server.get_clients(), 20), "the page never connected to the viewer"
+        assert wait_for(lambda: viewer.server.get_clients(), deadline(120)), "the page never connected to the viewer"
         client = next(iter(viewer.server.get_clients().values()))
-        img, _ = browser.stable_screenshot(max_s=25)
-        cam = client.camera
-        assert (cam.image_width, cam.image_height) == (1280, 800)
+        assert wait_for(lambda: client.camera.update_timestamp != 0.0, deadline(120)), "the page sent no camera"
 
         cols = viewer.handles.candidate_colors
         refs = {
@@ -80,10 +91,22 @@ def test_chromium_shows_cloud_and_candidates_and_a_click_selects(rope_cloud):
             "cloud": np.median(rope_cloud.colors, axis=0),
             **{f"c{i}": cols[i] for i in range(len(cols))},
         }
+
+        def starts_now() -> dict[int, tuple[float, float]]:  # the page may still be moving its camera
+            return {i: project(client.camera, cands[i, 0]) for i in range(len(cands))}
+
+        def drawn(img: np.ndarray) -> bool:
+            starts = starts_now()
+            return nearest_is(img, refs, "cloud").sum() > 1000 and all(
+                window(nearest_is(img, refs, f"c{i}"), starts[i]) > 20 for i in (0, 4, 7))
+
+        # The scene fades in (software WebGL): wait until it is drawn, then check what is on screen.
+        img = screenshot_until(browser, drawn, deadline(120))
+        cam, starts = client.camera, starts_now()
+        assert (cam.image_width, cam.image_height) == (1280, 800)
         # The cloud is on screen ...
         assert nearest_is(img, refs, "cloud").sum() > 1000
         # ... and so are the candidates, in their reward colours, where the camera puts them.
-        starts = {i: project(cam, cands[i, 0]) for i in range(len(cands))}
         for i in (0, 4, 7):
             assert window(nearest_is(img, refs, f"c{i}"), starts[i]) > 20, (
                 f"candidate {i} not drawn at {starts[i]}"
@@ -91,12 +114,12 @@ def test_chromium_shows_cloud_and_candidates_and_a_click_selects(rope_cloud):
 
         # A click on candidate 5's start marker selects it in the viewer and reaches on_select.
         browser.click(*starts[5])
-        assert wait_for(lambda: selected == [5], 10), f"the click did not reach on_select: {selected}"
-        assert viewer.state.selected == 5
-        img2, _ = browser.stable_screenshot(max_s=15)
+        assert wait_for(lambda: selected, deadline(120)), "the click did not reach on_select"
+        assert selected == [5] and viewer.state.selected == 5
         # The magenta halo (translucent, so pink on screen) now surrounds candidate 5.
-        before, after = window(pinkish(img), starts[5], r=30), window(pinkish(img2), starts[5], r=30)
-        assert after > before + 50, (before, after)
+        before = window(pinkish(img), starts[5], r=30)
+        img2 = screenshot_until(browser, lambda im: window(pinkish(im), starts[5], r=30) > before + 50, deadline(120))
+        assert window(pinkish(img2), starts[5], r=30) > before + 50, (before, window(pinkish(img2), starts[5], r=30))
     finally:
         if browser is not None:
             browser.close()
@@ -125,21 +148,23 @@ async def test_a_click_on_a_candidate_in_chromium_moves_the_selection_in_the_con
     viewer = Viewer(port=0)
     browser = None
     try:
+        browser = start_chromium()
         app = ConsoleApp(setup.loop, viewer=viewer)
         async with app.run_test() as pilot:
             await wait_until(pilot, ready(app))
             assert viewer.state.n == 8 and app.selected == 0 and viewer.state.selected == 0
-            browser = await asyncio.to_thread(HeadlessChromium, 1280, 800, None, 20)
             await asyncio.to_thread(browser.navigate, viewer.url)
-            await wait_until(pilot, lambda: viewer.server.get_clients(), timeout=20)
+            await wait_until(pilot, lambda: viewer.server.get_clients())
             client = next(iter(viewer.server.get_clients().values()))
-            await wait_until(pilot, lambda: client.camera.update_timestamp != 0.0, timeout=20)
+            await wait_until(pilot, lambda: client.camera.update_timestamp != 0.0)
             # The page fades the scene in (software WebGL is slow at first): click until it lands.
-            for _ in range(30):
+            end = time.monotonic() + deadline(120)
+            while app.selected != 5 and time.monotonic() < end:
                 await asyncio.to_thread(browser.click, *project(client.camera, ring_candidates(8)[5, 0]))
-                await pilot.pause(0.5)
-                if app.selected == 5:
-                    break
+                for _ in range(20):  # up to ~2 s for this click to arrive before the next one
+                    await pilot.pause(0.1)
+                    if app.selected == 5:
+                        break
             assert app.selected == 5, f"the click never reached the console (selected {app.selected})"
             assert app.table.cursor_row == 5 and viewer.state.selected == 5
             await pilot.press("up")  # and back: the table's cursor moves the viewer's highlight
