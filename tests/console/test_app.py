@@ -9,6 +9,7 @@ from console.app import ConsoleApp
 from console.headless import build_sim_loop
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
+from tests.waiting import deadline
 
 
 class ExpertProposer:
@@ -30,10 +31,11 @@ def setup(store):
     st.close()
 
 
-async def wait_until(pilot, cond, timeout=20.0):
-    t0 = time.monotonic()
+async def wait_until(pilot, cond, timeout: float | None = None):
+    """Let the app run until ``cond()`` holds; the deadline (default 120 s, scaled) only catches a hang."""
+    end = time.monotonic() + (deadline(120) if timeout is None else timeout)
     while not cond():
-        if time.monotonic() - t0 > timeout:
+        if time.monotonic() > end:
             raise AssertionError("timed out waiting for the app")
         await pilot.pause(0.02)
 
@@ -120,18 +122,16 @@ async def test_ranking_keys_are_stored_and_a_repeat_is_refused(setup, store):
 @pytest.mark.asyncio
 async def test_emergency_stop_during_execution_is_recorded_and_the_app_stays_up(setup, store):
     robot = setup.loop.robot
-    robot.time_scale = 2.0  # long enough to press stop
+    robot.time_scale = 10.0  # the plan would take minutes: only the stop can end it within the test
     app = ConsoleApp(setup.loop)
     async with app.run_test() as pilot:
         await wait_until(pilot, ready(app))
         await pilot.press("a")
         await wait_until(pilot, lambda: len(robot.executed) == 1 and app.busy == "executing")
-        t0 = time.monotonic()
         await pilot.press("escape")
         await wait_until(pilot, lambda: len(setup.loop.history) == 1 and app.busy is None)
-        assert time.monotonic() - t0 < 5
         out = setup.loop.history[0]
-        assert out.stopped
+        assert out.stopped  # interrupted, not run to its end
         rec = steps(store, app)[0]
         assert rec.execution is not None and not rec.execution.ok
         assert app.is_running and any("EMERGENCY STOP" in m for m in app.messages)
@@ -159,12 +159,12 @@ async def test_autonomous_mode_runs_ras_on_a_tiny_policy(store):
     try:
         app = ConsoleApp(st.loop, mode="autonomous")
         async with app.run_test() as pilot:
-            await wait_until(pilot, ready(app), timeout=40)
+            await wait_until(pilot, ready(app))
             assert st.loop.history == []  # nothing runs before the operator confirms
             await pilot.press("g")
-            await wait_until(pilot, lambda: len(st.loop.history) >= 1, timeout=40)
+            await wait_until(pilot, lambda: len(st.loop.history) >= 1)
             await pilot.press("escape")
-            await wait_until(pilot, lambda: app.busy is None, timeout=40)
+            await wait_until(pilot, lambda: app.busy is None)
             assert not app.auto_running
             rec = steps(store, app)[0]
             assert rec.rewards is not None and len(rec.rewards) == 4

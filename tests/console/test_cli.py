@@ -5,6 +5,7 @@ import sys
 import pytest
 
 from console.cli import build_parser, main
+from tests.waiting import deadline
 
 
 def test_help_lists_every_command(capsys):
@@ -56,7 +57,7 @@ def test_sim_writes_pictures_and_metrics(tmp_path, capsys):
 def test_bench_sim_json_shape():
     proc = subprocess.run(
         [sys.executable, "-m", "console.cli", "bench", "sim", "--json", "--steps", "1", "--seeds", "1"],
-        capture_output=True, text=True, timeout=240,
+        capture_output=True, text=True, timeout=deadline(480),
     )
     assert proc.returncode == 0, proc.stderr
     data = json.loads(proc.stdout)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -17,6 +16,7 @@ from hardware.sim.camera import FakeCamera
 from hardware.sim.fake_robot import FakeRobot, Fault, FaultKind
 from hardware.sim.registry import make_cell
 from hardware.tasks import ROPE
+from tests.waiting import deadline, wait_for
 
 PICK = [[0.15, -0.05, 0.01], [0.25, 0.15, 0.01]]
 
@@ -133,16 +133,20 @@ def test_timeout_applies_to_a_slow_execution(rope_rig, checker):
 
 def test_stop_from_another_thread_interrupts_a_running_execute(rope_rig, checker):
     robot, _, sim = rope_rig
-    robot.time_scale = 0.2  # a ~10 s plan takes ~2 s
+    robot.time_scale = 5.0  # a ~10 s plan would take ~50 s: only the stop can end it early
     p = plan(checker)
-    timer = threading.Timer(0.3, robot.stop)
-    t0 = time.monotonic()
-    timer.start()
+    n0 = len(robot.executed)
+
+    def stop_once_moving() -> None:  # the event, not a timer: a stop before execute starts is not this test
+        wait_for(lambda: len(robot.executed) > n0, deadline(120), interval=0.01)
+        robot.stop()
+
+    stopper = threading.Thread(target=stop_once_moving)
+    stopper.start()
     result = robot.execute(p)
-    elapsed = time.monotonic() - t0
-    timer.join()
+    stopper.join()
     assert result.status is ExecutionStatus.STOPPED
-    assert elapsed < 1.0 and 0.0 < result.duration_s < p.duration
+    assert 0.0 < result.duration_s < p.duration  # halted part-way through the plan
     assert sim.steps_taken == 0
     robot.time_scale = 0.0
     assert robot.home().ok

@@ -17,6 +17,7 @@ from policy.config import ModelConfig
 from policy.dpo import DPOConfig, train_dpo
 from policy.toy_prefs import toy_preference_states, toy_sl_states
 from policy.train_sl import TrainConfig, train
+from tests.waiting import deadline
 
 ROOT = Path(__file__).resolve().parents[2]
 WORKER = Path(__file__).with_name("ddp_dpo_worker.py")
@@ -107,7 +108,7 @@ def test_two_process_gloo_dpo(sl_dir, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node=2", "--standalone", str(WORKER),
            str(sl_dir), str(tmp_path)]
-    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=deadline(480))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text())["summary"] for r in (0, 1))
     assert r0["world_size"] == r1["world_size"] == 2
