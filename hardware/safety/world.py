@@ -18,11 +18,11 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
 import pybullet_data
 
 from hardware.cell import ArmConfig, CellConfig, ToolConfig
 from hardware.errors import CellConfigError
+from hardware.safety._pybullet import pb
 from hardware.transforms import matrix_from_quat, quat_angle, quat_from_matrix
 
 BOARD = -100  # pseudo link index of the board, a separate body that follows the hand
