@@ -13,9 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from console import cmd_bench_learning, cmd_pipeline
-from hardware.sim.rollout import run_expert, time_primitives
-from hardware.tasks import TASKS, get_task
-from hardware.topdown import padded_metric, save_metric_bands
+from console.choices import TASKS
 
 
 def _bench(bsub: argparse._SubParsersAction, name: str, func, help: str, description: str,
@@ -192,6 +190,8 @@ def bench_perf(args: argparse.Namespace) -> int:
 
 
 def _summary(trials: list[list[dict[str, float]]], step: int) -> dict[str, dict[str, float]]:
+    from hardware.topdown import padded_metric
+
     out = {}
     for name in ("iou", "coverage", "emd"):
         col = padded_metric(trials, name)[:, step]
@@ -201,6 +201,10 @@ def _summary(trials: list[list[dict[str, float]]], step: int) -> dict[str, dict[
 
 
 def bench_expert(args: argparse.Namespace) -> int:
+    from hardware.sim.rollout import run_expert
+    from hardware.tasks import get_task
+    from hardware.topdown import padded_metric, save_metric_bands
+
     tasks = args.task or list(TASKS)
     console = Console(stderr=args.json)
     result: dict[str, dict] = {}
@@ -243,6 +247,8 @@ def bench_expert(args: argparse.Namespace) -> int:
 
 
 def bench_sim(args: argparse.Namespace) -> int:
+    from hardware.sim.rollout import time_primitives
+
     tasks = args.task or list(TASKS)
     result: dict[str, dict] = {}
     for name in tasks:

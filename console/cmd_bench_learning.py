@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from hardware.tasks import TASKS, get_task
+from console.choices import TASKS
 
 CEILING_DESCRIPTION = """\
 The data ceiling of stage 1. From --seeds held-out initial states (counting up from --first-seed,
@@ -68,6 +68,7 @@ def bench_ceiling(args: argparse.Namespace) -> int:
     from console.pipeline_report import mean_ci
     from hardware.sim.ceiling import RULES, run_rule
     from hardware.sim.registry import make_expert
+    from hardware.tasks import get_task
 
     rules = tuple(r.strip() for r in args.rules.split(",") if r.strip())
     bad = [r for r in rules if r not in RULES]

@@ -13,11 +13,10 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from hardware.tasks import TASKS, get_task
+from console.choices import TASKS
 
 DEFAULT_TASK = "tshirt"
 
@@ -50,6 +49,7 @@ def demo_method(task: str, n_candidates: int = 8):
 
 
 def run(args: argparse.Namespace) -> int:
+    from hardware.tasks import get_task
     from sessions import open_store
 
     task = get_task(args.task)
@@ -67,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _headless(args: argparse.Namespace, task, method, store) -> int:
+    import numpy as np
+
     from console.headless import run_headless
     from hardware.topdown import save_topdown
 

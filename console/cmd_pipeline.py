@@ -6,11 +6,15 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from console.pipeline import ALL_METHODS, PAPER_SIZES, Pipeline, PipelineConfig
+from console.choices import PIPELINE_METHODS, TASKS
+
+if TYPE_CHECKING:  # the pipeline (numpy, the store; the step loop in its stages) loads when it runs
+    from console.pipeline import PipelineConfig
 
 DESCRIPTION = """\
 The paper's experiment on the simulated cell, recorded as sessions in OUT/sessions:
@@ -31,13 +35,13 @@ continues after the last finished stage. --quick is a structural smoke run (a fe
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pipeline", help="the paper's experiment end to end: SL -> preferences -> DPO -> evaluation",
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", required=True, choices=sorted(PAPER_SIZES))
+    p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--scale", type=float, default=1.0, help="multiply the paper's dataset sizes (default 1)")
     p.add_argument("--quick", action="store_true", help="tiny sizes and model: checks the whole path in minutes")
     p.add_argument("--trials", type=int, default=None, help="evaluation trials per method (default 20)")
     p.add_argument("--sweep-trials", type=int, default=None, help="trials per N of the N sweep (default 10)")
     p.add_argument("--no-sweep", action="store_true", help="skip the final-coverage-against-N sweep")
-    p.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated methods to evaluate")
+    p.add_argument("--methods", default=",".join(PIPELINE_METHODS), help="comma-separated methods to evaluate")
     p.add_argument("--model", choices=["small", "default", "tiny"], default=None,
                    help="network preset (default: small on CPU, the paper-sized default on CUDA)")
     p.add_argument("--sl-epochs", type=int, default=None, help="SL epochs (default: the trainer's for the device)")
@@ -53,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> PipelineConfig:
+    from console.pipeline import PipelineConfig
+
     over = {k: v for k, v in (("trials", args.trials), ("sweep_trials", args.sweep_trials), ("model", args.model),
                               ("sl_epochs", args.sl_epochs), ("dpo_epochs", args.dpo_epochs),
                               ("reward_epochs", args.reward_epochs)) if v is not None}
@@ -64,6 +70,7 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from console.pipeline import Pipeline
     from console.pipeline_report import write_report
 
     cfg = config_from_args(args)

@@ -10,10 +10,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from console.headless import run_headless
-from hardware.tasks import TASKS, get_task
-from policy.methods import METHODS
-from sessions import ENV_VAR, open_store
+from console.choices import SESSIONS_ENV, TASKS
+from policy.method_specs import METHODS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per step (default 8)")
     p.add_argument("--k-aux", type=int, default=9, help="auxiliary actions annotated per state in guided mode")
     p.add_argument("--sessions", type=Path, default=None, metavar="DIR",
-                   help=f"sessions root (default: ${ENV_VAR}, else ./data/sessions)")
+                   help=f"sessions root (default: ${SESSIONS_ENV}, else ./data/sessions)")
     p.add_argument("--host", default="127.0.0.1",
                    help="viewer address (default 127.0.0.1; another address is warned about: viser has no authentication)")
     p.add_argument("--port", type=int, default=8080, help="viewer port (default 8080)")
@@ -82,7 +80,9 @@ def method_from_args(args: argparse.Namespace, task: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.headless import autonomous_choice, expert_choice, oracle_choice
+    from console.headless import autonomous_choice, expert_choice, oracle_choice, run_headless
+    from hardware.tasks import get_task
+    from sessions import open_store
 
     if not args.headless:
         from console.app_run import run_interactive

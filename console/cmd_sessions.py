@@ -7,24 +7,20 @@ import json
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.table import Table
 
-from sessions import (
-    ENV_VAR,
-    StoreNotFoundError,
-    default_root,
-    export_session,
-    import_session,
-    open_store,
-)
-from sessions.summary import SessionSummary, stats, summarize
+from console.choices import SESSIONS_ENV
+
+if TYPE_CHECKING:  # the store (numpy, SQLite) loads in the command that reads it, not for --help
+    from sessions.summary import SessionSummary
 
 
 def _add_root(p: argparse.ArgumentParser, default) -> None:
     p.add_argument("--sessions", dest="sessions_root", metavar="DIR", type=Path, default=default,
-                   help=f"sessions root (default: ${ENV_VAR}, else ./data/sessions)")
+                   help=f"sessions root (default: ${SESSIONS_ENV}, else ./data/sessions)")
 
 
 def _date(text: str) -> datetime:
@@ -92,6 +88,9 @@ def _m(d: dict | None, name: str, scale: float = 1.0) -> str:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
+    from sessions import StoreNotFoundError, default_root, open_store
+    from sessions.summary import summarize
+
     root = default_root(args.sessions_root)
     try:
         store = open_store(root, create=False)
@@ -167,6 +166,9 @@ def _print_summary(console: Console, s: SessionSummary) -> None:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
+    from sessions import open_store
+    from sessions.summary import summarize
+
     with open_store(args.sessions_root, create=False) as store:
         sid = store.resolve_session_id(args.id)
         s = summarize(store, sid, check_blobs=args.check_blobs)
@@ -195,6 +197,9 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
+    from sessions import StoreNotFoundError, default_root, open_store
+    from sessions.summary import stats
+
     root = default_root(args.sessions_root)
     try:
         store = open_store(root, create=False)
@@ -226,6 +231,8 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    from sessions import export_session, open_store
+
     with open_store(args.sessions_root, create=False) as store:
         rep = export_session(store, store.resolve_session_id(args.id), args.dir)
     if args.json:
@@ -238,6 +245,8 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
+    from sessions import import_session, open_store
+
     with open_store(args.sessions_root) as store:
         rep = import_session(store, args.dir)
     if args.json:

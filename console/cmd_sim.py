@@ -5,13 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from hardware.sim.rollout import Rollout, run_expert
-from hardware.tasks import TASKS, get_task
+from console.choices import TASKS
+
+if TYPE_CHECKING:  # the simulator and metrics (torch, POT) load when a trial runs, not for --help
+    from hardware.sim.rollout import Rollout
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +49,9 @@ def metrics_table(ro: Rollout, title: str) -> Table:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hardware.sim.rollout import run_expert
+    from hardware.tasks import get_task
+
     task = get_task(args.task)
     steps = task.max_steps if args.steps is None else args.steps
     if steps < 0:

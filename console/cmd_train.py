@@ -8,12 +8,14 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 
-from hardware.tasks import TASKS, get_task
-from policy.config import PRESETS, ModelConfig
-from sessions import ENV_VAR, Selection, build_preference_dataset, build_sl_dataset, open_store
+from console.choices import PRESETS, SESSIONS_ENV, TASKS
+
+if TYPE_CHECKING:  # the store and the trainers load when a stage runs, not for --help
+    from sessions import Selection
 
 #: CLI names of the DPO loss forms: the method's −log σ(m) and the paper code's −σ(m) (``DPOConfig.loss``).
 LOSS_CHOICES = {"logsigmoid": "logsigmoid", "method": "logsigmoid", "sigmoid": "sigmoid", "paper": "sigmoid"}
@@ -41,7 +43,7 @@ trains from the start and replaces OUT. Defaults are RewardConfig's (docs/ARCHIT
 def _add_selection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, choices=sorted(TASKS), help="the task whose states to train on")
     p.add_argument("--data", type=Path, default=None, metavar="DIR",
-                   help=f"sessions root to read (default: ${ENV_VAR}, else ./data/sessions)")
+                   help=f"sessions root to read (default: ${SESSIONS_ENV}, else ./data/sessions)")
     p.add_argument("--session", action="append", metavar="ID", help="only these sessions (repeatable; prefixes ok)")
     p.add_argument("--operator", default=None, help="only sessions of this operator")
 
@@ -117,6 +119,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _selection(args: argparse.Namespace) -> tuple[object, Selection]:
+    from sessions import Selection, open_store
+
     store = open_store(args.data, create=False)
     sessions = tuple(store.resolve_session_id(s) for s in args.session) if args.session else None
     return store, Selection(task=args.task, sessions=sessions, operator=args.operator)
@@ -143,7 +147,10 @@ def fidelity_hook(states, every: int, n: int = 32):
 
 
 def train_sl(args: argparse.Namespace) -> int:
+    from hardware.tasks import get_task
+    from policy.config import ModelConfig
     from policy.train_sl import TrainConfig, train
+    from sessions import build_sl_dataset
 
     console = Console(stderr=args.json)
     store, sel = _selection(args)
@@ -178,6 +185,8 @@ def _check_sl(path: Path, task: str) -> None:
 
 def _preference_data(args: argparse.Namespace, console: Console):
     """The selected ranked states, with every skipped state named; a clear error when there are none."""
+    from sessions import build_preference_dataset
+
     _check_sl(args.sl, args.task)
     store, sel = _selection(args)
     data = build_preference_dataset(store, sel)
