@@ -81,6 +81,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                  "planning (check_planned_ms), and to segment one FakeCamera frame (segment_ms).")
     saf.add_argument("--repeats", type=int, default=10, help="samples per figure (default 10)")
     saf.add_argument("--seed", type=int, default=0, help="seed of the sampled actions and frames")
+    cli = _bench(bsub, "cli", bench_cli, "how fast 'deformpam --help' and every 'COMMAND --help' answer",
+                 "Median wall seconds of --help for the top level and each command, each in a fresh interpreter "
+                 "(interleaved; 'python -c pass' as the floor), with the load average before and after. "
+                 "Target: <= 0.5 s on a quiet machine.")
+    cli.add_argument("--repeats", type=int, default=20, help="runs of each command (default 20)")
     perf = _bench(bsub, "perf", bench_perf, "the performance summary: every bench's figure and the decision latency",
                   PERF_DESCRIPTION, raw=True)
     perf.add_argument("--task", default="rope", choices=sorted(TASKS), help="task of the cell, data and models (default rope)")
@@ -103,6 +108,23 @@ def bench_safety(args: argparse.Namespace) -> int:
     from hardware.bench import bench_safety as run_bench
 
     _print_figures("safety benchmark (medians)", run_bench(repeats=args.repeats, seed=args.seed), args.json)
+    return 0
+
+
+def bench_cli(args: argparse.Namespace) -> int:
+    from console.bench_cli import bench_help
+
+    result = bench_help(repeats=args.repeats)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    t = Table(title=f"--help wall time, {args.repeats} fresh interpreters each (load {result['load_before'][0]:.2f} "
+                    f"before, {result['load_after'][0]:.2f} after; target <= {result['target_s']} s quiet)")
+    for c in ("command", "median s", "p90 s", "max s"):
+        t.add_column(c, justify="left" if c == "command" else "right")
+    for label, f in result["commands"].items():
+        t.add_row(label, f"{f['median_s']:.3f}", f"{f['p90_s']:.3f}", f"{f['max_s']:.3f}")
+    Console().print(t)
     return 0
 
 

@@ -96,3 +96,13 @@ def test_the_cli_choices_match_the_packages_tables():
            "env": choices.SESSIONS_ENV}
     assert cli == {"tasks": tuple(TASKS), "presets": PRESETS, "methods": ALL_METHODS, "env": ENV_VAR}
 
+
+def test_bench_cli_reports_a_median_per_command_and_the_load():
+    from console.bench_cli import bench_help
+
+    out = bench_help(repeats=2, commands=["run"])
+    assert set(out["commands"]) == {"python -c pass", "deformpam --help", "deformpam run --help"}
+    assert all(f["n"] == 2 and 0 < f["median_s"] <= f["max_s"] for f in out["commands"].values())
+    assert out["worst_help_median_s"] == max(out["commands"][k]["median_s"] for k in
+                                             ("deformpam --help", "deformpam run --help"))
+    assert len(out["load_before"]) == len(out["load_after"]) == 3

@@ -89,7 +89,7 @@ def test_perf_dpo_needs_its_sl_model(capsys, tmp_path):
     assert "--dpo needs --policy" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("bench", ["sim", "expert", "policy", "safety", "perf"])
+@pytest.mark.parametrize("bench", ["sim", "expert", "policy", "safety", "perf", "cli"])
 def test_every_bench_has_help_and_json(bench, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["bench", bench, "--help"])
