@@ -13,13 +13,15 @@ import argparse
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from hardware.tasks import TASKS, get_task
+from console.choices import TASKS
+
+if TYPE_CHECKING:
+    import numpy as np
 
 DEFAULT_TASK = "tshirt"
 
@@ -52,6 +54,7 @@ def demo_method(task: str, n_candidates: int = 8):
 
 
 def run(args: argparse.Namespace) -> int:
+    from hardware.tasks import get_task
     from sessions import open_store
 
     task = get_task(args.task)
@@ -69,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _headless(args: argparse.Namespace, task, method, store) -> int:
+    import numpy as np
+
     from console.headless import run_headless
     from hardware.topdown import save_topdown
 
