@@ -28,6 +28,7 @@ from sessions.errors import (
     InvalidRecordError,
     MissingBlobError,
     SchemaVersionError,
+    SessionBusyError,
     SessionStoreError,
     StoreCorruptError,
     StoreLocationError,
@@ -35,6 +36,7 @@ from sessions.errors import (
     StoreReadOnlyError,
     UnknownSessionError,
 )
+from sessions.integrity import BlobProblem, IntegrityReport, Interruption, OpenTrial, RepairReport
 from sessions.portable import ExportReport, ImportReport, export_session, import_session
 from sessions.records import (
     AnnotationKind,
@@ -70,7 +72,8 @@ from sessions.store import (
 
 __all__ = [
     "DEFAULT_ROOT", "ENV_VAR", "SCHEMA_VERSION",
-    "AnnotationKind", "AnnotationRevision", "BlobError", "CorruptBlobError", "CorruptRecordError", "Decision",
+    "AnnotationKind", "AnnotationRevision", "BlobError", "BlobProblem", "IntegrityReport", "Interruption", "OpenTrial",
+    "RepairReport", "SessionBusyError", "CorruptBlobError", "CorruptRecordError", "Decision",
     "DecisionKind", "DuplicateError", "Event", "ExecutionRecord", "ExportFormatError", "ExportReport", "ImportReport",
     "InvalidRecordError", "MissingBlobError", "Observation", "PreferenceDataset", "PreferenceState", "ResumePoint",
     "SafetyRecord", "SchemaVersionError", "Selection", "SessionInfo", "SessionMode", "SessionStore", "SessionStoreError",

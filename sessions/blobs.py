@@ -83,7 +83,7 @@ def read_blob(path: Path, expected_sha256: str | None, key=None) -> dict[str, np
         raise CorruptBlobError(f"{where}observation blob is not a readable .npz ({exc}): {path}", key, path) from None
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -93,22 +93,35 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def is_temp_name(name: str) -> bool:
+    """A name ``atomic_write`` gives a file before renaming it (never a committed row's blob)."""
+    return name.startswith(".") and TEMP_MARK in name
+
+
+def temp_pid(name: str) -> int:
+    """The pid of the process that wrote a temporary file (-1 if the name does not say)."""
+    try:
+        return int(name.split(TEMP_MARK, 1)[1].split("-", 1)[0])
+    except (IndexError, ValueError):
+        return -1
+
+
+def stale_temp(path: Path, max_age_s: float = 3600.0) -> bool:
+    """A temporary file whose writer is gone (its pid dead, or the file old enough that the pid was reused)."""
+    pid = temp_pid(path.name)
+    return pid <= 0 or not pid_alive(pid) or time.time() - path.stat().st_mtime > max_age_s
+
+
 def sweep_temp_files(folder: Path, max_age_s: float = 3600.0) -> int:
     """Remove temporary files a crashed writer left behind (its process gone, or old). Returns how many."""
     removed = 0
     if not folder.is_dir():
         return 0
-    now = time.time()
     for p in folder.iterdir():
-        if TEMP_MARK not in p.name or not p.name.startswith("."):
+        if not is_temp_name(p.name):
             continue
         try:
-            pid = int(p.name.split(TEMP_MARK, 1)[1].split("-", 1)[0])
-        except ValueError:
-            pid = -1
-        try:
-            stale = pid <= 0 or not _pid_alive(pid) or now - p.stat().st_mtime > max_age_s
-            if stale:
+            if stale_temp(p, max_age_s):
                 p.unlink()
                 removed += 1
         except FileNotFoundError:

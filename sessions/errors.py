@@ -25,6 +25,10 @@ class StoreReadOnlyError(SessionStoreError):
     needs a writable store; a read-only one can still be listed, shown and exported."""
 
 
+class SessionBusyError(SessionStoreError):
+    """Another live process is recording this session (it holds the session's writer lock)."""
+
+
 class StoreCorruptError(SessionStoreError):
     """The database file is not a readable deformpam session store."""
 

@@ -58,6 +58,7 @@ class TrialOutcome(StrEnum):
     DONE = "done"
     STOPPED = "stopped"
     FAILED = "failed"
+    INTERRUPTED = "interrupted"  # its writer died with the trial open; marked at the store's next open
 
 
 class AnnotationKind(StrEnum):

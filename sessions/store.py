@@ -5,11 +5,13 @@ Layout under the root (default ``./data/sessions``, or ``$DEFORMPAM_SESSIONS``):
     sessions.db                         SQLite, WAL, foreign keys on: every record but the observations
     blobs/<session>/tTTTT-sSSSS.npz     one observation per step (cloud, optionally the RGB-D frame)
     targets/<task>/<object>/<stamp>.npz one captured target cloud per row of the ``targets`` table
+    locks/<session>.lock                held (flock) by the session's writer while it records
 
 Crash safety: a step's blob is written to a temporary name, fsynced and renamed before the
 step's transaction commits (``synchronous=FULL``), so a killed process loses at most the step
-in flight and ``resume`` says where to continue. One writer per session at a time; any number
-of readers (WAL).
+in flight and ``resume`` says where to continue. One writer per session at a time (its lock);
+any number of readers (WAL). A writable open marks the open trials of writers that died
+``interrupted`` (see ``sessions.integrity``); ``check`` / ``repair`` do the full scan.
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ from typing import Protocol, runtime_checkable
 from hardware.annotation import RankingAnnotation
 from hardware.cloud import PointCloud
 from hardware.primitives import Action, PrimitiveKind, PrimitiveParams
-from sessions import codec
-from sessions.blobs import atomic_write, ensure_dir, read_blob, sweep_temp_files
+from sessions import codec, locks
+from sessions.blobs import atomic_write, ensure_dir, is_temp_name, read_blob, stale_temp, sweep_temp_files
 from sessions.errors import (
     BlobError,
     CorruptBlobError,
@@ -46,6 +48,7 @@ from sessions.errors import (
     StoreReadOnlyError,
     UnknownSessionError,
 )
+from sessions.integrity import IntegrityReport, Interruption, RepairReport, full_check, list_files, referenced
 from sessions.records import (
     AnnotationKind,
     AnnotationRevision,
@@ -274,7 +277,15 @@ class SQLiteSessionStore:
             self._require_writable()
         self._lock = threading.RLock()
         self._sessions: dict[str, SessionInfo] = {}
+        self._claims: dict[str, locks.SessionLock] = {}  # sessions this store is the writer of
         self._conn = self._open()
+        self.interrupted: tuple[Interruption, ...] = ()  # dead writers' trials this open marked interrupted
+        if not read_only:
+            try:
+                self.interrupted = self._recover()
+            except BaseException:
+                self._conn.close()
+                raise
 
     # --- opening, schema ---------------------------------------------------------------------
 
@@ -419,8 +430,15 @@ class SQLiteSessionStore:
         return int(self._query_one("SELECT value FROM meta WHERE key = 'schema_version'")[0])
 
     def close(self) -> None:
+        """Close the database and let go of the sessions this store writes: a clean release, so a
+        trial left open here stays open for ``resume`` (a writer that dies instead is interrupted)."""
         with self._lock:
-            self._conn.close()
+            try:
+                for lock in self._claims.values():
+                    lock.release(clean=True)
+                self._claims.clear()
+            finally:
+                self._conn.close()
 
     def __enter__(self) -> SQLiteSessionStore:
         return self
@@ -606,6 +624,7 @@ class SQLiteSessionStore:
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
             raise InvalidRecordError(f"trial seed must be an integer, got {seed!r}")
         started = time.time() if started is None else float(started)
+        self._claim(session_id)
         with self._tx() as c:
             last = c.execute("SELECT idx, ended FROM trials WHERE session_id = ? ORDER BY idx DESC LIMIT 1",
                              (session_id,)).fetchone()
@@ -626,6 +645,8 @@ class SQLiteSessionStore:
         except ValueError:
             raise InvalidRecordError(f"outcome must be one of {[o.value for o in TrialOutcome]}, got {outcome!r}") from None
         ended = time.time() if ended is None else float(ended)
+        self.get_session(session_id)
+        self._claim(session_id)
         with self._tx() as c:
             row = self._trial_row(c, session_id, trial)
             if row is None:
@@ -636,6 +657,7 @@ class SQLiteSessionStore:
                       (ended, outcome.value, session_id, trial))
             self._event(c, session_id, ended, "trial_ended", {"outcome": outcome.value}, trial=trial)
             row = self._trial_row(c, session_id, trial)
+        self._release(session_id)  # no open trial left to protect; the next start_trial claims again
         return self._trial_from_row(session_id, row)
 
     def trials(self, session_id) -> list[TrialInfo]:
@@ -679,6 +701,7 @@ class SQLiteSessionStore:
         fields["created"] = created
         rel = self._blob_rel(session_id, step.trial, step.index)
         key = StepKey(session_id, step.trial, step.index)
+        self._claim(session_id)
         with self._tx() as c:
             row = self._trial_row(c, session_id, step.trial)
             if row is None:
@@ -824,6 +847,111 @@ class SQLiteSessionStore:
             pass
         return problems
 
+    # --- writers, crash leftovers, integrity ------------------------------------------------------
+
+    def _claim(self, session_id: str) -> None:
+        """Become the session's writer (its lock) before writing a trial or step; a live other writer
+        is refused with ``SessionBusyError``."""
+        with self._lock:
+            if session_id not in self._claims:
+                self._claims[session_id] = locks.claim(self.root, session_id)
+
+    def _release(self, session_id: str) -> None:
+        with self._lock:
+            lock = self._claims.pop(session_id, None)
+            if lock is not None:
+                lock.release(clean=True)
+
+    def _recover(self) -> tuple[Interruption, ...]:
+        """The cheap check of every writable open: an open trial whose session lock is free, and that
+        its writer did not release cleanly, belongs to a writer that died; mark it ``interrupted``.
+        Reads no blob and lists only those sessions' folders. A live writer's trial is never touched."""
+        out = []
+        for sid, idx in self._query("SELECT session_id, idx FROM trials WHERE ended IS NULL ORDER BY session_id, idx"):
+            if sid in self._claims:
+                continue
+            lock = locks.try_lock(self.root, sid)
+            if lock is None:
+                continue  # a live process holds it: its trial is being recorded
+            try:
+                if lock.previous is not None and lock.previous.state == locks.RELEASED:
+                    continue  # left open at a clean close: resumable
+                done = self._interrupt(sid, int(idx), lock.previous)
+            finally:
+                lock.release(clean=False)  # keep what the file says about the dead writer
+            if done is not None:
+                out.append(done)
+        return tuple(out)
+
+    def _interrupt(self, sid: str, trial: int, writer) -> Interruption | None:
+        """End a dead writer's trial as ``interrupted`` (with events), removing its temporary files and
+        the blob of the step it did not commit, once this transaction has shown no row refers to them."""
+        t = _now()
+        removed: list[str] = []
+        with self._tx() as c:
+            row = self._trial_row(c, sid, trial)
+            if row is None or row[3] is not None:
+                return None  # another open recovered it first
+            n = c.execute("SELECT COUNT(*) FROM steps WHERE session_id = ? AND trial = ?", (sid, trial)).fetchone()[0]
+            folder = self._blob_dir(sid)
+            candidates = [p for p in folder.iterdir() if is_temp_name(p.name)] if folder.is_dir() else []
+            candidates.append(self.root / self._blob_rel(sid, trial, n))
+            for p in candidates:
+                rel = p.relative_to(self.root).as_posix()
+                try:
+                    if c.execute("SELECT 1 FROM steps WHERE session_id = ? AND blob = ?", (sid, rel)).fetchone() or (
+                            is_temp_name(p.name) and not stale_temp(p)):
+                        continue
+                    p.unlink()
+                except FileNotFoundError:
+                    continue
+                removed.append(rel)
+            c.execute("UPDATE trials SET ended = ?, outcome = ? WHERE session_id = ? AND idx = ?",
+                      (t, TrialOutcome.INTERRUPTED.value, sid, trial))
+            self._event(c, sid, t, "trial_ended", {"outcome": TrialOutcome.INTERRUPTED.value}, trial=trial)
+            self._event(c, sid, t, "trial_interrupted",
+                        {"steps": n, "writer": None if writer is None else writer.to_json(), "removed": removed},
+                        trial=trial)
+        return Interruption(sid, trial, int(n), writer, tuple(removed))
+
+    def check(self) -> IntegrityReport:
+        """The full check: SQLite's integrity_check, every blob against its sha256, orphan blobs,
+        temporary files, open trials and whether their writers live. Reads only: works read-only."""
+        with self._lock:
+            return full_check(self._conn, self.root)
+
+    def repair(self) -> RepairReport:
+        """Mark dead writers' trials interrupted, then remove orphan blobs and temporary files: each
+        only after the write transaction (which no step is between its blob and its commit) has shown
+        that no committed row refers to it. Missing or damaged blobs cannot be repaired (see ``check``)."""
+        interrupted = self.interrupted + self._recover()
+        blobs, temps = list_files(self.root)
+        removed: list[str] = []
+        kept: list[str] = []
+        with self._tx() as c:
+            refs = referenced(c)
+            sessions = {r[0] for r in c.execute("SELECT id FROM sessions")}
+            for rel in blobs + temps:
+                if rel in refs:
+                    continue  # committed since the listing
+                p = self.root / rel
+                try:
+                    if is_temp_name(p.name) and not stale_temp(p):
+                        kept.append(rel)  # its process lives: it may still be writing it
+                        continue
+                    p.unlink()
+                except FileNotFoundError:
+                    continue
+                removed.append(rel)
+            by_session: dict[str, list[str]] = {}
+            for rel in removed:
+                parts = rel.split("/")
+                if parts[0] == "blobs" and parts[1] in sessions:
+                    by_session.setdefault(parts[1], []).append(rel)
+            for sid, files in by_session.items():
+                self._event(c, sid, _now(), "store_repaired", {"removed": files})
+        return RepairReport(interrupted, tuple(removed), tuple(kept), self.check())
+
     # --- annotations ----------------------------------------------------------------------------
 
     @staticmethod
@@ -929,8 +1057,9 @@ class SQLiteSessionStore:
     def save_target(self, task, object_name, cloud, note="", *, session_id=None, created=None) -> TargetInfo:
         """Record ``cloud`` as the newest target of ``object_name`` in ``task`` (earlier ones are kept).
 
-        The blob is written (temporary name, fsync, rename) before the row commits, so a crash leaves
-        at most an unreferenced file. With ``session_id`` the capture is also logged in that session."""
+        The blob is written (temporary name, fsync, rename) inside the row's transaction, before it
+        commits, so a crash leaves at most an unreferenced file and a repair (which holds the write
+        lock) never sees it without its row. With ``session_id`` the capture is also logged there."""
         from hardware.tasks import TaskSpec
 
         task_name = task.name if isinstance(task, TaskSpec) else str(task)
@@ -951,9 +1080,9 @@ class SQLiteSessionStore:
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(created))
         rel = f"targets/{task_name}/{object_name}/{stamp}-{secrets.token_hex(4)}.npz"
         path = self.root / rel
-        ensure_dir(path.parent)
-        atomic_write(path, data)
         with self._tx() as c:
+            ensure_dir(path.parent)
+            atomic_write(path, data)
             cur = c.execute(
                 "INSERT INTO targets (task, object, created, note, session_id, blob, blob_sha256, n_points) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",

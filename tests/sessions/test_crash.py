@@ -41,8 +41,8 @@ def _check_store(root: Path, sid: str, committed: set, revised: set, checked: se
         for t in trials:
             idx = [i for (tt, i) in keys if tt == t.index]
             assert idx == list(range(len(idx)))
-            if not t.is_open:
-                assert len(idx) == PER_TRIAL
+            if not t.is_open:  # ended by its writer, or interrupted: the kill left it open (issue 13)
+                assert len(idx) == PER_TRIAL or t.outcome == "interrupted"
         assert committed <= set(keys), f"committed steps lost: {sorted(committed - set(keys))}"
         for t, i in keys:
             key = StepKey(sid, t, i)
