@@ -1,4 +1,4 @@
-"""``deformpam sessions``: browse, summarise, export and import recorded sessions."""
+"""``deformpam sessions``: browse, summarise, export, import and check recorded sessions."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def _date(text: str) -> datetime:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sessions",
-        help="list, show, summarise, export and import recorded sessions",
+        help="list, show, summarise, export, import and check recorded sessions",
         description=(
             "Recorded sessions: every observation, candidate, decision, annotation, safety verdict and "
             "result of the cell, in a SQLite store with one .npz file per observation."
@@ -76,7 +76,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("dir", metavar="DIR", type=Path)
     s.add_argument("--json", action="store_true", help="print what was added as JSON")
     s.set_defaults(func=cmd_import)
-    for name in ("list", "show", "stats", "export", "import"):
+    s = ssub.add_parser(
+        "check", help="integrity: SQLite, every blob's sha256, orphan blobs, temporary files, open trials",
+        description="Check the whole store (reads every blob; read-only). Exit 0 when nothing needs attention, "
+                    "1 when something does. --repair marks trials whose writer died as interrupted and removes "
+                    "orphan blobs and temporary files, each only after verifying that no committed row refers "
+                    "to it; missing or damaged blobs cannot be repaired.")
+    s.add_argument("--repair", action="store_true", help="fix what can be fixed (needs a writable store)")
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.set_defaults(func=cmd_check)
+    for name in ("list", "show", "stats", "export", "import", "check"):
         _add_root(ssub.choices[name], argparse.SUPPRESS)  # --sessions also accepted after the subcommand
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
@@ -271,3 +280,78 @@ def cmd_import(args: argparse.Namespace) -> int:
         Console().print(f"imported {rep.session_id}: {rep.steps_added} steps, {rep.trials_added} trials, "
                         f"{rep.annotations_added} annotation revisions")
     return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from sessions import StoreCorruptError, StoreReadOnlyError, default_root, open_store
+
+    root = default_root(args.sessions_root)
+    try:
+        store = open_store(root, create=False, read_only=not args.repair)
+    except StoreCorruptError as exc:  # a problem found, reported like the others
+        if args.json:
+            print(json.dumps({"root": str(root), "ok": False, "sqlite": [str(exc)]}))
+        else:
+            print(f"SQLite: {exc}")
+        return 1
+    except StoreReadOnlyError:
+        raise StoreReadOnlyError(
+            f"cannot repair the session store at {root}: it is read-only, and --repair writes (it removes files "
+            "and marks trials). `deformpam sessions check` without --repair reports on it as it is; make it "
+            "writable to repair it."
+        ) from None
+    with store:
+        repair = store.repair() if args.repair else None
+        report = repair.after if repair is not None else store.check()
+    if args.json:
+        extra = {} if repair is None else {k: v for k, v in repair.to_json().items() if k != "after"}
+        print(json.dumps({**report.to_json(), **extra}))
+        return 0 if report.ok else 1
+    _print_check(report, repair)
+    return 0 if report.ok else 1
+
+
+def _print_check(report, repair) -> None:
+    """Plain lines, one finding each, never wrapped: a path stays whole for grep and cut."""
+    say = print
+    if repair is not None:
+        for i in repair.interrupted:
+            who = "" if i.writer is None else f", writer {i.writer.describe()}"
+            say(f"marked interrupted: session {i.session_id} trial {i.trial} ({i.steps} committed steps kept{who})")
+        for rel in repair.removed:
+            say(f"removed: {rel}")
+        for rel in repair.kept:
+            say(f"kept (its process is alive and may still be writing it): {rel}")
+        if not (repair.interrupted or repair.removed or repair.kept):
+            say("nothing to repair")
+    say(f"store {report.root}: SQLite {'intact' if not report.sqlite else 'DAMAGED'}, "
+        f"{report.blobs_checked} blobs checked against their sha256")
+    for m in report.sqlite:
+        say(f"SQLite: {m}")
+    for p in report.missing:
+        say(f"missing blob: {p.path} ({p.owner})")
+    for p in report.corrupt:
+        say(f"damaged blob ({p.problem}): {p.path} ({p.owner})")
+    for rel in report.orphans:
+        say(f"orphan blob (no row refers to it): {rel}")
+    for rel in report.temp_files:
+        say(f"temporary file: {rel}")
+    for t in report.open_trials:
+        where = f"session {t.session_id} trial {t.trial} ({t.steps} steps)"
+        if t.writer == "gone":
+            say(f"open trial whose writer died: {where}: the next writable open (or --repair) marks it interrupted")
+        elif t.writer == "live":
+            say(f"being recorded: {where}" + ("" if t.holder is None else f" by {t.holder.describe()}"))
+        else:
+            say(f"left open at a clean close: {where} (resume continues it)")
+    if report.ok:
+        say("ok: nothing needs attention")
+        return
+    if report.repairable:
+        say("`deformpam sessions check --repair` removes the orphan blobs and temporary files and marks the "
+            "dead writers' trials interrupted")
+    if report.missing or report.corrupt:
+        say("missing or damaged blobs cannot be repaired: restore those files from a backup or an export "
+            "(the other steps stay readable)")
+    if report.sqlite:
+        say("the database is damaged: move the store aside and restore it from a backup or an export")
