@@ -854,7 +854,11 @@ class SQLiteSessionStore:
         is refused with ``SessionBusyError``."""
         with self._lock:
             if session_id not in self._claims:
-                self._claims[session_id] = locks.claim(self.root, session_id)
+                try:
+                    self._claims[session_id] = locks.claim(self.root, session_id)
+                except OSError as exc:
+                    raise self._read_only(f"cannot take the writer lock {locks.lock_path(self.root, session_id)}: "
+                                          f"{exc.strerror or exc}") from None
 
     def _release(self, session_id: str) -> None:
         with self._lock:
@@ -870,7 +874,10 @@ class SQLiteSessionStore:
         for sid, idx in self._query("SELECT session_id, idx FROM trials WHERE ended IS NULL ORDER BY session_id, idx"):
             if sid in self._claims:
                 continue
-            lock = locks.try_lock(self.root, sid)
+            try:
+                lock = locks.try_lock(self.root, sid)
+            except OSError:
+                continue  # its lock cannot be opened here (another user's file): cannot tell, leave it
             if lock is None:
                 continue  # a live process holds it: its trial is being recorded
             try:

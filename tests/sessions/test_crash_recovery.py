@@ -303,3 +303,24 @@ def test_sigkill_loop_each_killed_trial_is_interrupted_and_nothing_is_left_behin
     with SQLiteSessionStore(root) as s:
         assert len([e for e in s.events(sid) if e.kind == "trial_interrupted"]) == 12
         assert sum(e.payload["steps"] for e in s.events(sid) if e.kind == "trial_interrupted") == len(list(s.steps(sid)))
+
+
+def test_an_interrupted_trial_exports_and_imports_as_it_is(tmp_path):
+    from sessions import export_session, import_session
+
+    root = tmp_path / "store"
+    with SQLiteSessionStore(root) as s:
+        sid = s.create_session("rope", "guided", "bob").id
+        s.start_trial(sid)
+        record_n(s, sid, 2)
+    (root / locks.LOCK_DIR / f"{sid}.lock").unlink()  # as if its writer had taken no lock
+    with SQLiteSessionStore(root) as s:
+        assert len(s.interrupted) == 1
+        export_session(s, sid, tmp_path / "export")
+        events = [(e.time, e.kind, e.trial, e.payload) for e in s.events(sid)]
+    with SQLiteSessionStore(tmp_path / "other") as o:
+        import_session(o, tmp_path / "export")
+        assert [t.outcome for t in o.trials(sid)] == [TrialOutcome.INTERRUPTED]
+        got = [(e.time, e.kind, e.trial, e.payload) for e in o.events(sid) if e.kind != "imported"]
+        assert sorted(got, key=repr) == sorted(events, key=repr)
+        assert import_session(o, tmp_path / "export").unchanged
