@@ -263,9 +263,10 @@ class CellLoop:
             raise
         return q
 
-    def emergency_stop(self, reason: str, cause: str = "operator") -> None:
+    def emergency_stop(self, reason: str, cause: str = "operator") -> dict:
         """Stop the robot now (``Robot.stop``) and record it as an ``emergency_stop`` event with
-        its cause and reason (and the stop's own error, if it raised one)."""
+        its cause and reason (and the stop's own error, if it raised one); returns that payload.
+        Nothing executes again until ``clear_emergency_stop``."""
         payload = {"cause": cause, "reason": reason}
         self.halted = reason
         try:
@@ -273,11 +274,24 @@ class CellLoop:
         except Exception as exc:  # the event must be recorded whatever the driver does
             payload["stop_error"] = f"{type(exc).__name__}: {exc}"
         self.store.log_event(self.session_id, "emergency_stop", payload, trial=self.trial, step=self.step_index)
+        return payload
+
+    def clear_emergency_stop(self, by: str = "operator") -> str | None:
+        """A person's explicit release of the emergency stop, recorded as ``emergency_stop_cleared``
+        with the reason it cleared; returns that reason (None: nothing was engaged, nothing recorded)."""
+        reason, self.halted = self.halted, None
+        if reason is not None:
+            self.store.log_event(self.session_id, "emergency_stop_cleared", {"by": by, "reason": reason},
+                                 trial=self.trial, step=self.step_index)
+        return reason
 
     def execute(self, verdict: Verdict, timeout_s: float | None = None) -> ExecutionResult:
-        """Run an approved plan. Refuses anything but an ok verdict before the robot is touched."""
+        """Run an approved plan. Refuses anything but an ok verdict, or while an emergency stop is
+        engaged, before the robot is touched."""
         if not isinstance(verdict, Verdict) or not verdict.ok or verdict.plan is None:
             raise ValueError("only an ok safety verdict can be executed")
+        if self.halted is not None:
+            raise ValueError(f"the emergency stop is engaged ({self.halted}): clear it before executing")
         return self.robot.execute(verdict.plan, timeout_s=timeout_s)
 
     # -- one whole step ------------------------------------------------------------------------
@@ -328,10 +342,14 @@ class CellLoop:
             if verdict is not None:
                 if chosen is not None and chosen != decision.candidate:
                     decision = Decision(decision.kind, candidate=chosen)  # RAS fell back to the next one
-                t1 = time.perf_counter()
-                execution = self.execute(verdict, timeout_s=timeout_s)
-                timings["execute"] = time.perf_counter() - t1
-                metrics = self._metrics_after(execution)
+                if self.halted is not None:  # stopped while this step was being checked: nothing runs
+                    execution = ExecutionResult(ExecutionStatus.STOPPED,
+                                                f"emergency stop engaged ({self.halted}): not executed")
+                else:
+                    t1 = time.perf_counter()
+                    execution = self.execute(verdict, timeout_s=timeout_s)
+                    timings["execute"] = time.perf_counter() - t1
+                    metrics = self._metrics_after(execution)
         frame = observed.frame if self.record_frames else None
         step = StepRecord(
             trial=self.trial, index=self.step_index, observation=Observation(observed.cloud, frame),

@@ -254,3 +254,29 @@ def test_an_invalid_joint_reading_stops_the_robot_and_is_recorded_not_planned_fr
         assert loop.halted is not None and words in loop.halted
     finally:
         setup.close()
+
+
+def test_an_emergency_stop_blocks_execution_until_a_person_clears_it(store):
+    """Issue 17: after a stop nothing may run until it is cleared explicitly, and both are recorded."""
+    setup = build_sim_loop("rope", store, "guided", seed=0)
+    try:
+        loop, robot = setup.loop, setup.loop.robot
+        loop.start_trial(seed=0)
+        observed = loop.observe()
+        pick = Action(loop.task.primitive, [[0.15, -0.05, 0.01], [0.25, 0.15, 0.01]], loop.task.params)
+        verdict = loop.check(pick)
+        assert verdict.ok
+        assert loop.emergency_stop("operator pressed E-STOP") == {"cause": "operator", "reason": "operator pressed E-STOP"}
+        with pytest.raises(ValueError, match="emergency stop is engaged"):
+            loop.execute(verdict)
+        out = loop.finish_step(observed, Proposal((), None, None, (), {}), Choice(Decision.overridden(pick), pick))
+        assert out.stopped and "not executed" in out.execution.message and robot.executed == []
+        assert loop.clear_emergency_stop() == "operator pressed E-STOP" and loop.halted is None
+        assert loop.clear_emergency_stop() is None  # nothing engaged: nothing recorded
+        kinds = [(e.kind, e.payload.get("reason")) for e in store.events(loop.session_id)
+                 if e.kind.startswith("emergency_stop")]
+        assert kinds == [("emergency_stop", "operator pressed E-STOP"), ("emergency_stop_cleared", "operator pressed E-STOP")]
+        out = loop.finish_step(loop.observe(), Proposal((), None, None, (), {}), Choice(Decision.overridden(pick), pick))
+        assert out.executed and len(robot.executed) == 1
+    finally:
+        setup.close()
