@@ -1,9 +1,12 @@
 """The operator's Textual console: candidates table, metric plot, status bar, log pane, on ``CellLoop``.
 
 Blocking work (capture, segmentation, inference, safety checks, planning, execution) runs in thread
-workers; their results come back to the UI with ``call_from_thread``. The emergency stop is a
-priority binding, so it works on every screen and while a step executes; the step is recorded as
-stopped and the app stays up. An optional ``Viewer`` shares the selection, the ranking and the a0
+workers; their results come back to the UI with ``call_from_thread``. Keys follow the state
+(``console.app_keys``): the footer shows what applies now, ``?`` lists every key. The emergency stop
+(space or ctrl+e) is a priority binding, so it works on every screen and while a step executes; it goes
+through ``CellLoop.emergency_stop`` (recorded) and blocks execution until the operator clears it (``e``).
+``escape`` only cancels. Whatever moves the robot or writes over stored data asks once first, except
+``a`` and resuming RAS (``g``), which are the confirmation themselves. An optional ``Viewer`` shares the selection, the ranking and the a0
 annotation with the table (its listeners run on viser's thread, so they hand events over with
 ``call_from_thread`` too). See docs/ARCHITECTURE.md, "Console: the Textual app".
 """
@@ -13,19 +16,20 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from rich.text import Text
 from textual.app import App, ComposeResult
-from textual.binding import Binding
 from textual.containers import Horizontal
 from textual.coordinate import Coordinate
 from textual.widgets import DataTable, Footer, RichLog, Static
 
-from console.app_screens import ConfirmScreen, ReviewScreen
-from console.app_widgets import GREY, _fmt_params, metric_plot
+from console.app_keys import FALLBACKS, GATED, KEYS, WIDGET_KEYS, availability
+from console.app_screens import ConfirmScreen, KeysScreen, ReviewScreen
+from console.app_widgets import GREY, StatusLine, _fmt_params, fmt_timings, metric_plot
 from console.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
 from hardware.annotation import RankingAnnotation
 from hardware.primitives import Action
@@ -65,34 +69,13 @@ class ConsoleApp(App):
 
     TITLE = "deformpam console"
     CSS = """
-    #status { height: 4; padding: 0 1; background: $panel; }
+    #status { height: auto; min-height: 4; }
     #main { height: 1fr; }
     #candidates { width: 1fr; }
     #plot { width: 30; padding: 0 1; border-left: solid $accent; }
     #log { height: 10; border-top: solid $accent; }
     """
-    BINDINGS = [
-        Binding("escape", "estop", "E-STOP", priority=True),
-        Binding("ctrl+e", "estop", "E-STOP", show=False, priority=True),
-        Binding("a", "approve", "approve"),
-        Binding("s", "skip", "skip"),
-        Binding("d", "done", "trial done"),
-        Binding("o", "override", "override"),
-        Binding("r", "rank", "rank"),
-        Binding("u", "unrankable", "rest unrankable"),
-        Binding("x,backspace", "undo_rank", "undo rank"),
-        Binding("z", "annotate_a0", "a0"),
-        Binding("b", "toggle_a0_better", "a0 better"),
-        Binding("k", "toggle_aux", "auxiliary"),
-        Binding("h", "check_all", "check all"),
-        Binding("c", "cycle_sort", "sort"),
-        Binding("t", "capture_target", "target"),
-        Binding("m", "cycle_mode", "mode"),
-        Binding("v", "review", "review"),
-        Binding("g", "autonomous", "go (RAS)"),
-        Binding("n", "new_step", "new step"),
-        Binding("q", "quit", "quit"),
-    ]
+    BINDINGS = [*KEYS, *FALLBACKS]  # console.app_keys: when each applies, and why not
 
     def __init__(self, loop: CellLoop, viewer: Any | None = None, mode: str = "guided",
                  timeout_s: float | None = None, auto_first_step: bool = True, object_name: str | None = None):
@@ -116,6 +99,8 @@ class ConsoleApp(App):
         self.sort_key = "index"
         self.busy: str | None = None  # "observing" / "checking" / "executing" while a worker runs
         self.auto_running = False
+        self.ras_started = False  # RAS was confirmed in this mode: g pauses and resumes it without asking
+        self.timings: tuple[int, dict[str, float]] | None = None  # (step, phase → seconds) of the latest step
         self.last: StepOutcome | None = None
         self.target: TargetInfo | None = None  # the latest captured target of (task, object_name)
         self.switches: list[ModeSwitch] = []
@@ -128,17 +113,17 @@ class ConsoleApp(App):
 
     # -- layout --------------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
-        yield Static("", id="status")
+        yield StatusLine("", id="status")
         with Horizontal(id="main"):
             yield DataTable(id="candidates", cursor_type="row", zebra_stripes=True)
             yield Static("", id="plot")
         yield RichLog(id="log", wrap=True, markup=False)
-        yield Footer()
+        yield Footer(compact=True, show_command_palette=False)  # fits 120 columns in the busiest state
 
     def on_mount(self) -> None:
         # Kept as references: App.query_one looks in the active screen, which may be a modal.
         self.table = self.query_one("#candidates", DataTable)
-        self.status_bar = self.query_one("#status", Static)
+        self.status_bar = self.query_one("#status", StatusLine)
         self.plot = self.query_one("#plot", Static)
         self.log_pane = self.query_one("#log", RichLog)
         for label, key in (("#", "index"), ("reward", "reward"), ("rank", "rank"), ("safety", "safety"),
@@ -157,11 +142,11 @@ class ConsoleApp(App):
             note = self.viewer.port_note
             self.log_line(f"viewer: {self.viewer.url}" + (f" (NOTE {note})" if note else ""))
         if self.mode == "autonomous":
-            self.log_line("autonomous RAS: press g to confirm and start, escape to stop")
+            self.log_line("autonomous RAS: press g to start it (asks first); space stops the robot")
         self._update_status()
         self._update_plot()
         if self.auto_first_step:
-            self.action_new_step()
+            self._begin_step()
 
     def on_unmount(self) -> None:
         if self.viewer is not None:
@@ -177,6 +162,71 @@ class ConsoleApp(App):
     def refuse(self, text: str) -> None:
         self.log_line(f"refused: {text}")
         self.bell()
+
+    # -- keys that follow the state (console.app_keys) ---------------------------------------------
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        """Textual asks before it runs or shows a binding: True shown, None greyed, False hidden."""
+        if action in GATED:
+            return availability(self, action).state
+        return True
+
+    def _may(self, action: str) -> bool:
+        """Whether ``action`` applies now; refused with the reason when it does not."""
+        a = availability(self, action)
+        if not a.state:
+            self.refuse(a.why)
+        return bool(a.state)
+
+    async def action_explain(self, action: str) -> None:
+        """A key whose action does not apply now says why (or runs, if the state changed since)."""
+        if availability(self, action).state:
+            await self.run_action(action)
+        elif action == "cancel":
+            self.log_line("escape cancels; nothing to cancel now (the emergency stop is space or ctrl+e)")
+        else:
+            self._may(action)
+
+    def key_rows(self) -> list[tuple[str, str, str]]:
+        """Every key: (keys, what it does, whether it applies now and why not), for the key list."""
+        rows = []
+        for b in KEYS:
+            keys = " / ".join(k.replace("question_mark", "?") for k in b.key.split(","))
+            if b.action not in GATED:
+                now = "yes, on every screen" if b.action == "estop" else "yes"
+            else:
+                a = availability(self, b.action)
+                now = "yes" if a.state else ("greyed: " if a.state is None else "not now: ") + a.why
+            rows.append((keys, f"{b.description}: {b.tooltip}", now))
+        return rows + [(k, does, "yes") for k, does in WIDGET_KEYS]
+
+    def action_keys(self) -> None:
+        self.push_screen(KeysScreen(self.key_rows()))
+
+    def _ask(self, question: str, on_yes, title: str, yes: str = "yes") -> None:
+        """Show what an action will do and run ``on_yes`` only on ``y`` (escape or n: nothing happens)."""
+        if isinstance(self.screen, ConfirmScreen):
+            self.refuse(f"{title.lower()}: answer the open question first")
+            return
+
+        def answered(ok: bool | None) -> None:
+            if ok:
+                on_yes()
+            else:
+                self.log_line(f"{title.lower()}: cancelled, nothing done")
+            self._update_status()
+
+        self.push_screen(ConfirmScreen(question, title=title, yes=yes), answered)
+
+    def action_cancel(self) -> None:
+        """escape: cancel picking points in the viewer. It never stops the robot (space does)."""
+        if not self._may("cancel"):
+            return
+        try:
+            self.viewer.cancel_pick()
+        except Exception as exc:
+            self.log_line(f"viewer: {exc}")
+        self.log_line("picking cancelled")
+        self._update_status()
 
     @property
     def selected(self) -> int | None:
@@ -218,15 +268,35 @@ class ConsoleApp(App):
         series = self._metric_series()
         return series[-1] if series else None
 
-    def _update_status(self) -> None:
+    def status_line(self) -> str:
+        """The persistent status line: mode, trial and step, E-STOP, what runs; viewer and phase timings."""
         loop = self.loop
-        parts = [f"task {loop.task.name}", f"session {loop.session_id}",
-                 f"trial {loop.trial if loop.trial is not None else '- (next after the reset: n)' if self.reset_pending and not self.busy else '-'}",
-                 f"step {loop.step_index}/{loop.task.max_steps}", f"mode {self.mode}"]
+        mode = f"mode {self.mode}"
         if self.mode == "autonomous":
-            parts.append("RAS running" if self.auto_running else "RAS paused (g)")
+            mode += (", RAS running" if self.auto_running else ", RAS paused (g)" if self.ras_started
+                     else ", RAS not started (g)")
+        trial = (loop.trial if loop.trial is not None
+                 else "- (next after the reset: n)" if self.reset_pending and not self.busy else "-")
+        estop = ("E-STOP clear" if loop.halted is None
+                 else f"E-STOP ENGAGED: {loop.halted} (e clears it)")
+        parts = [mode, f"trial {trial}  step {loop.step_index}/{loop.task.max_steps}", estop]
         if self.busy:
             parts.append(self.busy + "…")
+        viewer = "viewer none"
+        if self.viewer is not None:
+            note = self.viewer.port_note
+            viewer = f"viewer {self.viewer.url}" + (f" ({note.split(':')[0]})" if note else "")
+        timings = ("timings: none yet" if self.timings is None
+                   else f"step {self.timings[0]}: {fmt_timings(self.timings[1]) or 'no phases timed'}")
+        if self.proposal is not None and self.last is not None:  # the last decision's own phases too
+            after = {k: v for k, v in self.last.timings.items() if k in ("check", "execute")}
+            if after:
+                timings += f"  |  last step {self.last.index}: {fmt_timings(after)}"
+        return "  |  ".join(parts) + "\n" + viewer + "  |  " + timings
+
+    def _status_details(self) -> str:
+        """The main screen's lines under the status line: metrics, then task, session, sort, target, ranking."""
+        loop = self.loop
         line2 = "metrics: none yet"
         m = self._last_metrics()
         if m is not None:
@@ -236,15 +306,22 @@ class ConsoleApp(App):
                      f"{', reached' if loop.is_success(m) else ''})")
         elif self.last is not None:
             line2 = f"last: {self.last.decision.kind.value}"
-        line3 = f"sort {self.sort_key}  |  target " + (
+        line3 = f"task {loop.task.name}  |  session {loop.session_id}  |  sort {self.sort_key}  |  target " + (
             f"{self.target.object} #{self.target.id} ({self.target.n_points} points)" if self.target else "none captured")
-        if self.viewer is not None:
-            note = self.viewer.port_note
-            line3 += f"  |  viewer {self.viewer.url}" + (f" ({note.split(':')[0]})" if note else "")
         if self.mode == "ranking" and self.proposal is not None:
             line3 += ("  |  ranking " + (",".join(map(str, self.ranking)) or "-") + "  a0 "
                       + ("set" if self.a0 is not None else "-") + (" (better than all)" if self.a0_better else ""))
-        self.status_bar.update("  |  ".join(parts) + "\n" + line2 + "\n" + line3)
+        return line2 + "\n" + line3
+
+    def _update_status(self) -> None:
+        """Every status line (the main screen's and any screen's on top) and the footer's keys."""
+        line = self.status_line()
+        engaged = self.loop.halted is not None
+        for screen in self.screen_stack:
+            for widget in screen.query(StatusLine):
+                widget.update(line + ("\n" + self._status_details() if widget is self.status_bar else ""))
+                widget.set_class(engaged, "estop")
+        self.refresh_bindings()
 
     def _update_plot(self) -> None:
         task = self.loop.task
@@ -275,6 +352,15 @@ class ConsoleApp(App):
 
     # -- observe + propose ---------------------------------------------------------------------
     def action_new_step(self) -> None:
+        if self._may("new_step"):
+            self._begin_step()
+
+    def action_next_trial(self) -> None:
+        if self._may("next_trial"):
+            self._begin_step()
+
+    def _begin_step(self) -> None:
+        """Observe + propose in a worker (after an ended trial: the cell's reset first)."""
         if self.busy:
             self.refuse(f"new step: busy ({self.busy})")
             return
@@ -325,6 +411,7 @@ class ConsoleApp(App):
         self.busy = None
         self.observed, self.proposal = observed, proposal
         self._reset_judgement()
+        self.timings = (self.loop.step_index, dict(observed.timings) | dict(proposal.timings))
         self._fill_table()
         n = len(proposal.candidates)
         self.log_line(f"step {self.loop.step_index}: {observed.cloud.points.shape[0]} points, {n} candidates"
@@ -451,6 +538,7 @@ class ConsoleApp(App):
             self.select(index)
 
     def _viewer_picked(self, event: Any) -> None:
+        self._from_viewer(self._update_status)  # picking ended: escape has nothing to cancel
         if event.action is None:
             return
         if event.purpose == "override":
@@ -465,6 +553,9 @@ class ConsoleApp(App):
         """Clicks in the viewer rank as the keys do; its 'Rest unrankable' finishes like ``u``."""
         if self.mode != "ranking" or self.proposal is None or self.busy or self._review is not None:
             return
+        if len(self.screen_stack) > 1:  # a question is open: the viewer shows the app's ranking again
+            self._sync_viewer()
+            return
         self.ranking = list(ranking)
         self.log_line(f"viewer ranking {list(ranking)}")
         if unrankable:
@@ -473,6 +564,8 @@ class ConsoleApp(App):
             self._refresh()
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
+        if event.data_table is self.table:
+            self.refresh_bindings()  # approve / rank depend on the selected candidate
         if event.data_table is not self.table or self.viewer is None or self.proposal is None:
             return
         if self._review is not None or event.row_key.value is None:
@@ -486,32 +579,24 @@ class ConsoleApp(App):
 
     # -- decisions -----------------------------------------------------------------------------
     def action_approve(self) -> None:
-        if not self._require_ready("approve"):
+        """Execute the selected candidate: the key is the confirmation (no question)."""
+        if not self._may("approve"):
             return
         i = self.selected
-        if i is None:
-            self.refuse("approve: no candidate selected (override with o, or skip with s)")
-            return
-        ok, why = self._safety_of(i)
-        if ok is False:
-            self.refuse(f"approve: candidate {i} failed the safety check ({why}); choose another or override")
-            return
         action = self.proposal.candidates[i]
         self._decide(Choice(Decision.approved(i), action, stage1=self._stage1(action, exclude=i)))
 
     def action_skip(self) -> None:
-        if self._require_ready("skip"):
+        if self._may("skip"):
             self._decide(Choice(Decision.skipped()))
 
     def action_done(self) -> None:
-        if self._require_ready("done"):
+        if self._may("done"):
             self._decide(Choice(Decision.done()))
 
     def action_override(self) -> None:
-        if not self._require_ready("override"):
-            return
-        if self.viewer is None:
-            self.refuse("override: no viewer attached to pick points in")
+        """Pick two points in the viewer; its Confirm, which shows them, is the question before they run."""
+        if not self._may("override"):
             return
         try:
             self.viewer.start_pick("override")
@@ -547,15 +632,9 @@ class ConsoleApp(App):
         return Stage1Annotation(a0, aux)
 
     def action_toggle_aux(self) -> None:
-        if not self._require_ready("auxiliary"):
-            return
-        if self.mode != "guided":
-            self.refuse("auxiliary: only in guided mode")
+        if not self._may("toggle_aux"):
             return
         i = self.selected
-        if i is None:
-            self.refuse("auxiliary: no candidate selected")
-            return
         if i in self.aux:
             self.aux.remove(i)
             self.log_line(f"candidate {i} no longer auxiliary")
@@ -565,16 +644,8 @@ class ConsoleApp(App):
         self._refresh()
 
     def action_rank(self) -> None:
-        if not self._require_ready("rank"):
-            return
-        if self.mode != "ranking":
-            self.refuse("rank: only in ranking mode")
-            return
-        i = self.selected
-        if i is None:
-            self.refuse("rank: no candidate selected")
-            return
-        self.rank(i)
+        if self._may("rank"):
+            self.rank(self.selected)
 
     def rank(self, index: int) -> None:
         """Append candidate ``index`` to the ranking (best first); a repeat is refused."""
@@ -595,8 +666,7 @@ class ConsoleApp(App):
         self._refresh()
 
     def action_undo_rank(self) -> None:
-        if not self.ranking:
-            self.refuse("undo: nothing ranked")
+        if not self._may("undo_rank"):
             return
         i = self.ranking.pop()
         self.log_line(f"unranked {i}")
@@ -604,13 +674,7 @@ class ConsoleApp(App):
 
     def action_annotate_a0(self) -> None:
         """Ranking mode: pick a0's two points in the viewer (like an override)."""
-        if not self._require_ready("a0"):
-            return
-        if self.mode != "ranking":
-            self.refuse("a0: annotated in ranking mode (in guided mode the executed action is a0)")
-            return
-        if self.viewer is None:
-            self.refuse("a0: no viewer attached to pick points in")
+        if not self._may("annotate_a0"):
             return
         try:
             self.viewer.start_pick("a0")
@@ -637,23 +701,15 @@ class ConsoleApp(App):
         self._refresh()
 
     def action_toggle_a0_better(self) -> None:
-        if not self._require_ready("a0 better"):
-            return
-        if self.mode != "ranking":
-            self.refuse("a0 better: only in ranking mode")
-            return
-        if self.a0 is None:
-            self.refuse("a0 better: annotate a0 first (z)")
+        if not self._may("toggle_a0_better"):
             return
         self.a0_better = not self.a0_better
         self.log_line("a0 judged better than every candidate" if self.a0_better else "a0 no longer judged better")
         self._refresh()
 
     def action_unrankable(self) -> None:
-        if not self._require_ready("finish ranking"):
-            return
-        if self.mode != "ranking":
-            self.refuse("rest unrankable: only in ranking mode")
+        """Finish the ranking: say what will be recorded and what will run, then ask once."""
+        if not self._may("unrankable"):
             return
         n = len(self.proposal.candidates)
         rest = tuple(i for i in range(n) if i not in self.ranking)
@@ -661,17 +717,43 @@ class ConsoleApp(App):
             ann = RankingAnnotation(n, tuple(self.ranking), rest, a0=self.a0, a0_better=self.a0_better)
         except ValueError as exc:
             self.refuse(f"ranking: {exc}")
+            self._sync_viewer()
             return
-        self.log_line(f"ranking {list(ann.ranking)}, unrankable {list(ann.unrankable)}, a0 "
-                      + ("annotated" if ann.a0 is not None else "none") + (" (better)" if ann.a0_better else ""))
-        self._decide(ranked_choice(self.proposal.candidates, ann))
+        choice = ranked_choice(self.proposal.candidates, ann)
+        proposal = self.proposal
+
+        def record() -> None:
+            if self.proposal is not proposal or not self._may("unrankable"):
+                self.log_line("rest unrankable: the step changed while asking; nothing done")
+                return
+            self.log_line(f"ranking {list(ann.ranking)}, unrankable {list(ann.unrankable)}, a0 "
+                          + ("annotated" if ann.a0 is not None else "none") + (" (better)" if ann.a0_better else ""))
+            self._decide(choice)
+
+        self._ask(self._ranking_question(ann, choice), record, title="Finish the ranking",
+                  yes="record and execute" if choice.action is not None else "record")
+        self._sync_viewer()  # the viewer's "Rest unrankable" ended its ranking: it stays open until yes
+
+    def _ranking_question(self, ann: RankingAnnotation, choice: Choice) -> str:
+        ranked = ", ".join(map(str, ann.ranking)) or "none"
+        lines = [f"Record the ranking (best first): {ranked}; unrankable: {', '.join(map(str, ann.unrankable)) or 'none'}; "
+                 f"a0: {'annotated' if ann.a0 is not None else 'none'}{' (better than every candidate)' if ann.a0_better else ''}."]
+        if choice.action is None:
+            lines.append("Nothing runs: nothing is ranked and no a0 was annotated, so the step is recorded as skipped.")
+        elif choice.decision.candidate is None:
+            why = "judged better than every candidate" if ann.a0_better else "nothing is ranked"
+            lines.append(f"Then the robot executes a0 ({why}): {_fmt_params(choice.action)}.")
+        else:
+            fb = choice.fallbacks
+            then = "" if not fb else (f"; if the safety check refuses it, candidate {fb[0]}." if len(fb) == 1 else
+                                      f"; if the safety check refuses it, candidates {', '.join(map(str, fb))} in that order.")
+            lines.append(f"Then the robot executes candidate {choice.decision.candidate}: {_fmt_params(choice.action)}"
+                         + (then or "."))
+        return "\n".join(lines)
 
     def action_check_all(self) -> None:
         """Run the full safety check on every candidate (a worker) and grey out the failures."""
-        if not self._require_ready("check"):
-            return
-        if not self.proposal.candidates:
-            self.refuse("check: no candidates to check")
+        if not self._may("check_all"):
             return
         self.busy = "checking"
         self._update_status()
@@ -704,25 +786,42 @@ class ConsoleApp(App):
             self.log_line(f"  candidate {r.candidate}: {'; '.join(r.reasons)}")
         self._refresh()
 
-    def action_autonomous(self) -> None:
-        if self.mode != "autonomous":
-            self.refuse("go: only in autonomous mode")
+    def action_ras_start(self) -> None:
+        """g in autonomous mode, the first time: what RAS will do, asked once."""
+        if not self._may("ras_start"):
             return
-        if self.auto_running:
+        self._ask(self._ras_question(), lambda: self._may("ras_start") and self._start_ras(),
+                  title="Start autonomous RAS", yes="start RAS")
+
+    def action_ras_pause(self) -> None:
+        if self._may("ras_pause"):
             self.auto_running = False
-            self.log_line("autonomous RAS paused")
+            self.log_line("autonomous RAS paused (after the current step)")
             self._update_status()
-            return
-        self._start_ras()
+
+    def action_ras_resume(self) -> None:
+        """g after RAS was started: the key is the confirmation."""
+        if self._may("ras_resume"):
+            self._start_ras()
+
+    def _ras_question(self) -> str:
+        how = self.loop.method.name if self.loop.method is not None else "the policy's candidates and their rewards"
+        return (f"The robot executes the best-rewarded safe candidate ({how}), step after step, until success, "
+                f"the step limit ({self.loop.task.max_steps} steps a trial) or a stop, and pauses when the trial "
+                "ends (g resumes it on the next one). g pauses RAS; space stops the robot.")
 
     def _start_ras(self) -> None:
+        if self.loop.halted is not None:
+            self.refuse("RAS: the E-STOP is engaged; clear it first (e)")
+            return
         self.auto_running = True
+        self.ras_started = True
         self.log_line("autonomous RAS started")
         self._update_status()
         if not self.busy and self.proposal is not None:
             self._auto_step()
         elif not self.busy:
-            self.action_new_step()
+            self._begin_step()
 
     def _auto_step(self) -> None:
         try:
@@ -735,6 +834,8 @@ class ConsoleApp(App):
 
     # -- modes ------------------------------------------------------------------------------------
     def action_cycle_mode(self) -> None:
+        if not self._may("cycle_mode"):
+            return
         self.request_mode(MODES[(MODES.index(self.mode) + 1) % len(MODES)])
 
     def request_mode(self, mode: str) -> None:
@@ -755,16 +856,16 @@ class ConsoleApp(App):
             self.refuse(f"mode: {mode} mode needs a policy that proposes candidates (start with --policy CKPT)")
             return
         if mode == "autonomous":
-            def answered(yes: bool | None) -> None:
-                if not yes:
-                    self.log_line(f"staying in {self.mode} mode")
-                    return
+            if self.loop.halted is not None:
+                self.refuse("mode: the E-STOP is engaged; clear it first (e) before autonomous RAS")
+                return
+
+            def enter() -> None:
                 if self.change_mode("autonomous") is not None:
                     self._start_ras()
 
-            self.push_screen(ConfirmScreen(
-                "Enter autonomous RAS? The robot executes the best-rewarded safe candidate, step after "
-                "step, until success, the step limit or a stop (escape)."), answered)
+            self._ask("A new session in autonomous mode starts, and RAS with it. " + self._ras_question(),
+                      enter, title="Enter autonomous RAS", yes="enter and start RAS")
             return
         self.change_mode(mode)
 
@@ -795,6 +896,7 @@ class ConsoleApp(App):
         switch = ModeSwitch(old_mode, mode, old_id, new.id, ended, started)
         self.switches.append(switch)
         self.mode = mode
+        self.ras_started = False  # a new autonomous session asks again
         self._reset_judgement()
         self.log_line(f"mode {old_mode} → {mode}: new session {new.id}"
                       + (f" (trial {ended} of {old_id} ended as done)" if ended is not None else ""))
@@ -807,17 +909,28 @@ class ConsoleApp(App):
 
     # -- target capture + review ---------------------------------------------------------------------
     def action_capture_target(self) -> None:
-        """Record the current segmented cloud as the target of this task's object."""
-        if self.busy:
-            self.refuse(f"target: busy ({self.busy}); capture between steps")
+        """Capture the current segmented cloud as this object's target: what it replaces, asked once."""
+        if not self._may("capture_target"):
             return
-        if self.observed is None:
-            self.refuse("target: no segmented cloud yet (press n)")
-            return
+        observed, step, old = self.observed, self.loop.step_index, self.target
+        what = f"{self.loop.task.name}/{self.object_name}"
+        question = (f"Capture the current segmented cloud ({len(observed.cloud)} points, step {step}) as the "
+                    f"target of {what}?\n")
+        if old is not None:
+            when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(old.created))
+            question += (f"It replaces target #{old.id} ({old.n_points} points, captured {when}) as the latest: "
+                         "the old capture stays in the store, but ")
+        else:
+            question += "There is no target yet: "
+        question += ("a real cell's metrics and success check score against the latest capture from the next "
+                     "step (the simulated cell keeps its own target).")
+        self._ask(question, lambda: self._capture(observed, step), title="Capture the target", yes="capture")
+
+    def _capture(self, observed: Observed, step: int) -> None:
         try:
             info = self.loop.store.save_target(
-                self.loop.task, self.object_name, self.observed.cloud, session_id=self.loop.session_id,
-                note=f"captured in the console, session {self.loop.session_id} step {self.loop.step_index}")
+                self.loop.task, self.object_name, observed.cloud, session_id=self.loop.session_id,
+                note=f"captured in the console, session {self.loop.session_id} step {step}")
         except ValueError as exc:
             self.refuse(f"target: {exc}")
             return
@@ -827,8 +940,7 @@ class ConsoleApp(App):
         self._update_status()
 
     def action_review(self) -> None:
-        if self.busy or self.auto_running:
-            self.refuse(f"review: busy ({self.busy or 'RAS running'}); review between steps")
+        if not self._may("review"):
             return
         self._review = ReviewScreen(self)
 
@@ -840,6 +952,11 @@ class ConsoleApp(App):
 
     # -- check + execute + record ----------------------------------------------------------------
     def _decide(self, choice: Choice) -> None:
+        if choice.action is not None and self.loop.halted is not None:  # every path that moves comes here
+            self.auto_running = False
+            self.refuse(f"{choice.decision.kind.value}: the E-STOP is engaged; clear it first (e)")
+            self._update_status()
+            return
         choice = dataclasses.replace(choice, checks=self.checked_all)  # h's verdicts are kept with the step
         self.busy = "executing" if choice.action is not None else "recording"
         self._update_status()
@@ -860,6 +977,7 @@ class ConsoleApp(App):
     def _after_step(self, observed: Observed, proposal: Proposal, out: StepOutcome) -> None:
         self.busy = None
         self.last = out
+        self.timings = (out.index, dict(out.timings))
         self.observed = self.proposal = None
         kind = out.decision.kind.value
         for v in out.verdicts:
@@ -881,7 +999,8 @@ class ConsoleApp(App):
         ended = None
         if out.stopped:
             ended = TrialOutcome.STOPPED
-            self.log_line("EMERGENCY STOP: the step is recorded as stopped; press n to observe again")
+            self.log_line("EMERGENCY STOP: the step is recorded as stopped and the trial ended; clear the "
+                          "E-STOP (e) before anything executes again, n starts the next trial")
         elif kind == "done":
             ended = TrialOutcome.DONE
         elif self.loop.is_success(out.metrics):
@@ -913,20 +1032,42 @@ class ConsoleApp(App):
         if ended is not None and self.loop.reset_cell is None and not out.stopped:
             self.log_line("reset the object on the table, then press n to start the next trial")
         elif not out.stopped:
-            self.action_new_step()  # after an ended trial: the cell's reset, then the next trial's step 0
+            self._begin_step()  # after an ended trial: the cell's reset, then the next trial's step 0
 
     async def action_quit(self) -> None:
-        if self.busy == "executing":
-            self.refuse("quit: the robot is executing; stop it first (escape)")
-            return
-        self.exit()
+        if self._may("quit"):
+            self.exit()
 
     # -- emergency stop ----------------------------------------------------------------------------
     def action_estop(self) -> None:
+        """Stop the robot now, through the loop's emergency stop (``Robot.stop``, then an
+        ``emergency_stop`` event); execution stays blocked until the operator clears it (``e``)."""
         self.auto_running = False
+        executing = self.busy == "executing"
         try:
-            self.loop.robot.stop()
-        except Exception as exc:
-            self.log_line(f"EMERGENCY STOP failed: {exc}")
+            payload = self.loop.emergency_stop("operator pressed E-STOP" + (" during execution" if executing else ""))
+        except Exception as exc:  # the robot was told first; only the record failed
+            self.log_line(f"EMERGENCY STOP sent, but not recorded: {type(exc).__name__}: {exc}")
+        else:
+            if "stop_error" in payload:
+                self.log_line(f"EMERGENCY STOP failed at the robot: {payload['stop_error']}")
+        self.log_line("EMERGENCY STOP sent to the robot" + ("" if executing else " (it was idle)")
+                      + "; execution is blocked until you clear it (e)")
+        self._update_status()
+
+    def action_clear_estop(self) -> None:
+        """Release the emergency stop, asked once; recorded as ``emergency_stop_cleared``."""
+        if not self._may("clear_estop"):
             return
-        self.log_line("EMERGENCY STOP sent to the robot" + (" (it was idle)" if self.busy != "executing" else ""))
+        reason = self.loop.halted
+
+        def clear() -> None:
+            if not self._may("clear_estop"):
+                return
+            self.loop.clear_emergency_stop()
+            self.log_line("E-STOP cleared: execution is allowed again")
+            self._update_status()
+
+        self._ask(f"The emergency stop is engaged: {reason}.\nClearing it allows execution again. Nothing moves "
+                  "until you approve a step, confirm a ranking or an override, or start / resume RAS.",
+                  clear, title="Clear the E-STOP", yes="clear it")

@@ -1,23 +1,26 @@
-"""The console's modal screens: a yes/no confirmation and the read-only review of past sessions.
+"""The console's modal screens: a confirmation, the list of every key and the read-only review.
 
-Both are modal so the app's decision keys cannot act behind them; the emergency stop is a priority
-binding of the app and works on them too."""
+All are modal so the app's decision keys cannot act behind them; ``escape`` cancels or closes each,
+and the emergency stop is a priority binding of the app that works on them too."""
 
 from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
+from rich.table import Table
 from rich.text import Text
 from textual.app import ComposeResult
 from textual.binding import Binding
+from textual.containers import VerticalScroll
 from textual.coordinate import Coordinate
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Static
 
-from console.app_widgets import GREY, _fmt_params
+from console.app_widgets import GREY, StatusLine, _fmt_params
 from sessions import StoredStep
 
 if TYPE_CHECKING:
@@ -25,23 +28,59 @@ if TYPE_CHECKING:
 
 
 class ConfirmScreen(ModalScreen[bool]):
-    """A yes/no question (entering autonomous RAS); the emergency stop still works on it."""
+    """One question before an action that moves the robot or writes over stored data: what will happen,
+    then ``y`` does it and ``n`` or ``escape`` cancels (dismissed with False, so nothing happens)."""
 
     DEFAULT_CSS = """
     ConfirmScreen { align: center middle; }
-    #question { width: 70; height: auto; border: thick $warning; padding: 1 2; background: $surface; }
+    #question { width: 76; height: auto; border: thick $warning; padding: 1 2; background: $surface; }
     """
-    BINDINGS = [Binding("y", "answer(True)", "yes"), Binding("n", "answer(False)", "no")]
+    BINDINGS = [Binding("y", "answer(True)", "yes"), Binding("n", "answer(False)", "no"),
+                Binding("escape", "answer(False)", "cancel")]
 
-    def __init__(self, question: str):
+    def __init__(self, question: str, title: str = "", yes: str = "yes"):
         super().__init__()
-        self.question = question
+        self.question, self.title_text, self.yes = question, title, yes
 
     def compose(self) -> ComposeResult:
-        yield Static(self.question + "\n\n[y] yes   [n] no", id="question")
+        body = Text()
+        if self.title_text:
+            body.append(self.title_text + "\n\n", style="bold")
+        body.append(self.question + "\n\n")
+        for key, what in (("y", f" {self.yes}    "), ("n", " / "), ("escape", " cancel    "), ("space", " E-STOP")):
+            body.append(key, style="bold")
+            body.append(what)
+        yield Static(body, id="question")
 
     def action_answer(self, yes: bool) -> None:
         self.dismiss(yes)
+
+
+class KeysScreen(ModalScreen[None]):
+    """Every key of the console, what it does, and whether it applies now (why not, when it does not)."""
+
+    DEFAULT_CSS = """
+    KeysScreen { align: center middle; }
+    #keys { width: 110; height: 90%; border: thick $accent; padding: 0 1; background: $surface; }
+    """
+    BINDINGS = [Binding("escape,question_mark,f1", "close", "close")]
+
+    def __init__(self, rows: Sequence[tuple[str, str, str]]):
+        super().__init__()
+        self.rows = tuple(rows)
+
+    def compose(self) -> ComposeResult:
+        table = Table(title="keys (escape or ? closes)", expand=True, show_lines=False)
+        table.add_column("key", no_wrap=True, style="bold")
+        table.add_column("does", ratio=3)
+        table.add_column("now", ratio=2)
+        for key, does, now in self.rows:
+            table.add_row(key, does, Text(now, style="" if now.startswith("yes") else GREY))
+        with VerticalScroll(id="keys"):
+            yield Static(table)
+
+    def action_close(self) -> None:
+        self.dismiss(None)
 
 
 class ReviewScreen(ModalScreen[None]):
@@ -58,7 +97,8 @@ class ReviewScreen(ModalScreen[None]):
     #review-cands { height: 1fr; }
     #review-detail { height: 6; padding: 0 1; border-top: solid $accent; }
     """
-    BINDINGS = [Binding("v,q", "close", "back to the cell")]
+    BINDINGS = [Binding("space", "app.estop", "E-STOP"),  # the app's priority binding acts; this one shows it
+                Binding("v,q,escape", "close", "back to the cell")]
 
     def __init__(self, app_: ConsoleApp):
         super().__init__()
@@ -69,7 +109,9 @@ class ReviewScreen(ModalScreen[None]):
         self.shown: StoredStep | None = None
 
     def compose(self) -> ComposeResult:
-        yield Static("review (read-only): tab moves between tables · v or q: back to the cell", id="review-head")
+        yield StatusLine(self.cell_app.status_line(), id="review-status")
+        yield Static("review (read-only): tab moves between tables · v, q or escape: back to the cell",
+                     id="review-head")
         yield DataTable(id="review-sessions", cursor_type="row", zebra_stripes=True)
         yield DataTable(id="review-steps", cursor_type="row", zebra_stripes=True)
         yield DataTable(id="review-cands", cursor_type="row", zebra_stripes=True)
@@ -77,6 +119,7 @@ class ReviewScreen(ModalScreen[None]):
         yield Footer()
 
     def on_mount(self) -> None:
+        self.cell_app._update_status()  # the status line's colour (E-STOP) from the first frame
         self.query_one("#review-sessions", DataTable).add_columns("session", "task", "mode", "operator", "created")
         self.query_one("#review-steps", DataTable).add_columns(
             "trial", "step", "decision", "chosen", "cands", "execution", "iou", "coverage", "emd", "labels")

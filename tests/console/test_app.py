@@ -112,7 +112,7 @@ async def test_ranking_keys_are_stored_and_a_repeat_is_refused(setup, store):
         await pilot.press("down", "down", "r", "backspace")  # 3, undone
         assert app.ranking == [2, 1]
         await pilot.press("up", "up", "up", "r")  # 0
-        await pilot.press("u")
+        await pilot.press("u", "y")  # finishing a ranking executes: it asks first
         await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
         rec = steps(store, app)[0]
         assert rec.ranking.ranking == (2, 1, 0) and rec.ranking.unrankable == (3,)
@@ -129,7 +129,7 @@ async def test_emergency_stop_during_execution_is_recorded_and_the_app_stays_up(
         await pilot.press("a")
         await wait_until(pilot, lambda: len(robot.executed) == 1 and app.busy == "executing")
         t0 = time.monotonic()
-        await pilot.press("escape")
+        await pilot.press("space")
         await wait_until(pilot, lambda: len(setup.loop.history) == 1 and app.busy is None)
         assert time.monotonic() - t0 < 5
         out = setup.loop.history[0]
@@ -163,9 +163,9 @@ async def test_autonomous_mode_runs_ras_on_a_tiny_policy(store):
         async with app.run_test() as pilot:
             await wait_until(pilot, ready(app), timeout=40)
             assert st.loop.history == []  # nothing runs before the operator confirms
-            await pilot.press("g")
+            await pilot.press("g", "y")  # the first start asks
             await wait_until(pilot, lambda: len(st.loop.history) >= 1, timeout=40)
-            await pilot.press("escape")
+            await pilot.press("space")
             await wait_until(pilot, lambda: app.busy is None, timeout=40)
             assert not app.auto_running
             rec = steps(store, app)[0]

@@ -123,15 +123,14 @@ async def test_mode_switches_start_a_new_session_and_are_recorded(setup, store):
 
         await pilot.press("m")  # ranking → autonomous asks first
         assert isinstance(app.screen, ConfirmScreen)
-        await pilot.press("escape")  # the emergency stop works on the question too
-        assert isinstance(app.screen, ConfirmScreen) and any("EMERGENCY STOP" in m for m in app.messages)
-        await pilot.press("n")
+        await pilot.press("escape")  # escape only cancels: no stop
+        assert not isinstance(app.screen, ConfirmScreen) and not any("EMERGENCY STOP" in m for m in app.messages)
         assert app.mode == "ranking" and setup.loop.session_id == second and not app.auto_running
         await pilot.press("m", "y")
         third = setup.loop.session_id
         assert app.mode == "autonomous" and third != second and app.auto_running
         await wait_until(pilot, lambda: len(steps(store, app)) >= 1)
-        await pilot.press("escape")  # stops RAS whatever it is doing
+        await pilot.press("space")  # the E-STOP stops RAS whatever it is doing
         await wait_until(pilot, lambda: app.busy is None and not app.auto_running)
     assert [s.mode.value for s in store.list_sessions()] == ["guided", "ranking", "autonomous"]
     assert steps(store, app)[0].decision.kind.value == "approved"
@@ -163,7 +162,7 @@ async def test_mode_switches_are_refused_without_a_proposer_and_during_execution
             await pilot.press("m")
             assert "refused: mode: busy (executing); switch between steps" in app.messages
             assert app.mode == "guided" and st.loop.session_id == sid
-            await pilot.press("escape")
+            await pilot.press("space")
             await wait_until(pilot, lambda: app.busy is None)
         assert [s.id for s in store.list_sessions()] == [sid]
     finally:
@@ -179,7 +178,7 @@ async def test_t_captures_the_segmented_cloud_as_the_tasks_target(setup, store):
         assert store.targets("rope") == []
         await pilot.press("n")
         await wait_until(pilot, ready(app))
-        await pilot.press("t")
+        await pilot.press("t", "y")  # it asks first
         got = store.latest_target("rope", "rope")
         np.testing.assert_array_equal(got.cloud.points, app.observed.cloud.points)
         np.testing.assert_array_equal(got.cloud.colors, app.observed.cloud.colors)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from console.app import ConsoleApp
+from console.app_screens import ConfirmScreen
 from console.headless import build_sim_loop
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
@@ -46,7 +47,7 @@ async def test_ranking_with_a0_better_stores_exactly_the_pairs_of_the_judgement(
         await pilot.press("b")
         assert app.a0 is a0 and app.a0_better
         assert "a0 set (better than all)" in str(app.status_bar.render())
-        await pilot.press("u")
+        await pilot.press("u", "y")
         await wait_until(pilot, lambda: len(ranking.loop.history) == 1 and ready(app)())
         assert app.a0 is None and not app.a0_better  # the next state starts unjudged
 
@@ -75,7 +76,7 @@ async def test_without_a0_better_no_a0_pairs_are_made_and_the_best_ranked_runs(r
     async with app.run_test() as pilot:
         await wait_until(pilot, ready(app))
         app.annotate_a0(expert_a0(ranking))
-        await pilot.press("down", "r", "down", "r", "u")  # 1, 2; 0 and 3 unrankable
+        await pilot.press("down", "r", "down", "r", "u", "y")  # 1, 2; 0 and 3 unrankable
         await wait_until(pilot, lambda: len(ranking.loop.history) == 1 and ready(app)())
     rec = steps(store, app)[0]
     assert rec.ranking.a0 is not None and not rec.ranking.a0_better
@@ -111,7 +112,7 @@ async def test_a0_is_picked_in_the_viewer_and_drawn_there(ranking, store):
             await pilot.press("b")
             assert viewer.state.a0_better and viewer.handles.a0_label.text == "a0 (better than all)"
             assert "judged better than every candidate" in viewer.panel.ranking.content
-            await pilot.press("u")
+            await pilot.press("u", "y")
             await wait_until(pilot, lambda: len(ranking.loop.history) == 1 and ready(app)())
             assert viewer.state.a0 is None and viewer.handles.a0_line is None  # a new state
         rec = steps(store, app)[0]
@@ -137,7 +138,9 @@ async def test_ranking_clicks_in_the_viewer_rank_in_the_app(ranking, store):
             await asyncio.to_thread(viewer.click_candidate, 3)  # a repeat: the viewer refuses it
             await pilot.pause(0.1)
             assert app.ranking == [3, 0] and "already ranked" in viewer.state.message
-            await asyncio.to_thread(viewer.rest_unrankable)  # the panel button finishes like u
+            await asyncio.to_thread(viewer.rest_unrankable)  # the panel button finishes like u: it asks
+            await wait_until(pilot, lambda: isinstance(app.screen, ConfirmScreen))
+            await pilot.press("y")
             await wait_until(pilot, lambda: len(ranking.loop.history) == 1)
         rec = steps(store, app)[0]
         assert rec.ranking.ranking == (3, 0) and rec.ranking.unrankable == (1, 2)
