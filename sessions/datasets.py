@@ -22,7 +22,7 @@ from hardware.annotation import RankingAnnotation
 from hardware.primitives import PrimitiveKind
 from sessions.codec import actions_array
 from sessions.errors import BlobError, InvalidRecordError
-from sessions.records import StepKey, StepProblem, StoredStep
+from sessions.records import UNUSABLE_OUTCOMES, StepKey, StepProblem, StoredStep
 from sessions.store import SessionStore
 
 TRAIN = "train"
@@ -32,13 +32,16 @@ VALIDATION = "validation"
 @dataclass(frozen=True)
 class Selection:
     """Which recorded states a dataset draws from. ``since`` inclusive, ``until`` exclusive, on the
-    session's creation time (Unix seconds or datetimes; naive datetimes are local time)."""
+    session's creation time (Unix seconds or datetimes; naive datetimes are local time).
+    ``include_discarded``: also draw from trials the operator ended as re-recorded or discarded (left out
+    by default: the operator said they are not data; they stay in the store, marked)."""
 
     task: str
     sessions: tuple[str, ...] | None = None
     since: float | datetime | None = None
     until: float | datetime | None = None
     operator: str | None = None
+    include_discarded: bool = False
 
     def __post_init__(self) -> None:
         if not self.task:
@@ -156,7 +159,11 @@ def _selected_steps(store: SessionStore, sel: Selection, problems: list[StepProb
                 store.get_session(sid)  # raises "no session" for a typo; else it is another task's
                 raise InvalidRecordError(f"session {sid} is not a '{sel.task}' session (or outside the dates/operator)")
     for info in infos:
-        yield from store.steps(info.id, load_observation=False, problems=problems)
+        unusable = set() if sel.include_discarded else {
+            t.index for t in store.trials(info.id) if t.outcome in UNUSABLE_OUTCOMES}
+        for st in store.steps(info.id, load_observation=False, problems=problems):
+            if st.key.trial not in unusable:
+                yield st
 
 
 def _load_points(store: SessionStore, step: StoredStep, problems: list[StepProblem]) -> np.ndarray | None:

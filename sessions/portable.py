@@ -377,7 +377,8 @@ store with `deformpam sessions import DIR`, or read it directly with numpy and a
     primitive, params (the primitive's fixed parameters, metres/seconds), cell_hash (sha256 of the cell
     file), policy (checkpoint identities by role), code_version, created, notes) and `counts`.
   - `trial`: `trial` (index from 0), `seed`, `started`, `ended` (Unix seconds or null), `outcome`
-    (success, max_steps, cut_short, done, stopped, failed, interrupted or null), `initial_metrics`.
+    (success, max_steps, cut_short, done, stopped, failed, interrupted, rerecorded, discarded or null;
+    rerecorded and discarded trials are kept but were not meant as data), `initial_metrics`.
   - `step`: `trial`, `index` (from 0 within the trial), `file` (its npz, relative to this folder),
     `sha256` (of that file), `n_points`, `has_frame`, `created`, `candidates` ({{primitive, points:
     N x 2 x 3}}), `rewards` (N numbers or null) and `scorer` (who computed them), `decision` ({{kind:

@@ -59,6 +59,12 @@ class TrialOutcome(StrEnum):
     STOPPED = "stopped"
     FAILED = "failed"
     INTERRUPTED = "interrupted"  # its writer died with the trial open; marked at the store's next open
+    RERECORDED = "rerecorded"  # the operator records it again from the same seed's initial state (a new trial)
+    DISCARDED = "discarded"  # the operator invalidated it; kept, marked, and left out of training data
+
+
+# Outcomes whose steps training data leaves out unless asked (``Selection(include_discarded=True)``).
+UNUSABLE_OUTCOMES = frozenset({TrialOutcome.RERECORDED, TrialOutcome.DISCARDED})
 
 
 class AnnotationKind(StrEnum):

@@ -147,3 +147,17 @@ def test_a_missing_blob_skips_its_state_and_says_so(store):
     ds = build_sl_dataset(store, Selection("rope"))
     assert [s.key.index for s in ds.states] == [0, 2]
     assert [p.key for p in ds.skipped] == [st.key] and "missing" in ds.skipped[0].problem
+
+
+def test_rerecorded_and_discarded_trials_stay_stored_but_leave_training_data_unless_asked(store):
+    info = store.create_session("rope", "guided", "alice")
+    for t, outcome in enumerate(["success", "rerecorded", "discarded", "max_steps"]):
+        store.start_trial(info.id, seed=t)
+        store.record_step(info.id, synthetic_step("rope", t, 0, n_points=300))
+        store.end_trial(info.id, t, outcome)
+    for build in (build_sl_dataset, build_preference_dataset):
+        assert {s.key.trial for s in build(store, Selection("rope")).states} == {0, 3}
+        every = build(store, Selection("rope", include_discarded=True))
+        assert {s.key.trial for s in every.states} == {0, 1, 2, 3}
+    assert [t.outcome.value for t in store.trials(info.id)] == ["success", "rerecorded", "discarded", "max_steps"]
+    assert len(list(store.steps(info.id))) == 4  # marked, never deleted
