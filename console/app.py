@@ -110,6 +110,8 @@ class ConsoleApp(App):
         self._init_key: tuple[str, int] | None = None
         self._init_metrics: Any = None
         self.reset_pending = False  # a trial ended: the next one starts after the cell's reset
+        self.reset_seed: int | None = None  # the seed the next reset draws, when not the next one (re-record)
+        self.ended: tuple[int, str] | None = None  # the last ended trial and its outcome (the status line's)
 
     # -- layout --------------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
@@ -279,7 +281,7 @@ class ConsoleApp(App):
                  else "- (next after the reset: n)" if self.reset_pending and not self.busy else "-")
         estop = ("E-STOP clear" if loop.halted is None
                  else f"E-STOP ENGAGED: {loop.halted} (e clears it)")
-        parts = [mode, f"trial {trial}  step {loop.step_index}/{loop.task.max_steps}", estop]
+        parts = [mode, f"trial {trial}  step {loop.step_index}/{loop.task.max_steps}", self.phase(), estop]
         if self.busy:
             parts.append(self.busy + "…")
         viewer = "viewer none"
@@ -293,6 +295,21 @@ class ConsoleApp(App):
             if after:
                 timings += f"  |  last step {self.last.index}: {fmt_timings(after)}"
         return "  |  ".join(parts) + "\n" + viewer + "  |  " + timings
+
+    def phase(self) -> str:
+        """Where the trial's lifecycle stands: reset (the cell's or the operator's), stepping, or ended."""
+        loop = self.loop
+        if loop.trial is not None:
+            return "phase stepping"
+        if self.busy == "resetting" or (self.busy and self.reset_pending):
+            return "phase reset (the cell re-draws its initial state)"
+        ended = f" (trial {self.ended[0]}: {self.ended[1]})" if self.ended else ""
+        if not self.reset_pending:
+            return "phase reset (n observes the cell as it is)"
+        if loop.reset_cell is None:
+            again = " to trial " + str(self.ended[0]) + "'s initial state" if self.reset_seed is not None and self.ended else ""
+            return f"phase reset{ended}: reset the object{again}, then press n"
+        return f"phase ended{ended}: n resets the cell and starts the next trial"
 
     def _status_details(self) -> str:
         """The main screen's lines under the status line: metrics, then task, session, sort, target, ranking."""
@@ -379,9 +396,9 @@ class ConsoleApp(App):
             loop.start_trial(seed=loop.seed if loop.trial_seed is None else loop.trial_seed,
                              initial_metrics=self._last_metrics())
             return
-        seed = loop.next_trial_seed()
+        seed = loop.next_trial_seed() if self.reset_seed is None else self.reset_seed
         loop.reset_trial(seed)
-        self.reset_pending = False
+        self.reset_pending, self.reset_seed = False, None
         how = "the simulated cell re-drew its initial state" if loop.reset_cell is not None else "reset by the operator"
         self.call_from_thread(self.log_line, f"trial {loop.trial} (seed {seed}): {how}")
 
@@ -1012,6 +1029,7 @@ class ConsoleApp(App):
         if ended is not None:
             self.loop.end_trial(ended)
             self.log_line(f"trial {self.loop.trial} ended: {ended}")
+            self.ended = (self.loop.trial, str(ended))
             self.loop.trial = None
             self.reset_pending = True
             self.auto_running = False
@@ -1033,6 +1051,54 @@ class ConsoleApp(App):
             self.log_line("reset the object on the table, then press n to start the next trial")
         elif not out.stopped:
             self._begin_step()  # after an ended trial: the cell's reset, then the next trial's step 0
+
+    # -- re-record / discard the open trial (never deleted: ended with an outcome that says so) ------------
+    def action_rerecord_trial(self) -> None:
+        """End the open trial as ``rerecorded`` (asked once) and record it again from its seed's initial state."""
+        self._abandon_trial(TrialOutcome.RERECORDED)
+
+    def action_discard_trial(self) -> None:
+        """End the open trial as ``discarded`` (asked once); the next trial starts after the reset."""
+        self._abandon_trial(TrialOutcome.DISCARDED)
+
+    def _abandon_trial(self, outcome: TrialOutcome) -> None:
+        again = outcome is TrialOutcome.RERECORDED
+        action = "rerecord_trial" if again else "discard_trial"
+        if not self._may(action):
+            return
+        loop = self.loop
+        trial, seed, n = loop.trial, loop.trial_seed, loop.step_index
+        if again:
+            then = (f"The simulated cell then re-draws the initial state of seed {seed} and a new trial records it again."
+                    if loop.reset_cell is not None else
+                    "Then put the object back as it was at the start of this trial and press n to record it again.")
+        else:
+            then = ("The simulated cell then re-draws the next seed's initial state for the next trial."
+                    if loop.reset_cell is not None else "Then reset the object and press n for the next trial.")
+        question = (f"Trial {trial} (seed {seed}, {n} recorded step{'s' if n != 1 else ''}) ends as '{outcome}'. Its "
+                    "steps stay in the store, marked, and training data leaves them out.\n" + then)
+
+        def end() -> None:
+            if not self._may(action) or loop.trial != trial:  # the state changed while asking
+                self.refuse(f"{action.replace('_', ' ')}: trial {trial} is no longer the open one")
+                return
+            loop.end_trial(outcome)
+            loop.trial, self.reset_pending, self.ended = None, True, (trial, str(outcome))
+            self.reset_seed = seed if again else None
+            self.observed = self.proposal = None
+            self._reset_judgement()
+            self.log_line(f"trial {trial} ended: {outcome} (kept in the store, left out of training data)")
+            self._fill_table()
+            self._update_plot()
+            self._update_status()
+            if loop.reset_cell is None:
+                what = f"back to trial {trial}'s initial state" if again else "on the table"
+                self.log_line(f"reset the object {what}, then press n to start the next trial")
+            else:
+                self._begin_step()  # the cell's reset (the same seed when re-recording), then step 0
+
+        title = "Re-record the trial" if again else "Discard the trial"
+        self._ask(question, end, title=title, yes="re-record" if again else "discard")
 
     async def action_quit(self) -> None:
         if self._may("quit"):

@@ -63,6 +63,10 @@ KEYS: tuple[Binding, ...] = (
     _key("n", "next_trial", "next trial", "start the next trial after the reset (a real cell: once the "
          "object is reset on the table)"),
     _key("n", "new_step", "observe", "capture, segment and propose again at this state"),
+    _key("w", "rerecord_trial", "re-record", "end the open trial as re-recorded (kept, marked, left out of "
+         "training data) and record it again from the same initial state (asks first)", show=False),
+    _key("delete,j", "discard_trial", "discard", "end the open trial as discarded (kept, marked, left out of "
+         "training data); the next trial starts after the reset (asks first)", show=False),
     _key("m", "cycle_mode", "mode", "switch mode guided → ranking → autonomous (a new session; "
          "autonomous asks first)"),
     _key("t", "capture_target", "target", "capture the segmented cloud as the object's target (asks first)",
@@ -279,6 +283,20 @@ def _between_steps(label: str):
     return rule
 
 
+def _abandon(label: str):
+    """Re-record / discard: the open trial, between steps (a step in flight is recorded first)."""
+    def rule(app: ConsoleApp) -> Availability:
+        if (b := _busy(app, label)) is not None:
+            return b
+        if app.auto_running:
+            return _no(f"{label}: autonomous RAS is running; pause it first (g)")
+        if app.loop.trial is None:
+            return _no(f"{label}: no trial is open (the last one ended; n starts the next)")
+        return YES
+
+    return rule
+
+
 def _mode(app: ConsoleApp) -> Availability:
     if app.busy:
         return _no(f"mode: busy ({app.busy}); switch between steps")
@@ -309,6 +327,7 @@ _RULES = {
     "ras_start": lambda app: _ras(app, "start"), "ras_pause": lambda app: _ras(app, "pause"),
     "ras_resume": lambda app: _ras(app, "resume"), "skip": _skip_or_done("skip"), "done": _skip_or_done("done"),
     "override": _override, "check_all": _check_all, "cancel": _cancel, "next_trial": _step(True),
-    "new_step": _step(False), "cycle_mode": _mode, "capture_target": _target,
+    "new_step": _step(False), "rerecord_trial": _abandon("re-record"), "discard_trial": _abandon("discard"),
+    "cycle_mode": _mode, "capture_target": _target,
     "cycle_sort": _sort, "review": _between_steps("review"), "quit": _quit,
 }
