@@ -13,6 +13,39 @@ have_libusb() {
   [[ $libs == *libusb-1.0.so.0* ]]
 }
 
+# pip's own output, condensed: one line per package it collects, one per stage after that. Every line
+# also goes to the log ($1), which is what a failure shows.
+pip_progress() {
+  local log=$1 raw line n=0 pkgs
+  : >"$log"
+  while IFS= read -r raw || [[ -n $raw ]]; do
+    printf '%s\n' "$raw" >>"$log"
+    line=${raw#"${raw%%[![:space:]]*}"}  # pip indents its sub-steps
+    case $line in
+      "Collecting "*)
+        n=$((n + 1))
+        printf 'bootstrap:   %3d %s\n' "$n" "${line#Collecting }" ;;
+      "Building editable for "* | "Building wheel for "*)
+        printf 'bootstrap: %s\n' "${line%% (*}" ;;
+      "Installing collected packages: "*)
+        IFS=, read -ra pkgs <<<"${line#*: }"
+        printf 'bootstrap: installing %d packages (unpacking torch and open3d takes the longest)\n' "${#pkgs[@]}" ;;
+      "Successfully installed "*)
+        read -ra pkgs <<<"${line#Successfully installed }"
+        printf 'bootstrap: installed %d packages\n' "${#pkgs[@]}" ;;
+    esac
+  done
+}
+
+# Run pip ("$@", after the log's path) with its output condensed by pip_progress; returns pip's own exit
+# status: under pipefail the pipe's status would do too, but PIPESTATUS says whose it is.
+pip_condensed() {
+  local log=$1
+  shift
+  "$@" 2>&1 | pip_progress "$log"
+  return "${PIPESTATUS[0]}"
+}
+
 # Sourced (tests): define the functions only.
 [[ "${BASH_SOURCE[0]}" == "$0" ]] || return 0
 
@@ -54,9 +87,11 @@ if [ ! -x "$VENV/bin/python" ]; then
   echo "bootstrap: creating $VENV with $($PYTHON --version)"
   "$PYTHON" -m venv "$VENV"
 fi
-echo "bootstrap: installing deformpam and its dependencies into $VENV (first time: about 2 minutes)"
+echo "bootstrap: installing deformpam and its dependencies into $VENV (first time: about 4 minutes;"
+echo "bootstrap: 3 min 58 s measured on a 2-core machine)"
 log="$VENV/pip-install.log"
-if ! "$VENV/bin/pip" install --disable-pip-version-check -e '.[test]' >"$log" 2>&1; then
+# Unbuffered: pip's lines come as they happen, not in 8 KiB blocks at the end.
+if ! pip_condensed "$log" env PYTHONUNBUFFERED=1 "$VENV/bin/pip" install --disable-pip-version-check -e '.[test]'; then
   grep -v 'is ignored: it is neither a file nor a directory' "$log" | tail -30 >&2
   echo "bootstrap: pip install failed; full log in $log" >&2
   exit 1

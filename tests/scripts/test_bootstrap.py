@@ -54,3 +54,49 @@ def test_sourcing_the_script_only_defines_its_functions(tmp_path):
                          text=True, timeout=60, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == [str(tmp_path), "function"]  # no cd, no install
+
+
+PIP_OUTPUT = """Obtaining file:///work/deformpam
+  Installing build dependencies: started
+Collecting torch==2.13.0 (from deformpam==0.1.0)
+  Downloading torch-2.13.0-cp311-none-linux_x86_64.whl (190.1 MB)
+     ━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━━ 190.1/190.1 MB 50.0 MB/s eta 0:00:00
+Collecting open3d==0.20.0 (from deformpam==0.1.0)
+  Using cached open3d-0.20.0-cp311-cp311-manylinux_2_31_x86_64.whl (900 MB)
+Building wheels for collected packages: deformpam
+  Building editable for deformpam (pyproject.toml): started
+Installing collected packages: torch, open3d, deformpam
+Successfully installed deformpam-0.1.0 open3d-0.20.0 torch-2.13.0"""
+
+
+def pip_condensed(tmp_path: Path, rc: int) -> tuple[subprocess.CompletedProcess, Path]:
+    """Source the script and run its pip filter on a stand-in pip that prints pip's usual lines and
+    exits with ``rc``, under the script's own ``set -euo pipefail``."""
+    fake = tmp_path / "pip"
+    fake.write_text(f"#!/usr/bin/env bash\ncat <<'OUT'\n{PIP_OUTPUT}\nOUT\necho 'a warning' >&2\nexit {rc}\n")
+    fake.chmod(0o755)
+    log = tmp_path / "pip.log"
+    cmd = f'source "{SCRIPT}"; if pip_condensed "{log}" "{fake}" install x; then echo "rc 0"; else echo "rc $?"; fi'
+    return subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=60), log
+
+
+def test_pip_output_is_condensed_to_one_line_a_package_and_the_whole_log_is_kept(tmp_path):
+    out, log = pip_condensed(tmp_path, 0)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "bootstrap:     1 torch==2.13.0 (from deformpam==0.1.0)",
+        "bootstrap:     2 open3d==0.20.0 (from deformpam==0.1.0)",
+        "bootstrap: Building editable for deformpam",
+        "bootstrap: installing 3 packages (unpacking torch and open3d takes the longest)",
+        "bootstrap: installed 3 packages",
+        "rc 0",
+    ]
+    assert log.read_text() == PIP_OUTPUT + "\na warning\n"  # stderr too, for a failure's report
+
+
+@pytest.mark.parametrize("rc", [1, 3])
+def test_a_failing_pip_is_a_failure_although_the_filter_succeeds(tmp_path, rc):
+    out, log = pip_condensed(tmp_path, rc)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines()[-1] == f"rc {rc}"
+    assert "Successfully installed" in log.read_text()
