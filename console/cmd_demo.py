@@ -61,7 +61,15 @@ def run(args: argparse.Namespace) -> int:
     method = demo_method(task.name)
     store = open_store(args.out / "sessions")
     try:
-        if args.headless or not (sys.stdin.isatty() and sys.stdout.isatty()):
+        headless = args.headless or not (sys.stdin.isatty() and sys.stdout.isatty())
+        from policy.shipped import shipped_checkpoints
+
+        checkpoints = {role: f"{method.identities.get(role, '?')} ({path})"
+                       for role, path in shipped_checkpoints(task.name).items()}
+        for line in preamble(task, checkpoints, initial_metrics(task.name, args.seed), args.seed,
+                             headless=headless, out=args.out, store_root=store.root):
+            print(line)
+        if headless:
             return _headless(args, task, method, store)
         from console.app_run import run_console
 
@@ -69,6 +77,40 @@ def run(args: argparse.Namespace) -> int:
                            host=args.host, port=args.port)
     finally:
         store.close()
+
+
+def initial_metrics(task: str, seed: int):
+    """The metrics of the first trial's initial state (the simulated cell drawn from ``seed``)."""
+    from hardware.sim.registry import make_cell
+
+    return make_cell(task, seed).metrics()
+
+
+APP_KEYS = ("a approve the selected candidate", "r rank it (ranking mode)", "g start / pause RAS",
+            "space E-STOP (e clears it)", "w re-record / j discard the trial", "? every key", "q quit")
+
+
+def preamble(task, checkpoints: dict[str, str], metrics, seed: int, *, headless: bool, out: Path,
+             store_root: Path) -> list[str]:
+    """What the demo says before it starts: the task, where its first state starts, the checkpoints, and
+    what the operator can do next, so a first run explains itself before the app takes the screen."""
+    op = "≤" if task.success_metric == "emd" else "≥"
+    lines = [
+        f"demo: task {task.name}: {task.description} ({task.primitive.value}, at most {task.max_steps} steps; "
+        f"success: {task.success_metric} {op} {task.success_threshold:g})",
+        f"demo: trial 0 starts from seed {seed}: IoU {metrics.iou:.3f}  coverage {metrics.coverage:.3f}  "
+        f"EMD {metrics.emd * 100:.2f} cm",
+        "demo: checkpoints: " + ", ".join(f"{role} {ident}" for role, ident in checkpoints.items()),
+    ]
+    if headless:
+        lines += [f"demo: next: RAS decides every step; pictures go to {out / task.name}/trial*_step_NNN.png, "
+                  f"the session to {store_root}",
+                  f"demo: review it with: deformpam sessions --sessions {store_root} list, then "
+                  f"deformpam sessions --sessions {store_root} show SESSION (or v in the app)"]
+    else:
+        lines += ["demo: next, in the app: " + "; ".join(APP_KEYS),
+                  "demo: the viewer's URL is in the app's status line"]
+    return lines
 
 
 def _headless(args: argparse.Namespace, task, method, store) -> int:

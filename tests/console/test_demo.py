@@ -11,6 +11,8 @@ def test_demo_runs_the_deformpam_method_on_the_shipped_checkpoints(tmp_path, cap
     assert main(["demo", "--headless", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "method deformpam" in out and "Recorded in" in out
+    assert out.startswith("demo: task tshirt: ") and "demo: trial 0 starts from seed 0: IoU " in out  # said first
+    assert "demo: review it with: deformpam sessions" in out
     store = open_store(tmp_path / "sessions", create=False)
     try:
         (info,) = store.list_sessions()
@@ -64,3 +66,27 @@ def test_each_picture_is_titled_with_the_metrics_of_the_state_it_shows(tmp_path)
     assert abs(first.after.coverage - first.metrics.coverage) > 0.2  # the fling changed the state a lot ...
     assert abs(shown - first.metrics.coverage) < 0.06  # ... and the title describes the pictured one
     assert f"{first.after.coverage:.3f} after it" in first.title
+
+
+def test_the_demo_says_the_task_its_starting_metrics_checkpoints_and_what_to_do_next(tmp_path):
+    from pathlib import Path
+
+    from console.cmd_demo import initial_metrics, preamble
+    from hardware.sim.registry import make_cell
+    from hardware.tasks import get_task
+
+    task = get_task("tshirt")
+    m = initial_metrics("tshirt", 3)
+    assert m == make_cell("tshirt", 3).metrics()
+    ck = {"sl": "sl-1", "dpo": "dpo-2"}
+    app = preamble(task, ck, m, 3, headless=False, out=Path("runs/demo"), store_root=Path("runs/demo/sessions"))
+    assert app[0].startswith("demo: task tshirt: unfold a crumpled T-shirt flat (") and "at most 10 steps" in app[0]
+    assert app[1] == (f"demo: trial 0 starts from seed 3: IoU {m.iou:.3f}  coverage {m.coverage:.3f}  "
+                      f"EMD {m.emd * 100:.2f} cm")
+    assert app[2] == "demo: checkpoints: sl sl-1, dpo dpo-2"
+    assert all(k in app[3] for k in ("a approve", "r rank", "g start", "space E-STOP", "? every key"))
+    assert "viewer" in app[4]
+    headless = preamble(task, ck, m, 3, headless=True, out=tmp_path, store_root=tmp_path / "sessions")
+    assert headless[:3] == app[:3]
+    assert f"pictures go to {tmp_path / 'tshirt'}/trial*_step_NNN.png" in headless[3]
+    assert f"deformpam sessions --sessions {tmp_path / 'sessions'} list" in headless[4]
