@@ -304,8 +304,8 @@ class ConsoleApp(App):
         if self.busy == "resetting" or (self.busy and self.reset_pending):
             return "phase reset (the cell re-draws its initial state)"
         ended = f" (trial {self.ended[0]}: {self.ended[1]})" if self.ended else ""
-        if not self.reset_pending:
-            return "phase reset (n observes the cell as it is)"
+        if not self.reset_pending:  # the first trial opens on the cell as it is
+            return "phase stepping (trial opening)" if self.busy else "phase reset (n observes the cell as it is)"
         if loop.reset_cell is None:
             again = " to trial " + str(self.ended[0]) + "'s initial state" if self.reset_seed is not None and self.ended else ""
             return f"phase reset{ended}: reset the object{again}, then press n"
