@@ -32,6 +32,7 @@ from console.viewer._events import (
     Refused,
     ViewerEvent,
 )
+from console.viewer._labels import leader_segments, spread_labels
 from console.viewer._state import (
     METRIC_NAMES,
     SURFACE_WORDS,
@@ -54,6 +55,7 @@ TARGET_MAX_POINTS = 1200
 PICK_BRIDGE = 0.04  # height (m) of the line joining two picked points
 A0_COLOR = (220, 20, 60)  # the annotated optimal action: a colour no candidate or pick uses
 WORKSPACE_COLOR = (60, 100, 200)
+LEADER_COLOR = (90, 90, 90)  # glyph-to-label lines
 TABLE_COLOR = (214, 210, 200)
 CLOUD_POINT_SIZE = 0.005
 DEFAULT_CAMERA = ((0.12, -0.78, 0.72), (0.12, -0.02, 0.0))  # position, look_at (m); x offset clears the panel
@@ -90,6 +92,8 @@ class SceneHandles:
     """The viser handles the viewer keeps; tests read their props (colours, positions).
 
     markers / shafts / heads: batched meshes, instance i of shafts and heads = candidate i;
+    labels: one per candidate, spread apart (``spread_labels``); leaders: lines from a glyph to
+    its label where the label had to move (None when none moved).
     ``markers_of[j]`` is the candidate of marker instance j (fling has two markers each).
     candidate_colors: (n, 3) uint8 sRGB, the colour each candidate is meant to appear in; the
     meshes' ``batched_colors`` hold the same colours in linear RGB (see ``srgb_to_linear``).
@@ -104,6 +108,7 @@ class SceneHandles:
     heads: viser.BatchedMeshHandle | None = None
     halo: viser.BatchedMeshHandle | None = None
     labels: list[viser.LabelHandle] = field(default_factory=list)
+    leaders: viser.LineSegmentsHandle | None = None
     picks: viser.BatchedMeshHandle | None = None
     pick_line: viser.LineSegmentsHandle | None = None
     pick_labels: list[viser.LabelHandle] = field(default_factory=list)
@@ -671,6 +676,7 @@ class Viewer:
         if n == 0 or kind is None:
             h.halo.visible = False
             self._sync_labels([], np.zeros((0, 3)))
+            self._sync_leaders(np.zeros((0, 2, 3), np.float32))
             return
         lay = g.layout(s.candidates, kind, s.selected)
         unsafe = np.array([s.is_unsafe(i) for i in range(n)], bool)
@@ -717,7 +723,10 @@ class Viewer:
             h.halo.visible = True
         else:
             h.halo.visible = False
-        self._sync_labels([self._label_text(s, i) for i in range(n)], lay.label_pos)
+        order = ([s.selected] if s.selected is not None else []) + [i for i in range(n) if i != s.selected]
+        pos = spread_labels(lay.label_pos, order=order)
+        self._sync_labels([self._label_text(s, i) for i in range(n)], pos)
+        self._sync_leaders(leader_segments(lay.label_pos - np.float32([0, 0, g.LABEL_LIFT]), lay.label_pos, pos))
 
     @staticmethod
     def _label_text(s: ViewerState, i: int) -> str:
@@ -755,6 +764,23 @@ class Viewer:
                         font_screen_scale=0.85,
                     )  # fmt: skip
                 )
+
+    def _sync_leaders(self, segments: np.ndarray) -> None:
+        """Thin grey lines from glyphs to labels that were moved off their glyph."""
+        h = self._h
+        if len(segments) == 0:
+            if h.leaders is not None:
+                h.leaders.remove()
+                h.leaders = None
+            return
+        if h.leaders is None or len(h.leaders.points) != len(segments):
+            if h.leaders is not None:
+                h.leaders.remove()
+            h.leaders = self._server.scene.add_line_segments(
+                "/candidates/leaders", segments, LEADER_COLOR, thickness=1.5, thickness_units="screen"
+            )
+        else:
+            h.leaders.points = segments
 
     def _render_picks(self, s: ViewerState) -> None:
         h = self._h
@@ -901,7 +927,8 @@ def _legend_md(s: ViewerState) -> str:
     glyph = "arrow start → end" if s.kind is not PrimitiveKind.FLING else "two grasp markers joined by a line"
     return (
         f"{base}  \nGrey = failed safety; magenta halo = selected; glyph: {glyph}.  \n"
-        "Labels: [index] #reward rank (rank numbers as given while ranking)."
+        "Labels: [index] #reward rank (rank numbers as given while ranking); "
+        "a grey line joins a label moved off a crowded glyph to it."
     )
 
 
