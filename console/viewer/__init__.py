@@ -16,6 +16,7 @@ from console.viewer._events import (
     Refused,
     ViewerEvent,
 )
+from console.viewer._plan import PlanSketch, PlanSketcher
 from console.viewer._state import (
     ViewerInputError,
     ViewerState,
@@ -32,6 +33,8 @@ __all__ = [
     "RankingChanged",
     "Refused",
     "PanelHandles",
+    "PlanSketch",
+    "PlanSketcher",
     "SceneHandles",
     "Viewer",
     "ViewerEvent",

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from console.viewer._plan import PlanSketch
 from hardware.cloud import PointCloud
 from hardware.primitives import PrimitiveKind
 from hardware.tasks import TABLE, TaskSpec
@@ -66,6 +67,8 @@ class ViewerState:
     safety_ok: per candidate True (passed), False (failed, drawn grey) or None (not checked);
         None for the whole field = nothing checked.
     safety_reasons: per candidate, why it failed ("" when it did not); None = no reasons.
+    plans: per candidate, the ``PlanSketch`` of its checked plan (None: no ok verdict); None for
+        the whole field = no plans. The selected candidate's plan is drawn.
     selected: index of the highlighted candidate, or None.
     ranking_active: the operator is ranking: candidate clicks append to ``ranking``.
     ranking: candidate indices ranked so far, best first. unrankable: indices set aside.
@@ -94,6 +97,7 @@ class ViewerState:
     ranks: tuple[int, ...] | None = None
     safety_ok: tuple[bool | None, ...] | None = None
     safety_reasons: tuple[str, ...] | None = None
+    plans: tuple[PlanSketch | None, ...] | None = None
     selected: int | None = None
     ranking_active: bool = False
     ranking: tuple[int, ...] = ()
@@ -161,6 +165,13 @@ class ViewerState:
             if len(why) != n:
                 raise ValueError(f"safety_reasons must have {n} entries, got {len(why)}")
             set_("safety_reasons", why)
+        if self.plans is not None:
+            plans = tuple(self.plans)
+            if len(plans) != n:
+                raise ValueError(f"plans must have {n} entries, got {len(plans)}")
+            if any(p is not None and not isinstance(p, PlanSketch) for p in plans):
+                raise ValueError("plans entries must be PlanSketch or None (PlanSketcher.sketch(verdict))")
+            set_("plans", plans)
         if self.selected is not None:
             sel = int(self.selected)
             if not 0 <= sel < n:
@@ -236,6 +247,13 @@ class ViewerState:
         if self.safety_reasons is None:
             return "failed the safety check" if self.is_unsafe(i) else ""
         return self.safety_reasons[i] or ("failed the safety check" if self.is_unsafe(i) else "")
+
+    @property
+    def selected_plan(self) -> PlanSketch | None:
+        """The selected candidate's plan sketch, or None (nothing selected, or no plan)."""
+        if self.selected is None or self.plans is None:
+            return None
+        return self.plans[self.selected]
 
     @property
     def ranking_done(self) -> bool:

@@ -33,6 +33,7 @@ from console.viewer._events import (
     ViewerEvent,
 )
 from console.viewer._labels import leader_segments, spread_labels
+from console.viewer._plan import PlanSketch
 from console.viewer._state import (
     METRIC_NAMES,
     SURFACE_WORDS,
@@ -56,6 +57,9 @@ PICK_BRIDGE = 0.04  # height (m) of the line joining two picked points
 A0_COLOR = (220, 20, 60)  # the annotated optimal action: a colour no candidate or pick uses
 WORKSPACE_COLOR = (60, 100, 200)
 LEADER_COLOR = (90, 90, 90)  # glyph-to-label lines
+PLAN_COLORS = ((0, 160, 200), (150, 60, 200))  # the checked plan, per arm in the cell's order (left, right)
+ARM_SLOTS = ("left", "right")  # the shipped cell's arm names: each arm keeps its colour
+ARM_DIM = 0.55  # the arm chains are drawn darker than their tool paths
 TABLE_COLOR = (214, 210, 200)
 CLOUD_POINT_SIZE = 0.005
 DEFAULT_CAMERA = ((0.12, -0.78, 0.72), (0.12, -0.02, 0.0))  # position, look_at (m); x offset clears the panel
@@ -94,6 +98,8 @@ class SceneHandles:
     markers / shafts / heads: batched meshes, instance i of shafts and heads = candidate i;
     labels: one per candidate, spread apart (``spread_labels``); leaders: lines from a glyph to
     its label where the label had to move (None when none moved).
+    plan_path / plan_arms: the selected candidate's checked plan (tool path per arm, the arms'
+    chains at the start pose; colours per arm, ``PLAN_COLORS``); None when there is none.
     ``markers_of[j]`` is the candidate of marker instance j (fling has two markers each).
     candidate_colors: (n, 3) uint8 sRGB, the colour each candidate is meant to appear in; the
     meshes' ``batched_colors`` hold the same colours in linear RGB (see ``srgb_to_linear``).
@@ -113,6 +119,9 @@ class SceneHandles:
     pick_line: viser.LineSegmentsHandle | None = None
     pick_labels: list[viser.LabelHandle] = field(default_factory=list)
     a0_line: viser.LineSegmentsHandle | None = None
+    plan_path: viser.LineSegmentsHandle | None = None
+    plan_arms: viser.LineSegmentsHandle | None = None
+    plan_of: PlanSketch | None = None
     a0_label: viser.LabelHandle | None = None
     markers_of: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     candidate_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
@@ -580,6 +589,7 @@ class Viewer:
             self._render_glyphs(s)
             self._render_picks(s)
             self._render_a0(s)
+            self._render_plan(s)
             self._render_panel(s)
             self._sync_scene_click(s)
         self._rendered = s
@@ -852,6 +862,43 @@ class Viewer:
             h.a0_label.text = text
             h.a0_label.position = pos
 
+    def _render_plan(self, s: ViewerState) -> None:
+        """The selected candidate's checked plan: where its tool goes (one polyline per moving arm)
+        and the arms at the start pose (base to tool as a chain); re-drawn only when it changes."""
+        h = self._h
+        sketch = s.selected_plan
+        if sketch is h.plan_of:
+            return
+        for name in ("plan_path", "plan_arms"):
+            handle = getattr(h, name)
+            if handle is not None:
+                handle.remove()
+                setattr(h, name, None)
+        h.plan_of = sketch
+        if sketch is None:
+            return
+        paths, path_cols, chains, chain_cols = [], [], [], []
+        for k, arm in enumerate(sketch.arms):
+            slot = ARM_SLOTS.index(arm) if arm in ARM_SLOTS else k
+            col = np.array(PLAN_COLORS[slot % len(PLAN_COLORS)], np.uint8)
+            seg = sketch.path_segments(k)
+            paths.append(seg)
+            path_cols.append(np.broadcast_to(col, (len(seg), 2, 3)))
+            seg = sketch.link_segments(k)
+            chains.append(seg)
+            chain_cols.append(np.broadcast_to((col * ARM_DIM).astype(np.uint8), (len(seg), 2, 3)))
+        scene = self._server.scene
+        if sum(len(p) for p in paths):
+            h.plan_path = scene.add_line_segments(
+                "/plan/tool_path", np.concatenate(paths), np.ascontiguousarray(np.concatenate(path_cols)),
+                thickness=3.0, thickness_units="screen",
+            )  # fmt: skip
+        if sum(len(c) for c in chains):
+            h.plan_arms = scene.add_line_segments(
+                "/plan/arms", np.concatenate(chains), np.ascontiguousarray(np.concatenate(chain_cols)),
+                thickness=6.0, thickness_units="screen",
+            )  # fmt: skip
+
     def _sync_scene_click(self, s: ViewerState) -> None:
         """Scene-level clicks are only listened to while picking, so ordinary clicks and
         camera drags stay untouched."""
@@ -945,7 +992,12 @@ def _selected_md(s: ViewerState) -> str:
         parts.append("safety ok" if s.safety_ok[i] else f"**unsafe**: {s.reason(i)}")
     roles = s.kind.roles if s.kind else ("a", "b")
     c = s.candidates[i]
-    return " · ".join(parts) + f"  \n{roles[0]} {_fmt_point(c[0])} → {roles[1]} {_fmt_point(c[1])}"
+    text = " · ".join(parts) + f"  \n{roles[0]} {_fmt_point(c[0])} → {roles[1]} {_fmt_point(c[1])}"
+    plan = s.selected_plan
+    if plan is not None:
+        text += (f"  \n**Plan** {plan.duration:.1f} s by {'+'.join(plan.arms)} (tool path drawn, arms at the start): "
+                 + " → ".join(plan.segments))
+    return text
 
 
 def _safety_md(s: ViewerState) -> str:
