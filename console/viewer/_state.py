@@ -55,6 +55,8 @@ class ViewerState:
     """What the viewer shows, as plain data (metres, world frame).
 
     cloud: the segmented object cloud (points float32 (P, 3), colours uint8 (P, 3) or None).
+    after: review mode's view of the state after the step: its cloud, drawn over ``cloud`` in one
+        colour (None: nothing to compare).
     color_mode: "true" = the cloud's own colours (grey when it has none); "height" = by z.
     task: the task (workspace box, target, primitive, max steps); None draws no workspace.
     target: the target overlay, float32 (M, 3); None = ``task.target_points()``, moved to the
@@ -87,6 +89,7 @@ class ViewerState:
     """
 
     cloud: PointCloud | None = None
+    after: PointCloud | None = None
     color_mode: ColorMode = "true"
     task: TaskSpec | None = None
     target: np.ndarray | None = None
@@ -119,6 +122,8 @@ class ViewerState:
             raise ValueError(
                 f"cloud must be a hardware.cloud.PointCloud or None, got {type(self.cloud).__name__}"
             )
+        if self.after is not None and not isinstance(self.after, PointCloud):
+            raise ValueError(f"after must be a hardware.cloud.PointCloud or None, got {type(self.after).__name__}")
         if self.color_mode not in ("true", "height"):
             raise ValueError(f"color_mode must be 'true' or 'height', got {self.color_mode!r}")
         if self.target is not None:

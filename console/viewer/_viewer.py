@@ -62,6 +62,7 @@ ARM_SLOTS = ("left", "right")  # the shipped cell's arm names: each arm keeps it
 ARM_DIM = 0.55  # the arm chains are drawn darker than their tool paths
 TABLE_COLOR = (214, 210, 200)
 CLOUD_POINT_SIZE = 0.005
+AFTER_COLOR = (255, 150, 40)  # review mode: the state after the step, over the one before
 DEFAULT_CAMERA = ((0.12, -0.78, 0.72), (0.12, -0.02, 0.0))  # position, look_at (m); x offset clears the panel
 DEFAULT_FOV_DEG = 55.0
 
@@ -106,6 +107,7 @@ class SceneHandles:
     """
 
     cloud: viser.PointCloudHandle | None = None
+    after: viser.PointCloudHandle | None = None
     target: viser.PointCloudHandle | None = None
     table: viser.BoxHandle | None = None
     workspace: viser.LineSegmentsHandle | None = None
@@ -152,6 +154,9 @@ class PanelHandles:
     colors: Any = None
     metrics: Any = None
     plot: Any = None
+    review_folder: Any = None
+    timeline: Any = None
+    review: Any = None
 
 
 class Viewer:
@@ -359,6 +364,42 @@ class Viewer:
         with self._lock:
             self.update(self._state.start_pick(purpose))
 
+    # ----- review: a recorded trial's states on a timeline -------------------------------
+    def set_timeline(self, frames: Any) -> None:
+        """Review a recorded trial: ``frames`` are its states (``ViewerState``) before each step, then
+        the final one. A "Step" slider scrubs through them; each shows the state before the step and,
+        over it, the cloud after (``ViewerState.after``). An empty sequence leaves review."""
+        frames = tuple(frames)
+        if any(not isinstance(f, ViewerState) for f in frames):
+            raise TypeError("set_timeline() takes ViewerState frames")
+        with self._lock:
+            self._frames = frames
+            self._p.review_folder.visible = bool(frames)
+            if frames:
+                self._p.timeline.max = max(len(frames) - 1, 1)
+                self._p.timeline.disabled = len(frames) < 2
+                self.show_frame(0)
+
+    @property
+    def frame(self) -> int:
+        """The timeline position shown (0 = before the first step)."""
+        return self._frame
+
+    def show_frame(self, i: int) -> None:
+        """Show timeline position ``i``: the state before step ``i + 1`` with the state after it."""
+        with self._lock:
+            if not self._frames:
+                raise ViewerInputError("no recorded trial to review")
+            i = int(min(max(i, 0), len(self._frames) - 1))
+            self._frame = i
+            nxt = self._frames[i + 1] if i + 1 < len(self._frames) else None
+            last = len(self._frames) - 1
+            self.update(self._frames[i].replace(after=None if nxt is None else nxt.cloud, mode="review"))
+            self._p.timeline.value = i
+            text = (f"Before step {i + 1} of {last}; after it in orange." if nxt is not None
+                    else f"Final state, after {last} step(s).")
+            self._p.review.content = text
+
     # ----- operator actions (what browser clicks and buttons do; these emit events) ---------
     def _operate(self, fn: Callable[[ViewerState], tuple[ViewerState, list[ViewerEvent]]]) -> ViewerState:
         with self._lock:
@@ -490,6 +531,11 @@ class Viewer:
 
         return cb
 
+    def _on_timeline(self, event: Any) -> None:
+        if getattr(event, "client", None) is None or not self._frames:
+            return
+        self.show_frame(int(round(self._p.timeline.value)))
+
     def _on_display(self, _event: Any) -> None:
         if getattr(_event, "client", None) is None:
             return
@@ -521,6 +567,12 @@ class Viewer:
         with gui.add_folder("Display"):
             self._p.show_target = gui.add_checkbox("Target overlay", initial_value=True)
             self._p.colors = gui.add_dropdown("Cloud colours", ("true", "height"), initial_value="true")
+        self._p.review_folder = gui.add_folder("Review", visible=False)
+        with self._p.review_folder:
+            self._p.timeline = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0)
+            self._p.review = gui.add_markdown("")
+        self._frames: tuple[ViewerState, ...] = ()
+        self._frame = 0
         with gui.add_folder("Metrics"):
             self._p.metrics = gui.add_markdown("")
             self._p.plot = gui.add_uplot(
@@ -545,6 +597,7 @@ class Viewer:
         self._p.undo_pick.on_click(self._on_gui(self.undo_pick))
         self._p.cancel.on_click(self._on_gui(self.cancel_pick))
         self._p.show_target.on_update(self._on_display)
+        self._p.timeline.on_update(self._on_timeline)
         self._p.colors.on_update(self._on_display)
         self._gui_text: dict[str, str] = {}
 
@@ -584,6 +637,7 @@ class Viewer:
             return
         with self._server.atomic():
             self._render_cloud(s)
+            self._render_after(s)
             self._render_target(s)
             self._render_workspace(s)
             self._render_glyphs(s)
@@ -622,6 +676,24 @@ class Viewer:
         h.cloud.points = pts
         h.cloud.colors = np.ascontiguousarray(cols)
         h.cloud.visible = True
+
+    def _render_after(self, s: ViewerState) -> None:
+        """Review's after-view: the next state's cloud in one colour, so what moved stands out."""
+        h = self._h
+        if s.after is None or len(s.after) == 0:
+            if h.after is not None:
+                h.after.remove()
+                h.after = None
+            return
+        if h.after is not None and len(h.after.points) == len(s.after):
+            h.after.points = s.after.points
+            return
+        if h.after is not None:
+            h.after.remove()
+        h.after = self._server.scene.add_point_cloud(
+            "/after", s.after.points, AFTER_COLOR, point_size=CLOUD_POINT_SIZE * 0.8, point_shape="circle",
+            precision="float32",
+        )  # fmt: skip
 
     def _render_target(self, s: ViewerState) -> None:
         h = self._h
