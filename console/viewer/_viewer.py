@@ -32,6 +32,8 @@ from console.viewer._events import (
     Refused,
     ViewerEvent,
 )
+from console.viewer._labels import leader_segments, spread_labels
+from console.viewer._plan import PlanSketch
 from console.viewer._state import (
     METRIC_NAMES,
     SURFACE_WORDS,
@@ -54,8 +56,13 @@ TARGET_MAX_POINTS = 1200
 PICK_BRIDGE = 0.04  # height (m) of the line joining two picked points
 A0_COLOR = (220, 20, 60)  # the annotated optimal action: a colour no candidate or pick uses
 WORKSPACE_COLOR = (60, 100, 200)
+LEADER_COLOR = (90, 90, 90)  # glyph-to-label lines
+PLAN_COLORS = ((0, 160, 200), (150, 60, 200))  # the checked plan, per arm in the cell's order (left, right)
+ARM_SLOTS = ("left", "right")  # the shipped cell's arm names: each arm keeps its colour
+ARM_DIM = 0.55  # the arm chains are drawn darker than their tool paths
 TABLE_COLOR = (214, 210, 200)
 CLOUD_POINT_SIZE = 0.005
+AFTER_COLOR = (255, 150, 40)  # review mode: the state after the step, over the one before
 DEFAULT_CAMERA = ((0.12, -0.78, 0.72), (0.12, -0.02, 0.0))  # position, look_at (m); x offset clears the panel
 DEFAULT_FOV_DEG = 55.0
 
@@ -90,12 +97,17 @@ class SceneHandles:
     """The viser handles the viewer keeps; tests read their props (colours, positions).
 
     markers / shafts / heads: batched meshes, instance i of shafts and heads = candidate i;
+    labels: one per candidate, spread apart (``spread_labels``); leaders: lines from a glyph to
+    its label where the label had to move (None when none moved).
+    plan_path / plan_arms: the selected candidate's checked plan (tool path per arm, the arms'
+    chains at the start pose; colours per arm, ``PLAN_COLORS``); None when there is none.
     ``markers_of[j]`` is the candidate of marker instance j (fling has two markers each).
     candidate_colors: (n, 3) uint8 sRGB, the colour each candidate is meant to appear in; the
     meshes' ``batched_colors`` hold the same colours in linear RGB (see ``srgb_to_linear``).
     """
 
     cloud: viser.PointCloudHandle | None = None
+    after: viser.PointCloudHandle | None = None
     target: viser.PointCloudHandle | None = None
     table: viser.BoxHandle | None = None
     workspace: viser.LineSegmentsHandle | None = None
@@ -104,10 +116,14 @@ class SceneHandles:
     heads: viser.BatchedMeshHandle | None = None
     halo: viser.BatchedMeshHandle | None = None
     labels: list[viser.LabelHandle] = field(default_factory=list)
+    leaders: viser.LineSegmentsHandle | None = None
     picks: viser.BatchedMeshHandle | None = None
     pick_line: viser.LineSegmentsHandle | None = None
     pick_labels: list[viser.LabelHandle] = field(default_factory=list)
     a0_line: viser.LineSegmentsHandle | None = None
+    plan_path: viser.LineSegmentsHandle | None = None
+    plan_arms: viser.LineSegmentsHandle | None = None
+    plan_of: PlanSketch | None = None
     a0_label: viser.LabelHandle | None = None
     markers_of: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     candidate_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
@@ -138,6 +154,9 @@ class PanelHandles:
     colors: Any = None
     metrics: Any = None
     plot: Any = None
+    review_folder: Any = None
+    timeline: Any = None
+    review: Any = None
 
 
 class Viewer:
@@ -345,6 +364,42 @@ class Viewer:
         with self._lock:
             self.update(self._state.start_pick(purpose))
 
+    # ----- review: a recorded trial's states on a timeline -------------------------------
+    def set_timeline(self, frames: Any) -> None:
+        """Review a recorded trial: ``frames`` are its states (``ViewerState``) before each step, then
+        the final one. A "Step" slider scrubs through them; each shows the state before the step and,
+        over it, the cloud after (``ViewerState.after``). An empty sequence leaves review."""
+        frames = tuple(frames)
+        if any(not isinstance(f, ViewerState) for f in frames):
+            raise TypeError("set_timeline() takes ViewerState frames")
+        with self._lock:
+            self._frames = frames
+            self._p.review_folder.visible = bool(frames)
+            if frames:
+                self._p.timeline.max = max(len(frames) - 1, 1)
+                self._p.timeline.disabled = len(frames) < 2
+                self.show_frame(0)
+
+    @property
+    def frame(self) -> int:
+        """The timeline position shown (0 = before the first step)."""
+        return self._frame
+
+    def show_frame(self, i: int) -> None:
+        """Show timeline position ``i``: the state before step ``i + 1`` with the state after it."""
+        with self._lock:
+            if not self._frames:
+                raise ViewerInputError("no recorded trial to review")
+            i = int(min(max(i, 0), len(self._frames) - 1))
+            self._frame = i
+            nxt = self._frames[i + 1] if i + 1 < len(self._frames) else None
+            last = len(self._frames) - 1
+            self.update(self._frames[i].replace(after=None if nxt is None else nxt.cloud, mode="review"))
+            self._p.timeline.value = i
+            text = (f"Before step {i + 1} of {last}; after it in orange." if nxt is not None
+                    else f"Final state, after {last} step(s).")
+            self._p.review.content = text
+
     # ----- operator actions (what browser clicks and buttons do; these emit events) ---------
     def _operate(self, fn: Callable[[ViewerState], tuple[ViewerState, list[ViewerEvent]]]) -> ViewerState:
         with self._lock:
@@ -476,6 +531,11 @@ class Viewer:
 
         return cb
 
+    def _on_timeline(self, event: Any) -> None:
+        if getattr(event, "client", None) is None or not self._frames:
+            return
+        self.show_frame(int(round(self._p.timeline.value)))
+
     def _on_display(self, _event: Any) -> None:
         if getattr(_event, "client", None) is None:
             return
@@ -507,6 +567,12 @@ class Viewer:
         with gui.add_folder("Display"):
             self._p.show_target = gui.add_checkbox("Target overlay", initial_value=True)
             self._p.colors = gui.add_dropdown("Cloud colours", ("true", "height"), initial_value="true")
+        self._p.review_folder = gui.add_folder("Review", visible=False)
+        with self._p.review_folder:
+            self._p.timeline = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0)
+            self._p.review = gui.add_markdown("")
+        self._frames: tuple[ViewerState, ...] = ()
+        self._frame = 0
         with gui.add_folder("Metrics"):
             self._p.metrics = gui.add_markdown("")
             self._p.plot = gui.add_uplot(
@@ -531,6 +597,7 @@ class Viewer:
         self._p.undo_pick.on_click(self._on_gui(self.undo_pick))
         self._p.cancel.on_click(self._on_gui(self.cancel_pick))
         self._p.show_target.on_update(self._on_display)
+        self._p.timeline.on_update(self._on_timeline)
         self._p.colors.on_update(self._on_display)
         self._gui_text: dict[str, str] = {}
 
@@ -570,11 +637,13 @@ class Viewer:
             return
         with self._server.atomic():
             self._render_cloud(s)
+            self._render_after(s)
             self._render_target(s)
             self._render_workspace(s)
             self._render_glyphs(s)
             self._render_picks(s)
             self._render_a0(s)
+            self._render_plan(s)
             self._render_panel(s)
             self._sync_scene_click(s)
         self._rendered = s
@@ -607,6 +676,24 @@ class Viewer:
         h.cloud.points = pts
         h.cloud.colors = np.ascontiguousarray(cols)
         h.cloud.visible = True
+
+    def _render_after(self, s: ViewerState) -> None:
+        """Review's after-view: the next state's cloud in one colour, so what moved stands out."""
+        h = self._h
+        if s.after is None or len(s.after) == 0:
+            if h.after is not None:
+                h.after.remove()
+                h.after = None
+            return
+        if h.after is not None and len(h.after.points) == len(s.after):
+            h.after.points = s.after.points
+            return
+        if h.after is not None:
+            h.after.remove()
+        h.after = self._server.scene.add_point_cloud(
+            "/after", s.after.points, AFTER_COLOR, point_size=CLOUD_POINT_SIZE * 0.8, point_shape="circle",
+            precision="float32",
+        )  # fmt: skip
 
     def _render_target(self, s: ViewerState) -> None:
         h = self._h
@@ -671,6 +758,7 @@ class Viewer:
         if n == 0 or kind is None:
             h.halo.visible = False
             self._sync_labels([], np.zeros((0, 3)))
+            self._sync_leaders(np.zeros((0, 2, 3), np.float32))
             return
         lay = g.layout(s.candidates, kind, s.selected)
         unsafe = np.array([s.is_unsafe(i) for i in range(n)], bool)
@@ -717,7 +805,10 @@ class Viewer:
             h.halo.visible = True
         else:
             h.halo.visible = False
-        self._sync_labels([self._label_text(s, i) for i in range(n)], lay.label_pos)
+        order = ([s.selected] if s.selected is not None else []) + [i for i in range(n) if i != s.selected]
+        pos = spread_labels(lay.label_pos, order=order)
+        self._sync_labels([self._label_text(s, i) for i in range(n)], pos)
+        self._sync_leaders(leader_segments(lay.label_pos - np.float32([0, 0, g.LABEL_LIFT]), lay.label_pos, pos))
 
     @staticmethod
     def _label_text(s: ViewerState, i: int) -> str:
@@ -755,6 +846,23 @@ class Viewer:
                         font_screen_scale=0.85,
                     )  # fmt: skip
                 )
+
+    def _sync_leaders(self, segments: np.ndarray) -> None:
+        """Thin grey lines from glyphs to labels that were moved off their glyph."""
+        h = self._h
+        if len(segments) == 0:
+            if h.leaders is not None:
+                h.leaders.remove()
+                h.leaders = None
+            return
+        if h.leaders is None or len(h.leaders.points) != len(segments):
+            if h.leaders is not None:
+                h.leaders.remove()
+            h.leaders = self._server.scene.add_line_segments(
+                "/candidates/leaders", segments, LEADER_COLOR, thickness=1.5, thickness_units="screen"
+            )
+        else:
+            h.leaders.points = segments
 
     def _render_picks(self, s: ViewerState) -> None:
         h = self._h
@@ -825,6 +933,43 @@ class Viewer:
             h.a0_line.points = seg
             h.a0_label.text = text
             h.a0_label.position = pos
+
+    def _render_plan(self, s: ViewerState) -> None:
+        """The selected candidate's checked plan: where its tool goes (one polyline per moving arm)
+        and the arms at the start pose (base to tool as a chain); re-drawn only when it changes."""
+        h = self._h
+        sketch = s.selected_plan
+        if sketch is h.plan_of:
+            return
+        for name in ("plan_path", "plan_arms"):
+            handle = getattr(h, name)
+            if handle is not None:
+                handle.remove()
+                setattr(h, name, None)
+        h.plan_of = sketch
+        if sketch is None:
+            return
+        paths, path_cols, chains, chain_cols = [], [], [], []
+        for k, arm in enumerate(sketch.arms):
+            slot = ARM_SLOTS.index(arm) if arm in ARM_SLOTS else k
+            col = np.array(PLAN_COLORS[slot % len(PLAN_COLORS)], np.uint8)
+            seg = sketch.path_segments(k)
+            paths.append(seg)
+            path_cols.append(np.broadcast_to(col, (len(seg), 2, 3)))
+            seg = sketch.link_segments(k)
+            chains.append(seg)
+            chain_cols.append(np.broadcast_to((col * ARM_DIM).astype(np.uint8), (len(seg), 2, 3)))
+        scene = self._server.scene
+        if sum(len(p) for p in paths):
+            h.plan_path = scene.add_line_segments(
+                "/plan/tool_path", np.concatenate(paths), np.ascontiguousarray(np.concatenate(path_cols)),
+                thickness=3.0, thickness_units="screen",
+            )  # fmt: skip
+        if sum(len(c) for c in chains):
+            h.plan_arms = scene.add_line_segments(
+                "/plan/arms", np.concatenate(chains), np.ascontiguousarray(np.concatenate(chain_cols)),
+                thickness=6.0, thickness_units="screen",
+            )  # fmt: skip
 
     def _sync_scene_click(self, s: ViewerState) -> None:
         """Scene-level clicks are only listened to while picking, so ordinary clicks and
@@ -901,7 +1046,8 @@ def _legend_md(s: ViewerState) -> str:
     glyph = "arrow start → end" if s.kind is not PrimitiveKind.FLING else "two grasp markers joined by a line"
     return (
         f"{base}  \nGrey = failed safety; magenta halo = selected; glyph: {glyph}.  \n"
-        "Labels: [index] #reward rank (rank numbers as given while ranking)."
+        "Labels: [index] #reward rank (rank numbers as given while ranking); "
+        "a grey line joins a label moved off a crowded glyph to it."
     )
 
 
@@ -918,7 +1064,12 @@ def _selected_md(s: ViewerState) -> str:
         parts.append("safety ok" if s.safety_ok[i] else f"**unsafe**: {s.reason(i)}")
     roles = s.kind.roles if s.kind else ("a", "b")
     c = s.candidates[i]
-    return " · ".join(parts) + f"  \n{roles[0]} {_fmt_point(c[0])} → {roles[1]} {_fmt_point(c[1])}"
+    text = " · ".join(parts) + f"  \n{roles[0]} {_fmt_point(c[0])} → {roles[1]} {_fmt_point(c[1])}"
+    plan = s.selected_plan
+    if plan is not None:
+        text += (f"  \n**Plan** {plan.duration:.1f} s by {'+'.join(plan.arms)} (tool path drawn, arms at the start): "
+                 + " → ".join(plan.segments))
+    return text
 
 
 def _safety_md(s: ViewerState) -> str:
