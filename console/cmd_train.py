@@ -91,6 +91,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "samples within 2 cm of a label, median distance): in the history and on loss.png")
     s.add_argument("--noise-draws", type=int, default=None, metavar="D",
                    help="noise draws per labelled action and step, in one pass (default: TrainConfig's)")
+    s.add_argument("--low-noise-weight", type=float, default=None, metavar="W",
+                   help="weight the x0-MSE by clamp(SNR, 1, W), so low noise, where a sample's precision is "
+                        "made, gets up to W times the weight (1 = plain x0-MSE; default: TrainConfig's)")
     s.set_defaults(func=train_sl)
 
     d = tsub.add_parser("dpo", help="stage 2: Diffusion-DPO finetuning of the SL policy on ranked states",
@@ -161,7 +164,8 @@ def train_sl(args: argparse.Namespace) -> int:
         console.print(f"[yellow]skipped[/] {problem}")
     console.print(f"training on {len(data.states)} states ({len(data.train)} train / {len(data.validation)} "
                   f"validation) from {len(data.trials)} trials")
-    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", noise_draws="noise_draws")
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", noise_draws="noise_draws",
+                low_noise_weight="low_noise_weight")
     if args.model is not None:
         kw["model"] = ModelConfig.preset(args.model, get_task(args.task))
     cfg = TrainConfig(seed=args.seed, device=args.device, resume=not args.no_resume, progress=True, **kw)

@@ -31,7 +31,7 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
     "ModelConfig": {"local_k": 0, "local_dim": 64, "local_scale": 8.0, "prediction": "epsilon",
                     "canonical_yaw": False, "self_condition": False},
     "DiffusionConfig": {},
-    "TrainConfig": {"noise_draws": 1},
+    "TrainConfig": {"noise_draws": 1, "low_noise_weight": 1.0},
 }
 
 

@@ -74,6 +74,10 @@ class TrainConfig:
         the SL model); its network config must be this run's. A resumable state in ``out_dir`` wins.
     noise_draws: noise draws (and timesteps) per labelled action in each step, all in one pass over one
         encoding: lower-variance gradients for little extra cost (measured, docs/ARCHITECTURE.md).
+    low_noise_weight: an x0-predicting model's x0-MSE is weighted by clamp(SNR_t, 1, this): plain x0-MSE
+        spends its gradient on high noise, where the error is the modes' spread and cannot fall, while the
+        precision of a sample is made at low noise (measured best of 1-5000: 100, docs/ARCHITECTURE.md).
+        1 = plain x0-MSE (what a saved config without the field trained with).
     model / diffusion / augment: None = the task's defaults.
     """
 
@@ -93,9 +97,14 @@ class TrainConfig:
     resume: bool = True
     init_from: str | None = None
     noise_draws: int = 4
+    low_noise_weight: float = 100.0
     model: ModelConfig | None = None
     diffusion: DiffusionConfig | None = None
     augment: AugmentConfig | None = None
+
+    def __post_init__(self) -> None:
+        if not self.low_noise_weight >= 1.0:  # written so that NaN fails too
+            raise ValueError(f"low_noise_weight must be >= 1 (1 = plain x0-MSE), got {self.low_noise_weight}")
 
     def resolved(self, task: TaskSpec, device: torch.device) -> TrainConfig:
         """Fill in every default that depends on the task or device."""
@@ -124,7 +133,7 @@ def noise_and_timesteps(shape: torch.Size, train_steps: int, gen: torch.Generato
 
 
 def sl_loss(net: torch.nn.Module, diffusion: Diffusion, batch: Batch, noise: torch.Tensor, t: torch.Tensor,
-            parallel: bool = True, self_condition: bool = False) -> torch.Tensor:
+            parallel: bool = True, self_condition: bool = False, low_noise_weight: float = 1.0) -> torch.Tensor:
     """Masked ε-MSE (x0-MSE for an x0-predicting model). ``parallel``: all actions of a state in one pass
     over one encoder call; otherwise a loop over the actions, re-encoding the cloud each time (the
     benchmark's baseline). ``self_condition``: this batch conditions on a no-grad first estimate."""
@@ -141,6 +150,9 @@ def sl_loss(net: torch.nn.Module, diffusion: Diffusion, batch: Batch, noise: tor
             a = diffusion.alphas_cumprod(eps.device)[t][..., None, None]
             x0 = (x_t - (1.0 - a).sqrt() * eps) / a.sqrt()
         per_action = (x0 - batch.actions).square().mean(dim=(-1, -2))
+        if low_noise_weight > 1.0:  # clamp(SNR, 1, w): more weight where precision is made (TrainConfig)
+            a = diffusion.alphas_cumprod(per_action.device)[t].float()
+            per_action = per_action * (a / (1.0 - a)).clamp(1.0, low_noise_weight)
         return (per_action * batch.mask).sum() / batch.mask.sum().clamp(min=1.0)
     if parallel:
         eps = net(batch.xyz, x_t, t, centre)
@@ -462,7 +474,8 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist,
                 for g in opt.param_groups:
                     g["lr"] = lr_at(step, total_steps, cfg)
                 sc = cfg.model.self_condition and bool(np.random.default_rng([cfg.seed, epoch, it, 3]).random() < 0.5)
-                loss = sl_loss(model, diffusion, batch, noise.to(device), t.to(device), self_condition=sc)
+                loss = sl_loss(model, diffusion, batch, noise.to(device), t.to(device), self_condition=sc,
+                               low_noise_weight=cfg.low_noise_weight)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip:

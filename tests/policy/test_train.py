@@ -171,3 +171,24 @@ def test_warm_start_begins_from_the_given_weights_and_refuses_another_shape(tmp_
     with pytest.raises(CheckpointError, match=r"init_from checkpoint .*field 'model\.d_model'"):
         train(states, "rope", tmp_path / "d", tiny_cfg(epochs=1, model=ModelConfig.tiny(d_model=48),
                                                         init_from=str(tmp_path / "a")))
+
+
+def test_low_noise_weight_scales_the_x0_error_by_clamped_snr():
+    """The weight is clamp(SNR_t, 1, W) on each action's x0-MSE: 1 at high noise, W at the lowest."""
+    from policy.diffusion import Diffusion
+    from policy.train_sl import sl_loss
+
+    pol = DiffusionPolicy("rope", ModelConfig.preset("tiny", get_task("rope")), device="cpu", seed=0)
+    states = toy_states("rope", 2, n_points=300, seed=1)
+    prep = prepare_states(states, pol.normalizer)
+    batch = collate(prep, pol.model_config.n_points, np.random.default_rng(0), None, 0.4, True)
+    diffusion = Diffusion(pol.diffusion_config)
+    snr = diffusion.alphas_cumprod("cpu") / (1 - diffusion.alphas_cumprod("cpu"))
+    noise = torch.randn(batch.actions.shape, generator=torch.Generator().manual_seed(0))
+    for t_val, expect in ((99, 1.0), (0, 20.0), (20, float(snr[20].clamp(1, 20)))):
+        t = torch.full(batch.actions.shape[:2], t_val)
+        plain = sl_loss(pol.net, diffusion, batch, noise, t)
+        weighted = sl_loss(pol.net, diffusion, batch, noise, t, low_noise_weight=20.0)
+        assert float(weighted) == pytest.approx(expect * float(plain), rel=1e-4)
+    with pytest.raises(ValueError, match="low_noise_weight"):
+        TrainConfig(low_noise_weight=float("nan"))
