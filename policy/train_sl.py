@@ -76,8 +76,9 @@ class TrainConfig:
         encoding: lower-variance gradients for little extra cost (measured, docs/ARCHITECTURE.md).
     low_noise_weight: an x0-predicting model's x0-MSE is weighted by clamp(SNR_t, 1, this): plain x0-MSE
         spends its gradient on high noise, where the error is the modes' spread and cannot fall, while the
-        precision of a sample is made at low noise (measured best of 1-5000: 100, docs/ARCHITECTURE.md).
-        1 = plain x0-MSE (what a saved config without the field trained with).
+        precision of a sample is made at low noise (best fit of 1-5000: 100, docs/ARCHITECTURE.md). The
+        default stays 1 (plain x0-MSE) until stage 2 on top of a weighted model is measured: on the CPU toy
+        RAS picked the preferred mode in 0.75 of held-out states against 0.8+ with W = 1.
     model / diffusion / augment: None = the task's defaults.
     """
 
@@ -97,7 +98,7 @@ class TrainConfig:
     resume: bool = True
     init_from: str | None = None
     noise_draws: int = 4
-    low_noise_weight: float = 100.0
+    low_noise_weight: float = 1.0
     model: ModelConfig | None = None
     diffusion: DiffusionConfig | None = None
     augment: AugmentConfig | None = None
