@@ -41,13 +41,16 @@ def test_x0_model_returns_the_noise_its_x0_implies():
     with torch.no_grad():
         for p in pol.net.parameters():
             p.add_(torch.randn_like(p) * 0.05)
-    xyz = torch.randn(2, pol.model_config.n_points, 3) * 0.3
-    x = torch.randn(2, 5, 2, 3)
-    t = torch.randint(0, 100, (2, 5))
+    gen = torch.Generator().manual_seed(0)  # its own draws: the global RNG's state depends on test order
+    xyz = torch.randn(2, pol.model_config.n_points, 3, generator=gen) * 0.3
+    x = torch.randn(2, 5, 2, 3, generator=gen)
+    t = torch.randint(0, 100, (2, 5), generator=gen)
     with torch.no_grad():
         eps, x0 = pol.net.predict(xyz, x, t)
         a = pol.diffusion.alphas_cumprod("cpu")[t][..., None, None]
-        assert torch.allclose((x - (1 - a).sqrt() * eps) / a.sqrt(), x0, atol=1e-4)
+        # In the direction the model computes it: from x0 back to ε (dividing by √ᾱ near t = T would
+        # amplify float32 rounding a hundredfold).
+        assert torch.allclose((x - a.sqrt() * x0) / (1 - a).sqrt(), eps, atol=1e-4)
         assert torch.allclose(pol.net(xyz, x, t), eps)
 
 
