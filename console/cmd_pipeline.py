@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sl-epochs", type=int, default=None, help="SL epochs (default: the trainer's for the device)")
     p.add_argument("--dpo-epochs", type=int, default=None, help="DPO epochs (default: the trainer's for the device)")
     p.add_argument("--reward-epochs", type=int, default=None, help="reward-head epochs (default 40)")
+    p.add_argument("--low-noise-weight", type=float, default=None, metavar="W",
+                   help="SL x0-MSE weighted by clamp(SNR, 1, W): more weight at low noise (default 1, plain)")
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and stage-2 trials")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, ...")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/pipeline/TASK[-quick])")
@@ -61,7 +63,8 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
 
     over = {k: v for k, v in (("trials", args.trials), ("sweep_trials", args.sweep_trials), ("model", args.model),
                               ("sl_epochs", args.sl_epochs), ("dpo_epochs", args.dpo_epochs),
-                              ("reward_epochs", args.reward_epochs)) if v is not None}
+                              ("reward_epochs", args.reward_epochs),
+                              ("low_noise_weight", args.low_noise_weight)) if v is not None}
     over["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.no_sweep:
         over["sweep_ns"] = ()

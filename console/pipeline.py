@@ -50,6 +50,7 @@ class PipelineConfig:
     sl_sl_warm_start: SL+SL starts from the SL weights and trains ``sl_sl_epochs`` (None = a third of the
         SL run's) on stage-1 + stage-2 a0s: the CPU budget's choice; off (GPU default), it trains from
         scratch with the SL schedule, as the paper did.
+    low_noise_weight: the SL trainers' x0-MSE weight clamp(SNR, 1, W) (``TrainConfig.low_noise_weight``).
     """
 
     task: str
@@ -68,6 +69,7 @@ class PipelineConfig:
     reward_epochs: int | None = None
     sl_sl_warm_start: bool = True
     sl_sl_epochs: int | None = None
+    low_noise_weight: float = 1.0
     seed: int = 0
     device: str = "auto"
 
@@ -125,7 +127,7 @@ class PipelineConfig:
             ref = PipelineConfig.for_task(self.task, scale=self.stage1_states / base.stage1_states, device=self.device)
         flags = {"trials": "--trials", "sweep_trials": "--sweep-trials", "model": "--model",
                  "sl_epochs": "--sl-epochs", "dpo_epochs": "--dpo-epochs", "reward_epochs": "--reward-epochs",
-                 "seed": "--seed", "device": "--device"}
+                 "low_noise_weight": "--low-noise-weight", "seed": "--seed", "device": "--device"}
         for field_name, flag in flags.items():
             if getattr(self, field_name) != getattr(ref, field_name):
                 args.append(f"{flag} {getattr(self, field_name)}")
@@ -262,7 +264,7 @@ class Pipeline:
 
         kw = {"epochs": epochs} if epochs is not None else {}
         return TrainConfig(model=self.cfg.model_config(), diffusion=DiffusionConfig(), seed=self.cfg.seed,
-                           device=self.cfg.device, progress=False, **kw)
+                           device=self.cfg.device, progress=False, low_noise_weight=self.cfg.low_noise_weight, **kw)
 
     # -- stages ------------------------------------------------------------------------------------
     def collect_stage1(self) -> dict[str, Any]:
