@@ -18,7 +18,7 @@ import dataclasses
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.text import Text
@@ -33,7 +33,11 @@ from console.app_widgets import GREY, StatusLine, _fmt_params, fmt_timings, metr
 from console.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
 from hardware.annotation import RankingAnnotation
 from hardware.primitives import Action
+from hardware.safety.types import Verdict
 from sessions import Decision, SafetyRecord, Stage1Annotation, TargetInfo, TrialOutcome
+
+if TYPE_CHECKING:
+    from console.viewer import PlanSketch, PlanSketcher
 
 MODES = ("guided", "ranking", "autonomous")  # the cycle of ``m``; "review" is a screen, not a session mode
 NEEDS_PROPOSER = ("ranking", "autonomous")
@@ -96,6 +100,9 @@ class ConsoleApp(App):
         self.a0_better = False  # ranking mode: a0 judged better than every candidate
         self.safety: dict[int, SafetyRecord] = {}  # this proposal's checks, by candidate
         self.checked_all: tuple[SafetyRecord, ...] = ()  # h's checks at this state, stored with its step
+        self.plans: dict[int, PlanSketch] = {}  # this proposal's ok verdicts' plans, drawn in the viewer
+        self._sketcher: PlanSketcher | None = None  # built on the first plan to draw, then reused
+        self._sketch_lock = threading.Lock()
         self.sort_key = "index"
         self.busy: str | None = None  # "observing" / "checking" / "executing" while a worker runs
         self.auto_running = False
@@ -154,6 +161,10 @@ class ConsoleApp(App):
         if self.viewer is not None:
             for cb in self._viewer_listeners:
                 self.viewer.remove_listener(cb)
+        with self._sketch_lock:
+            if self._sketcher is not None:
+                self._sketcher.close()
+                self._sketcher = None
 
     # -- helpers -------------------------------------------------------------------------------
     def log_line(self, text: str) -> None:
@@ -405,6 +416,7 @@ class ConsoleApp(App):
     def _reset_judgement(self) -> None:
         self.ranking, self.aux, self.a0, self.a0_better, self.safety = [], [], None, False, {}
         self.checked_all = ()
+        self.plans = {}
 
     def _observe_work(self) -> None:
         try:
@@ -510,6 +522,7 @@ class ConsoleApp(App):
             safety_reasons=tuple(why for _, why in checks) if known else None,
             ranking_active=self.mode == "ranking" and len(self.ranking) < n, ranking=tuple(self.ranking),
             unrankable=(), a0=None if self.a0 is None else self.a0.points, a0_better=self.a0_better,
+            plans=tuple(self.plans.get(i) for i in range(n)) if self.plans else None,
             step=self.loop.step_index, mode=self.mode, metrics_history=tuple(self._metric_series()),
             notes=(("Session", self.loop.session_id),
                    ("Trial", str(self.loop.trial) if self.loop.trial is not None else "-")),
@@ -524,11 +537,28 @@ class ConsoleApp(App):
             cands = (np.stack([a.points for a in p.candidates]).astype(np.float32) if p.candidates
                      else np.zeros((0, 2, 3), np.float32))
             self.viewer.update(self.viewer.state.replace(
-                cloud=o.cloud, task=self.loop.task, target=None, primitive=None, candidates=cands, ranks=None,
+                cloud=o.cloud, after=None, task=self.loop.task, target=None, primitive=None, candidates=cands, ranks=None,
                 selected=self.selected, picking=None, picked=np.zeros((0, 3), np.float32), message="",
                 **self._viewer_fields()))
         except Exception as exc:
             self.log_line(f"viewer: {exc}")
+
+    def _sketch(self, verdict: Verdict, who: str) -> PlanSketch | None:
+        """The viewer's drawing of an ok verdict's plan (a worker's job: the first one builds the
+        sketcher's own PyBullet world, never the checker's); None without a viewer or when it fails,
+        which is logged and never stops the step."""
+        if self.viewer is None or not verdict.ok or verdict.plan is None:
+            return None
+        try:
+            with self._sketch_lock:
+                if self._sketcher is None:
+                    from console.viewer import PlanSketcher
+
+                    self._sketcher = PlanSketcher(getattr(self.loop.checker, "cell", None))
+                return self._sketcher.sketch(verdict)
+        except Exception as exc:
+            self._from_viewer(self.log_line, f"viewer: the plan of {who} is not drawn: {type(exc).__name__}: {exc}")
+            return None
 
     def _sync_viewer(self) -> None:
         if self.viewer is None or self.proposal is None:
@@ -778,24 +808,31 @@ class ConsoleApp(App):
         self.run_worker(lambda: self._check_work(proposal), thread=True, group="cell", exit_on_error=False)
 
     def _check_work(self, proposal: Proposal) -> None:
-        records = []
+        records, plans = [], {}
         try:
             for i, action in enumerate(proposal.candidates):
                 try:
-                    records.append(SafetyRecord.from_verdict(self.loop.check(action), candidate=i, source="check_all"))
+                    verdict = self.loop.check(action)
                 except ValueError as exc:  # off the table / wrong primitive
                     records.append(SafetyRecord(ok=False, reasons=(str(exc),), candidate=i, source="check_all"))
+                    continue
+                records.append(SafetyRecord.from_verdict(verdict, candidate=i, source="check_all"))
+                if (sketch := self._sketch(verdict, f"candidate {i}")) is not None:
+                    plans[i] = sketch
         except Exception as exc:
             self.call_from_thread(self._work_failed, "check", exc)
             return
-        self.call_from_thread(self._show_checks, proposal, records)
+        self.call_from_thread(self._show_checks, proposal, records, plans)
 
-    def _show_checks(self, proposal: Proposal, records: list[SafetyRecord]) -> None:
+    def _show_checks(self, proposal: Proposal, records: list[SafetyRecord],
+                     plans: dict[int, PlanSketch] | None = None) -> None:
         self.busy = None
         if proposal is not self.proposal:
             return
         for rec in records:
             self.safety[rec.candidate] = rec
+            self.plans.pop(rec.candidate, None)  # the latest check's plan, or none when it failed
+        self.plans.update(plans or {})
         self.checked_all = tuple(records)  # the latest check of every candidate is what the step keeps
         bad = [r for r in records if not r.ok]
         self.log_line(f"safety check: {len(records) - len(bad)} passed, {len(bad)} failed")
@@ -985,11 +1022,28 @@ class ConsoleApp(App):
         try:
             if self.loop.trial is None:  # not expected (the observation opened it); never record outside one
                 self._open_trial()
-            out = self.loop.finish_step(observed, proposal, choice, timeout_s=self.timeout_s)
+            out = self.loop.finish_step(observed, proposal, choice, timeout_s=self.timeout_s,
+                                        on_safe=lambda i, v: self._safe_to_run(proposal, i, v))
         except Exception as exc:
             self.call_from_thread(self._work_failed, "step", exc)
             return
         self.call_from_thread(self._after_step, observed, proposal, out)
+
+    def _safe_to_run(self, proposal: Proposal, index: int | None, verdict: Verdict) -> None:
+        """The worker's check passed: sketch the plan about to run (a candidate's; an override or a0 is
+        no candidate) and draw it while the robot executes."""
+        if index is None or (sketch := self._sketch(verdict, f"candidate {index}")) is None:
+            return
+        self._from_viewer(self._show_plan, proposal, index, sketch)
+
+    def _show_plan(self, proposal: Proposal, index: int, sketch: PlanSketch) -> None:
+        """Keep the running candidate's plan and select it, so the viewer draws what the robot does."""
+        if proposal is not self.proposal:
+            return
+        self.plans[index] = sketch
+        self._sync_viewer()
+        if self.selected != index:
+            self.select(index)
 
     def _after_step(self, observed: Observed, proposal: Proposal, out: StepOutcome) -> None:
         self.busy = None
@@ -1038,8 +1092,10 @@ class ConsoleApp(App):
             # Nothing moved: the same state and candidates stay, the refused ones greyed out.
             self.observed, self.proposal = observed, proposal
             checked = {v.candidate: v for v in (*self.checked_all, *out.verdicts) if v.candidate is not None}
+            plans = {i: p for i, p in self.plans.items() if i in checked and checked[i].ok}
             self._reset_judgement()
             self.safety = checked  # every failure known at this state stays grey (all recorded already)
+            self.plans = plans  # and every plan that passed stays drawn
             self.log_line("the state is unchanged: choose another candidate, override (o), or observe again (n)")
             self._fill_table(keep=out.decision.candidate)  # stay on the refused one: its reason shows
             self._push_viewer()

@@ -9,6 +9,7 @@ only way an action reaches the robot is ``CellLoop.execute(verdict)`` with an ok
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -36,6 +37,8 @@ from sessions import (
     StepRecord,
     TrialOutcome,
 )
+
+log = logging.getLogger(__name__)
 
 
 class Proposer(Protocol):
@@ -317,10 +320,14 @@ class CellLoop:
         return None, None, None, tuple(records)
 
     def finish_step(self, observed: Observed, proposal: Proposal, choice: Choice,
-                    timeout_s: float | None = None) -> StepOutcome:
+                    timeout_s: float | None = None,
+                    on_safe: Callable[[int | None, Verdict], None] | None = None) -> StepOutcome:
         """Check (with fallbacks), execute, score and record one decided step. An invalid joint
         reading stops the robot instead (``robot_state``): the step is recorded as stopped, with
-        the reading's problem as its safety refusal, and nothing is planned."""
+        the reading's problem as its safety refusal, and nothing is planned.
+
+        on_safe: called with (candidate index or None, ok verdict) before that plan executes, so a
+        front end can show the plan while it runs; what it raises is logged, never blocks the step."""
         if self.trial is None:
             self.start_trial(seed=self.seed)
         timings = dict(observed.timings) | dict(proposal.timings)
@@ -340,6 +347,11 @@ class CellLoop:
                 chosen, action, verdict, records = self.checked_choice(choice, proposal, start)
             timings["check"] = time.perf_counter() - t0
             if verdict is not None:
+                if on_safe is not None:
+                    try:
+                        on_safe(chosen, verdict)
+                    except Exception:
+                        log.exception("on_safe failed; the step goes on")
                 if chosen is not None and chosen != decision.candidate:
                     decision = Decision(decision.kind, candidate=chosen)  # RAS fell back to the next one
                 if self.halted is not None:  # stopped while this step was being checked: nothing runs

@@ -1,0 +1,78 @@
+"""The console draws the checked plans in the viewer (issue 17), on the simulated cell and the fake robot."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from console.app import ConsoleApp
+from console.viewer import PlanSketch, Viewer
+from tests.console.test_app import ready, steps, wait_until
+from tests.console.test_app_modes import Refusing, setup  # noqa: F401  (the seeded rope cell, 4 candidates)
+from tests.waiting import deadline
+
+
+@pytest.fixture
+def viewer():
+    v = Viewer(port=0)
+    try:
+        yield v
+    finally:
+        v.close()
+
+
+@pytest.mark.asyncio
+async def test_checked_candidates_plans_reach_the_viewer_and_a_new_step_clears_them(setup, store, viewer):  # noqa: F811
+    robot = setup.loop.robot
+    gate, real = threading.Event(), robot.execute
+
+    def held(plan, timeout_s=None):  # the robot waits for the test: the plan is looked at while it "runs"
+        gate.wait(deadline(120))
+        return real(plan, timeout_s=timeout_s)
+
+    robot.execute = held
+    checker = Refusing(setup.loop.checker)
+    setup.loop.checker = checker
+    app = ConsoleApp(setup.loop, viewer=viewer)
+    try:
+        async with app.run_test() as pilot:
+            await wait_until(pilot, ready(app))
+            assert viewer.state.plans is None  # nothing checked yet
+            await pilot.press("down", "a")  # candidate 1: checked, then held at the robot
+            await wait_until(pilot, lambda: viewer.state.plans is not None and app.busy == "executing")
+            plans = viewer.state.plans
+            assert isinstance(plans[1], PlanSketch) and [plans[i] for i in (0, 2, 3)] == [None] * 3
+            assert viewer.state.selected == 1 and viewer.handles.plan_path is not None  # drawn while it runs
+            sketcher = app._sketcher
+            assert sketcher is not None and sketcher.world is not checker.inner.world  # never the checker's world
+            gate.set()
+            await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+            assert viewer.state.plans is None and app.plans == {}  # a new step: the old plans are gone
+
+            checker.bad = [app.proposal.candidates[2].points]
+            await pilot.press("h")  # check all: every ok verdict's plan, none for the refused one
+            await wait_until(pilot, lambda: app.busy is None and len(app.safety) == 4)
+            plans = viewer.state.plans
+            assert plans[2] is None and all(isinstance(plans[i], PlanSketch) for i in (0, 1, 3))
+            assert app._sketcher is sketcher  # one sketcher, reused
+    finally:
+        gate.set()
+
+
+@pytest.mark.asyncio
+async def test_a_failing_sketch_is_logged_and_the_step_goes_on(setup, store, viewer, monkeypatch):  # noqa: F811
+    from console.viewer import PlanSketcher
+
+    def broken(self, plan):
+        raise RuntimeError("no forward kinematics today")
+
+    monkeypatch.setattr(PlanSketcher, "sketch", broken)
+    app = ConsoleApp(setup.loop, viewer=viewer)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        await pilot.press("a")
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        assert steps(store, app)[0].execution.ok and viewer.state.plans is None
+        assert any("the plan of candidate 0 is not drawn: RuntimeError: no forward kinematics today" in m
+                   for m in app.messages)
