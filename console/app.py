@@ -1000,6 +1000,12 @@ class ConsoleApp(App):
 
         def closed(_: None) -> None:
             self._review = None
+            if self.viewer is not None:  # leave the viewer's review: its timeline, the after-view
+                try:
+                    self.viewer.set_timeline([])
+                    self.viewer.set_state(after=None, mode=self.mode)
+                except Exception as exc:
+                    self.log_line(f"viewer: {exc}")
             self._push_viewer()
 
         self.push_screen(self._review, closed)

@@ -21,10 +21,12 @@ from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Static
 
 from console.app_widgets import GREY, StatusLine, _fmt_params
-from sessions import StoredStep
+from sessions import SessionInfo, StepKey, StoredStep
 
 if TYPE_CHECKING:
     from console.app import ConsoleApp
+    from console.viewer import ViewerState
+    from hardware.tasks import TaskSpec
 
 
 class ConfirmScreen(ModalScreen[bool]):
@@ -107,6 +109,7 @@ class ReviewScreen(ModalScreen[None]):
         self.session_id: str | None = None
         self.stored: dict[str, StoredStep] = {}
         self.shown: StoredStep | None = None
+        self.timeline: tuple[StepKey, ...] = ()  # the steps of the trial on the viewer's timeline, in order
 
     def compose(self) -> ComposeResult:
         yield StatusLine(self.cell_app.status_line(), id="review-status")
@@ -229,40 +232,80 @@ class ReviewScreen(ModalScreen[None]):
         self._show_in_viewer(st)
 
     def _show_in_viewer(self, st: StoredStep) -> None:
+        """Show the step on the viewer's timeline of its trial, built once per trial from the store."""
         viewer = self.cell_app.viewer
         if viewer is None:
             return
+        try:
+            if st.key not in self.timeline:
+                trial = sorted((s for s in self.stored.values()
+                                if (s.key.session_id, s.key.trial) == (st.key.session_id, st.key.trial)),
+                               key=lambda s: s.key.index)
+                viewer.set_timeline(self.trial_frames(trial))
+                self.timeline = tuple(s.key for s in trial)
+            viewer.show_frame(self.timeline.index(st.key))
+        except Exception as exc:  # the viewer refuses what it cannot show; the review keeps going
+            self.cell_app.log_line(f"viewer: {exc}")
+
+    def trial_frames(self, trial: Sequence[StoredStep]) -> list[ViewerState]:
+        """A recorded trial's states for the viewer's timeline: before each step (its cloud, candidates,
+        checks, ranking and what ran), then the final state. The store keeps the cloud before each step
+        only, so the final cloud is known when the last step moved nothing (done, skip, nothing safe) or
+        when the trial is the open one (the console's current observation)."""
+        if not trial:
+            return []
         from hardware.tasks import get_task
 
-        info = self.store.get_session(st.key.session_id)
+        info = self.store.get_session(trial[0].key.session_id)
+        try:
+            task = get_task(info.task)
+        except (KeyError, ValueError):
+            task = None
+        opened = next((t for t in self.store.trials(info.id) if t.index == trial[0].key.trial), None)
+        history = [opened.initial_metrics] if opened is not None and opened.initial_metrics is not None else []
+        frames = []
+        for st in trial:
+            frames.append(self._frame(st, info, task, tuple(history)))
+            if st.record.metrics_after is not None:
+                history.append(st.record.metrics_after)
+        last, app = trial[-1], self.cell_app
+        final = None if last.record.execution is not None else frames[-1].cloud
+        if (info.id, last.key.trial) == (app.loop.session_id, app.loop.trial) and app.observed is not None:
+            final = app.observed.cloud  # the open trial: the cell as it is now
+        frames.append(frames[-1].replace(
+            cloud=final, candidates=np.zeros((0, 2, 3), np.float32), rewards=None,
+            safety_ok=None, safety_reasons=None, selected=None, ranking=(), unrankable=(), a0=None, a0_better=False,
+            step=last.key.index + 1, metrics_history=tuple(history),
+            message=("final state: its cloud is not recorded (the store keeps the cloud before each step)"
+                     if final is None else "final state"),
+        ))  # fmt: skip
+        return frames
+
+    def _frame(self, st: StoredStep, info: SessionInfo, task: TaskSpec | None, history: tuple) -> ViewerState:
+        """The state before one recorded step, with the operator's display choices kept."""
+        viewer = self.cell_app.viewer
         r = st.record
         try:
             cloud = self.store.load_observation(st).cloud
         except ValueError as exc:  # a missing or damaged blob: show the candidates without the cloud
             cloud = None
             self.query_one("#review-detail", Static).update(f"{st.key}: {exc}")
-        try:
-            task = get_task(info.task)
-        except (KeyError, ValueError):
-            task = None
         safety = {v.candidate: v for v in r.safety if v.candidate is not None}
         n = len(r.candidates)
         ann = r.ranking
         a0 = ann.a0 if ann is not None and ann.a0 is not None else (r.stage1.a0 if r.stage1 is not None else None)
-        try:
-            viewer.update(viewer.state.replace(
-                cloud=cloud, task=task, primitive=info.primitive,
-                candidates=(np.stack([a.points for a in r.candidates]) if n else np.zeros((0, 2, 3), np.float32)),
-                rewards=None if r.rewards is None else np.asarray(r.rewards), ranks=None,
-                safety_ok=tuple(safety[i].ok if i in safety else None for i in range(n)) if safety else None,
-                safety_reasons=tuple("; ".join(safety[i].reasons) if i in safety else "" for i in range(n)) if safety else None,
-                selected=r.decision.candidate if r.decision.candidate is not None and r.decision.candidate < n else None,
-                ranking_active=False, ranking=ann.ranking if ann is not None else (),
-                unrankable=ann.unrankable if ann is not None else (), picking=None,
-                picked=np.zeros((0, 3), np.float32), a0=None if a0 is None else a0.points,
-                a0_better=bool(ann is not None and ann.a0_better and a0 is not None), step=st.key.index,
-                mode="review", metrics_history=(), notes=(("Session", info.id), ("Trial", str(st.key.trial))),
-                message=f"review: {r.decision.kind.value}",
-            ))  # fmt: skip
-        except Exception as exc:  # the viewer refuses what it cannot show; the review keeps going
-            self.cell_app.log_line(f"viewer: {exc}")
+        return viewer.state.replace(
+            cloud=cloud, after=None, task=task, primitive=info.primitive,
+            candidates=(np.stack([a.points for a in r.candidates]) if n else np.zeros((0, 2, 3), np.float32)),
+            rewards=None if r.rewards is None else np.asarray(r.rewards), ranks=None,
+            safety_ok=tuple(safety[i].ok if i in safety else None for i in range(n)) if safety else None,
+            safety_reasons=tuple("; ".join(safety[i].reasons) if i in safety else "" for i in range(n)) if safety else None,
+            plans=None,  # the store keeps verdicts, not plans
+            selected=r.decision.candidate if r.decision.candidate is not None and r.decision.candidate < n else None,
+            ranking_active=False, ranking=ann.ranking if ann is not None else (),
+            unrankable=ann.unrankable if ann is not None else (), picking=None,
+            picked=np.zeros((0, 3), np.float32), a0=None if a0 is None else a0.points,
+            a0_better=bool(ann is not None and ann.a0_better and a0 is not None), step=st.key.index,
+            mode="review", metrics_history=history, notes=(("Session", info.id), ("Trial", str(st.key.trial))),
+            message=f"review: {r.decision.kind.value}",
+        )  # fmt: skip

@@ -1,12 +1,15 @@
-"""The console draws the checked plans in the viewer (issue 17), on the simulated cell and the fake robot."""
+"""The console draws the checked plans in the viewer and puts a reviewed trial on its timeline (issue 17),
+on the simulated cell and the fake robot."""
 
 from __future__ import annotations
 
 import threading
 
+import numpy as np
 import pytest
 
 from console.app import ConsoleApp
+from console.app_screens import ReviewScreen
 from console.viewer import PlanSketch, Viewer
 from tests.console.test_app import ready, steps, wait_until
 from tests.console.test_app_modes import Refusing, setup  # noqa: F401  (the seeded rope cell, 4 candidates)
@@ -76,3 +79,40 @@ async def test_a_failing_sketch_is_logged_and_the_step_goes_on(setup, store, vie
         assert steps(store, app)[0].execution.ok and viewer.state.plans is None
         assert any("the plan of candidate 0 is not drawn: RuntimeError: no forward kinematics today" in m
                    for m in app.messages)
+
+
+@pytest.mark.asyncio
+async def test_review_puts_the_trial_on_the_viewers_timeline_and_leaving_clears_it(setup, store, viewer):  # noqa: F811
+    calls: list[int] = []
+    real = viewer.set_timeline
+
+    def spy(frames):
+        frames = list(frames)
+        calls.append(len(frames))
+        real(frames)
+
+    viewer.set_timeline = spy
+    app = ConsoleApp(setup.loop, viewer=viewer)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        await pilot.press("a")
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        await pilot.press("s")
+        await wait_until(pilot, lambda: len(setup.loop.history) == 2 and ready(app)())
+        recorded = list(store.steps(app.loop.session_id))
+        await pilot.press("v")
+        review = app.screen
+        assert isinstance(review, ReviewScreen)
+        assert calls == [3]  # two steps, then the state after them
+        assert viewer.panel.review_folder.visible and viewer.frame == 0 and viewer.state.mode == "review"
+        second = store.load_observation(recorded[1]).cloud
+        np.testing.assert_array_equal(viewer.state.after.points, second.points)  # step 1's after: step 2's before
+        await pilot.press("tab", "down")  # the steps table: step 1 (skipped) is the second frame
+        assert viewer.frame == 1 and calls == [3]  # the same trial: the timeline is kept
+        viewer.show_frame(2)  # the open trial's final state is the cell as the console sees it now
+        np.testing.assert_array_equal(viewer.state.cloud.points, app.observed.cloud.points)
+        assert "Final state" in viewer.panel.review.content
+        await pilot.press("v")
+        assert app.screen is not review and calls == [3, 0]
+        assert not viewer.panel.review_folder.visible and viewer.state.after is None
+        assert viewer.state.mode == "guided" and viewer.state.n == 4
