@@ -61,10 +61,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--operator", help="only this operator's sessions")
     s.add_argument("--json", action="store_true", help="print JSON instead of a table")
     s.set_defaults(func=cmd_stats)
-    s = ssub.add_parser("export", help="write a session to a portable folder (npz per state + manifest.jsonl)",
-                        description="Export one session to DIR (new or empty); DIR/README.md documents the format.")
-    s.add_argument("id", metavar="ID")
+    s = ssub.add_parser(
+        "export", help="write a session to a portable folder (npz per state + manifest.jsonl) or sessions to a "
+                       "LeRobot v3.0 dataset",
+        description="Export to DIR (new or empty); DIR/README.md documents the format. --format folder (the "
+                    "default): one session, lossless, re-importable with `sessions import`. --format lerobot: "
+                    "the trials of one or more sessions (or every session of --task) as a LeRobotDataset v3.0 "
+                    "(parquet frames, meta/info.json describing every feature); fixed shapes: clouds resampled "
+                    "to --points, candidates and auxiliary actions padded with masks. The store is only read.")
+    s.add_argument("ids", metavar="ID", nargs="*", help="session id or unique prefix (lerobot: several may be given)")
     s.add_argument("dir", metavar="DIR", type=Path)
+    s.add_argument("--format", choices=("folder", "lerobot"), default="folder",
+                   help="folder (default): the portable session folder; lerobot: a LeRobotDataset v3.0")
+    s.add_argument("--task", help="lerobot: every session of this task (with IDs: check that they are of it)")
+    s.add_argument("--points", type=int, metavar="P",
+                   help="lerobot: points per frame's cloud (default: the policy's fixed input size, 3000)")
+    s.add_argument("--candidates", type=int, metavar="N",
+                   help="lerobot: pad candidates to N (default: the most in the data, at least 8)")
+    s.add_argument("--auxiliary", type=int, metavar="K",
+                   help="lerobot: pad auxiliary actions to K (default: the most in the data, at least 9)")
+    s.add_argument("--fps", type=int, default=1, help="lerobot: fps in info.json; timestamp = step / fps (default 1)")
+    s.add_argument("--include-discarded", action="store_true",
+                   help="lerobot: also export trials ended as re-recorded or discarded")
+    s.add_argument("--force", action="store_true", help="lerobot: replace an earlier LeRobot export in DIR")
     s.add_argument("--json", action="store_true", help="print what was written as JSON")
     s.set_defaults(func=cmd_export)
     s = ssub.add_parser("import", help="add an exported session folder to the store (idempotent)",
@@ -259,17 +278,52 @@ def cmd_stats(args: argparse.Namespace) -> int:
     return 0
 
 
+_LEROBOT_ONLY = ("task", "points", "candidates", "auxiliary", "include_discarded", "force")
+
+
 def cmd_export(args: argparse.Namespace) -> int:
+    if args.format == "lerobot":
+        return _export_lerobot(args)
     from sessions import export_session, open_store
 
+    given = [f"--{k.replace('_', '-')}" for k in _LEROBOT_ONLY if getattr(args, k) not in (None, False)]
+    if args.fps != 1:
+        given.append("--fps")
+    if given:
+        raise ValueError(f"{', '.join(given)} apply to --format lerobot only")
+    if len(args.ids) != 1:
+        raise ValueError(f"the folder format exports one session: name exactly one ID (got {len(args.ids)}); "
+                         "several sessions or a --task go to one dataset with --format lerobot")
     with open_store(args.sessions_root, create=False, read_only=True) as store:
-        rep = export_session(store, store.resolve_session_id(args.id), args.dir)
+        rep = export_session(store, store.resolve_session_id(args.ids[0]), args.dir)
     if args.json:
         print(json.dumps({"session": rep.session_id, "dir": str(rep.directory), "trials": rep.trials,
                           "steps": rep.steps, "annotations": rep.annotations, "events": rep.events}))
     else:
         Console().print(f"exported {rep.session_id}: {rep.trials} trials, {rep.steps} steps, "
                         f"{rep.annotations} annotation revisions to {rep.directory} (see its README.md)")
+    return 0
+
+
+def _export_lerobot(args: argparse.Namespace) -> int:
+    from sessions import open_store
+    from sessions.lerobot import DEFAULT_N_POINTS, LeRobotExportConfig, export_lerobot
+
+    cfg = LeRobotExportConfig(n_points=DEFAULT_N_POINTS if args.points is None else args.points,
+                              n_candidates=args.candidates, n_auxiliary=args.auxiliary, fps=args.fps,
+                              include_discarded=args.include_discarded)
+    with open_store(args.sessions_root, create=False, read_only=True) as store:
+        rep = export_lerobot(store, args.dir, sessions=args.ids, task=args.task, config=cfg, force=args.force)
+    if args.json:
+        print(json.dumps(rep.to_json()))
+        return 0
+    # plain lines, never wrapped: a path stays whole
+    print(f"exported {len(rep.sessions)} session(s) ({', '.join(rep.sessions)}) as a LeRobot v3.0 dataset: "
+            f"{rep.episodes} episodes, {rep.frames} frames, {rep.n_points} points per cloud, "
+            f"{rep.n_candidates} candidate / {rep.n_auxiliary} auxiliary slots, to {rep.directory} (see its "
+            "README.md and meta/info.json)")
+    for s in rep.skipped_trials:
+        print(f"left out: {s}")
     return 0
 
 

@@ -7,6 +7,9 @@ The public API is re-exported here; the modules behind it are implementation det
     store.start_trial(info.id, seed=3)
     store.record_step(info.id, StepRecord(trial=0, index=0, observation=..., decision=Decision.selected(2), ...))
     data = build_preference_dataset(store, Selection(task="rope"))
+
+A LeRobotDataset v3.0 export lives in ``sessions.lerobot`` (``export_lerobot``), imported where it is used
+(it reads parquet with pyarrow).
 """
 
 from sessions.datasets import (

@@ -150,6 +150,11 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
 def _read_manifest(folder: Path) -> tuple[dict, list[dict]]:
     path = folder / MANIFEST
     if not path.is_file():
+        if (folder / "meta" / "info.json").is_file():
+            raise ExportFormatError(
+                f"{folder} is a LeRobot dataset (`sessions export --format lerobot`), not a session export: a "
+                "fixed-shape view for LeRobot (resampled clouds, no safety checks, timings or annotation history) "
+                "that cannot be imported; import the folder export of the session (`sessions export ID DIR`)")
         raise ExportFormatError(f"{folder} is not a session export: it has no {MANIFEST}")
     records = []
     with open(path, encoding="utf-8") as fh:
