@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: demo test test-full lint bench venv clean
+.PHONY: demo test test-full lint bench venv lock clean
 
 venv:
 	@bash scripts/bootstrap.sh
@@ -20,6 +20,10 @@ test:
 test-full:
 	@bash scripts/bootstrap.sh --test
 	@$(PY) -m pytest -q --full 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
+
+# Re-pin every package (requirements.lock) from a clean install, after a dependency changed in pyproject.toml.
+lock:
+	@bash scripts/lock.sh
 
 lint: venv
 	@$(PY) -m ruff check .

@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="console mode to start in (default autonomous: RAS proposes, you approve or press g)")
     p.add_argument("--headless", action="store_true", help="no TUI or browser: RAS decides every step")
     p.add_argument("--trials", type=int, default=1, help="headless trials (default 1)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="headless: at most this many steps per trial (default: the task's limit)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first initial state (default 0)")
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per step (default 8)")
     p.add_argument("--host", default="127.0.0.1", help="viewer address (default 127.0.0.1; viser has no auth)")
@@ -122,6 +124,8 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
     console = Console()
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
     console.print(f"[bold]demo[/]: {task.name} on the simulated cell, method [bold]{method.name}[/] "
                   f"(SL {method.identities['sl']}, DPO {method.identities['dpo']}), N = {args.candidates}; "
                   "no terminal or --headless, so RAS decides every step")
@@ -142,7 +146,7 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
                       f"{task.success_metric} {score}")
 
     report = run_headless(task.name, "autonomous", store, trials=args.trials, seed=args.seed, method=method,
-                          n_candidates=args.candidates, on_step=on_step)
+                          n_candidates=args.candidates, on_step=on_step, steps=args.steps)
     for pic in step_pictures(store, report.session, task, method.name, pics):
         save_topdown(pic.path, pic.points, task, title=pic.title, metrics=pic.metrics, action=pic.action,
                      candidates=list(pic.candidates))

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create or refresh .venv so that `make demo` and `make test` work on a fresh Debian machine.
-# The install is skipped when .venv/.stamp holds the hash of pyproject.toml already.
+# Every package is installed at the version requirements.lock pins (scripts/lock.sh refreshes it).
+# The install is skipped when .venv/.stamp holds the hash of pyproject.toml and requirements.lock already.
 set -euo pipefail
 
 # Whether the dynamic linker knows libusb-1.0. ldconfig's whole listing is read first: with
@@ -54,7 +55,7 @@ cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
 VENV=.venv
 STAMP="$VENV/.stamp"
-want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+want=$(cat pyproject.toml requirements.lock | sha256sum | cut -d' ' -f1)
 
 # open3d's binary needs libusb-1.0 from the system (ImportError: libusb-1.0.so.0 otherwise).
 if ! have_libusb; then
@@ -91,7 +92,7 @@ echo "bootstrap: installing deformpam and its dependencies into $VENV (first tim
 echo "bootstrap: 3 min 58 s measured on a 2-core machine)"
 log="$VENV/pip-install.log"
 # Unbuffered: pip's lines come as they happen, not in 8 KiB blocks at the end.
-if ! pip_condensed "$log" env PYTHONUNBUFFERED=1 "$VENV/bin/pip" install --disable-pip-version-check -e '.[test]'; then
+if ! pip_condensed "$log" env PYTHONUNBUFFERED=1 "$VENV/bin/pip" install --disable-pip-version-check -c requirements.lock -e '.[test]'; then
   grep -v 'is ignored: it is neither a file nor a directory' "$log" | tail -30 >&2
   echo "bootstrap: pip install failed; full log in $log" >&2
   exit 1

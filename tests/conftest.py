@@ -9,6 +9,12 @@ from tests.waiting import slowdown
 
 FULL_ENV = "DEFORMPAM_TEST_FULL"
 
+# `make test` runs the suite in one pytest-xdist worker per core. Each worker then gets one torch
+# thread: two workers with two threads each on two cores oversubscribe them, and torch's thread pool
+# is up to 10x slower then (docs/ARCHITECTURE.md). A plain `pytest` keeps torch's own choice.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    torch.set_num_threads(1)
+
 
 def pytest_addoption(parser):
     parser.addoption("--full", action="store_true",

@@ -8,7 +8,7 @@ from sessions import open_store
 
 
 def test_demo_runs_the_deformpam_method_on_the_shipped_checkpoints(tmp_path, capsys):
-    assert main(["demo", "--headless", "--out", str(tmp_path)]) == 0
+    assert main(["demo", "--headless", "--steps", "3", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "method deformpam" in out and "Recorded in" in out
     assert out.startswith("demo: task tshirt: ") and "demo: trial 0 starts from seed 0: IoU " in out  # said first
@@ -19,7 +19,7 @@ def test_demo_runs_the_deformpam_method_on_the_shipped_checkpoints(tmp_path, cap
         assert info.task == "tshirt" and info.mode.value == "autonomous"
         assert info.policy["method"] == "deformpam" and {"sl", "dpo"} <= set(info.policy)
         steps = [s.record for s in store.steps(info.id)]
-        assert steps
+        assert 1 <= len(steps) <= 3  # --steps 3 cuts the trial short (unless it succeeds first)
         for st in steps:
             assert len(st.candidates) == 8 and st.rewards is not None and np.isfinite(st.rewards).all()
             assert st.scorer.startswith("implicit(")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from console.cli import main
-from console.headless import build_sim_loop, run_headless
+from console.headless import build_sim_loop, expert_choice, run_headless
 from console.loop import Choice, Proposal
 from hardware.primitives import Action
 from policy import DiffusionPolicy
@@ -97,7 +97,8 @@ def test_run_cli_json_and_its_errors(tmp_path, capsys):
 
 
 def test_collection_sized_in_states_spans_trials(store):
-    report = run_headless("tshirt", "guided", store, states=3, seed=0)  # the expert unfolds in one fling
+    # The expert unfolds in one fling; a0 alone (k = 0) is enough here: no labels to vet.
+    report = run_headless("tshirt", "guided", store, states=3, seed=0, choose=expert_choice(0))
     assert sum(len(t) for t in report.trials) == 3 and len(report.trials) == 3
     assert report.outcomes == ["success"] * 3
     assert [t.seed for t in store.trials(report.session)] == [0, 1, 2]

@@ -53,13 +53,16 @@ def test_the_default_segmenter_fits_the_protocol(segmenters):
     assert all(isinstance(s, Segmenter) for s in segmenters.values())
 
 
-def test_object_iou_is_at_least_95_percent_over_50_seeded_frames(segmenters):
+@pytest.mark.parametrize("frames", [24, pytest.param(50, marks=pytest.mark.full)])
+def test_object_iou_is_at_least_95_percent_over_seeded_frames(segmenters, frames):
     # Two cameras (distractor layouts, noise streams) per task, each rendering whatever
     # state ``current`` holds: building a camera renders its static scene, which is slow.
+    # Sized by counts: make test sees 24 frames (4 states a task, both cameras), --full the 50 of
+    # docs/BENCHMARKS.md; the frames of the smaller run are the first of the larger one.
     current: dict[str, object] = {}
     cams = {t: [FakeCamera(lambda t=t: current[t], seed=10 * k + TASKS.index(t)) for k in range(2)] for t in TASKS}
     ious = {t: [] for t in TASKS}
-    for i in range(50):  # 25 seeded states, each seen before and after an expert step
+    for i in range(frames):  # frames / 2 seeded states, each seen before and after an expert step
         task = TASKS[(i // 2) % 3]
         if i % 2 == 0:
             sim = make_cell(task, 100 + i)
@@ -77,7 +80,7 @@ def test_object_iou_is_at_least_95_percent_over_50_seeded_frames(segmenters):
         assert seg.plane[2] > 0.99  # the table plane was found (or taken from the cell): horizontal
     worst = {t: round(min(v), 4) for t, v in ious.items()}
     print("segmentation IoU per task: min", worst, "mean", {t: round(float(np.mean(v)), 4) for t, v in ious.items()})
-    assert sum(len(v) for v in ious.values()) == 50
+    assert sum(len(v) for v in ious.values()) == frames
     assert min(worst.values()) >= 0.95, worst
 
 
