@@ -2,6 +2,10 @@
 SHELL := /bin/bash
 PY := .venv/bin/python
 export PYTHONDONTWRITEBYTECODE := 1
+# One pytest-xdist worker per core; a test file stays on one worker (its module fixtures are built once).
+# `make test WORKERS=0` runs the suite in one process.
+WORKERS ?= auto
+XDIST := $(if $(filter 0,$(WORKERS)),,-n $(WORKERS) --dist loadfile)
 
 .PHONY: demo test test-full lint bench venv lock clean
 
@@ -14,12 +18,12 @@ demo: venv
 test:
 	@bash scripts/bootstrap.sh --test
 	@$(PY) -m ruff check --quiet .
-	@$(PY) -m pytest -q 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
+	@$(PY) -m pytest -q $(XDIST) 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
 
 # make test plus the full-size versions of the count-sized heavy tests (the fuzz at 2010 actions).
 test-full:
 	@bash scripts/bootstrap.sh --test
-	@$(PY) -m pytest -q --full 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
+	@$(PY) -m pytest -q --full $(XDIST) 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
 
 # Re-pin every package (requirements.lock) from a clean install, after a dependency changed in pyproject.toml.
 lock:
