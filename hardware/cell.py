@@ -77,14 +77,20 @@ class Limits:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """OMPL settings: algorithm, per-query time limit (s), margin (m) added to the clearances
-    while planning (so the certified re-check of the path rarely fails), attempts, RNG seed."""
+    """OMPL settings: algorithm, margin (m) added to the clearances while planning (so the certified
+    re-check of the path rarely fails), attempts, RNG seed, and the budget of one query.
+
+    max_checks: validity checks per query; a query that has not found a path by then fails. The budget
+    is counted in work, not seconds, so a verdict is the same on a busy machine as on a quiet one (with a
+    2 s limit a loaded machine refused plans a quiet one found). Every path the fuzz test planned took
+    at most ~2,000 checks (docs/BENCHMARKS.md). time_limit (s): only a guard against a hang."""
 
     algorithm: str = "RRTConnect"
-    time_limit: float = 2.0
+    time_limit: float = 60.0
     validity_margin: float = 0.01
     attempts: int = 3
     seed: int = 0
+    max_checks: int = 10_000
 
 
 @dataclass(frozen=True)
@@ -294,9 +300,10 @@ def cell_from_dict(d: dict, source: str = "") -> CellConfig:
                        for k in Limits.__dataclass_fields__})
     p = _get(d, "planner", "", {}, dict)
     planner = PlannerConfig(str(_get(p, "algorithm", "planner", "RRTConnect", str)),
-                            _positive(_get(p, "time_limit", "planner", 2.0, float), "planner.time_limit"),
+                            _positive(_get(p, "time_limit", "planner", 60.0, float), "planner.time_limit"),
                             _positive(_get(p, "validity_margin", "planner", 0.01, float), "planner.validity_margin", True),
-                            int(_get(p, "attempts", "planner", 3, int)), int(_get(p, "seed", "planner", 0, int)))
+                            int(_get(p, "attempts", "planner", 3, int)), int(_get(p, "seed", "planner", 0, int)),
+                            int(_positive(_get(p, "max_checks", "planner", 10_000, int), "planner.max_checks")))
     if planner.algorithm != "RRTConnect":
         raise CellConfigError(f"cell file: 'planner.algorithm' supports 'RRTConnect' only, got {planner.algorithm!r}")
     tools = {str(n): _parse_tool(str(n), td) for n, td in _get(d, "tools", "", kind=dict).items()}

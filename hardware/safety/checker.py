@@ -520,7 +520,7 @@ class SafetyChecker:
                 self._stats["plan_ms"] += self.planner.last_ms
                 if path is None:
                     last = CheckFailure("planning", f"'{label}': the straight move fails ({first.failure.message}) and "
-                                        f"RRTConnect found no path in {self.cell.planner.time_limit:.1f} s",
+                                        f"RRTConnect found no path ({self.planner.stop_reason})",
                                         waypoint=label)
                     break  # a wider margin would only make it harder
                 try:

@@ -53,6 +53,7 @@ class JointPlanner:
         self.upper = np.asarray(upper, dtype=np.float64)
         self.last_ms = 0.0
         self.last_calls = 0
+        self.stop_reason = ""
         seed_ompl(cfg.seed)
 
     def plan(self, qa: np.ndarray, qb: np.ndarray, columns: np.ndarray,
@@ -90,7 +91,12 @@ class JointPlanner:
             goal[i] = float(qb[c])
         ss.setStartAndGoalStates(start, goal)
         ss.setPlanner(og.RRTConnect(si))
-        solved = ss.solve(float(time_limit or self.cfg.time_limit))
+        # The budget is validity checks (PlannerConfig.max_checks), so the answer does not depend on how
+        # busy the machine is; the wall-clock limit only guards against a hang.
+        budget = int(self.cfg.max_checks)
+        hang = t0 + float(time_limit or self.cfg.time_limit)
+        solved = ss.solve(ob.PlannerTerminationCondition(
+            lambda: calls[0] >= budget or time.perf_counter() > hang))
         path = None
         if solved and ss.haveExactSolutionPath():
             ss.simplifySolution(0.05)
@@ -100,4 +106,13 @@ class JointPlanner:
             path = np.array(rows)
         self.last_ms = (time.perf_counter() - t0) * 1e3
         self.last_calls = calls[0]
+        if path is not None:
+            self.stop_reason = f"found after {calls[0]} validity checks"
+        elif calls[0] >= budget:
+            self.stop_reason = f"its budget of {budget} validity checks is spent"
+        elif time.perf_counter() > hang:
+            self.stop_reason = (f"the {float(time_limit or self.cfg.time_limit):g} s hang guard stopped it "
+                                f"after {calls[0]} validity checks")
+        else:
+            self.stop_reason = f"it gave up after {calls[0]} validity checks"
         return path
