@@ -273,7 +273,7 @@ class CellLoop:
         payload = {"cause": cause, "reason": reason}
         self.halted = reason
         try:
-            self.robot.stop()
+            self.robot.stop(reason)  # latches in the robot too: nothing moves until clear_emergency_stop
         except Exception as exc:  # the event must be recorded whatever the driver does
             payload["stop_error"] = f"{type(exc).__name__}: {exc}"
         self.store.log_event(self.session_id, "emergency_stop", payload, trial=self.trial, step=self.step_index)
@@ -283,6 +283,8 @@ class CellLoop:
         """A person's explicit release of the emergency stop, recorded as ``emergency_stop_cleared``
         with the reason it cleared; returns that reason (None: nothing was engaged, nothing recorded)."""
         reason, self.halted = self.halted, None
+        released = self.robot.clear_stop()  # the robot's own latch (a stop it reported, or ours)
+        reason = reason if reason is not None else released
         if reason is not None:
             self.store.log_event(self.session_id, "emergency_stop_cleared", {"by": by, "reason": reason},
                                  trial=self.trial, step=self.step_index)
@@ -362,6 +364,13 @@ class CellLoop:
                     execution = self.execute(verdict, timeout_s=timeout_s)
                     timings["execute"] = time.perf_counter() - t1
                     metrics = self._metrics_after(execution)
+                    if execution.status is ExecutionStatus.STOPPED and self.halted is None:
+                        # The robot stopped itself (its own stop button, a driver's stop): it has latched,
+                        # so the loop says so too, and the same release (e) clears both.
+                        self.halted = f"the robot stopped: {execution.message}"
+                        self.store.log_event(self.session_id, "emergency_stop",
+                                             {"cause": "robot", "reason": execution.message},
+                                             trial=self.trial, step=self.step_index)
         frame = observed.frame if self.record_frames else None
         step = StepRecord(
             trial=self.trial, index=self.step_index, observation=Observation(observed.cloud, frame),

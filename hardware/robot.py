@@ -89,8 +89,8 @@ class ExecutionResult:
 
 @runtime_checkable
 class Robot(Protocol):
-    """A pair of arms that executes approved plans. ``stop`` may be called from any thread and
-    interrupts a running ``execute``."""
+    """A pair of arms that executes approved plans. ``stop`` may be called from any thread, interrupts a
+    running ``execute`` and latches until ``clear_stop``."""
 
     cell: CellConfig
 
@@ -111,7 +111,12 @@ class Robot(Protocol):
 
     def execute(self, plan: Plan, timeout_s: float | None = None) -> ExecutionResult: ...
 
-    def stop(self) -> None: ...
+    def stop(self, reason: str = ...) -> None: ...
+
+    @property
+    def stop_latched(self) -> str | None: ...
+
+    def clear_stop(self) -> str | None: ...
 
 
 @runtime_checkable
@@ -140,13 +145,19 @@ class RobotBase(ABC):
     the checker, one execution at a time, and a thread-safe stop flag.
 
     A driver implements ``_connect``, ``_disconnect``, ``_read_joints``, ``_follow`` (run a
-    verified plan, watching ``self._stop_event``) and ``_halt`` (stop the arms now)."""
+    verified plan, watching ``self._stop_event``) and ``_halt`` (stop the arms now).
+
+    The stop latches: after ``stop()`` nothing moves (``execute`` and ``home`` refuse) until a person
+    releases it with ``clear_stop()``. A stop pressed between a check and its execution is therefore
+    never lost, as it was when ``execute`` cleared the flag on its way in."""
 
     def __init__(self, cell: CellConfig, checker: SafetyChecker | None = None):
         self.cell = cell
         self._checker = checker
         self._connected = False
-        self._stop_event = threading.Event()
+        self._stop_event = threading.Event()  # interrupts a running _follow
+        self._stop_lock = threading.Lock()  # orders stop() against execute's check of the latch
+        self._latched: str | None = None  # why the arms are stopped until clear_stop()
         self._busy = threading.Lock()
         self._tool: str | None = None
         self.joint_names = tuple(f"{a.name}/{j}" for a in cell.arms for j in a.joints)
@@ -161,8 +172,9 @@ class RobotBase(ABC):
         self._connected = True
 
     def disconnect(self) -> None:
-        if self._connected:
-            self.stop()
+        if self._connected:  # halt whatever runs; a disconnect is not an emergency stop: nothing latches
+            self._stop_event.set()
+            self._halt()
             self._disconnect()
         self._connected = False
 
@@ -223,7 +235,12 @@ class RobotBase(ABC):
         if not self._busy.acquire(blocking=False):
             raise RuntimeError("the robot is already executing a plan")
         try:
-            self._stop_event.clear()
+            with self._stop_lock:  # a stop() from now on interrupts this plan; one before it refuses it
+                if self._latched is not None:
+                    return ExecutionResult(ExecutionStatus.REFUSED, f"the stop is latched ({self._latched}): "
+                                           "nothing moves until it is released (clear_stop)",
+                                           joint_state=self.joint_state())
+                self._stop_event.clear()
             result = self._follow(plan, timeout_s)
         finally:
             self._busy.release()
@@ -239,11 +256,26 @@ class RobotBase(ABC):
             return ExecutionResult(ExecutionStatus.REFUSED, verdict.summary(), joint_state=self.joint_state())
         return self.execute(verdict.plan, timeout_s)
 
-    def stop(self) -> None:
-        """Emergency stop: interrupts a running ``execute`` (from any thread) and halts the arms."""
-        self._stop_event.set()
+    def stop(self, reason: str = "stop() was called") -> None:
+        """Emergency stop: interrupts a running ``execute`` (from any thread), halts the arms and latches:
+        nothing moves again until ``clear_stop``."""
+        with self._stop_lock:
+            if self._latched is None:
+                self._latched = reason
+            self._stop_event.set()
         if self._connected:
             self._halt()
+
+    @property
+    def stop_latched(self) -> str | None:
+        """Why the arms are stopped (None: released)."""
+        return self._latched
+
+    def clear_stop(self) -> str | None:
+        """A person's release of a latched stop; returns what it released (None: nothing was latched)."""
+        with self._stop_lock:
+            reason, self._latched = self._latched, None
+        return reason
 
     # -- driver hooks ----------------------------------------------------------------------------
     @abstractmethod

@@ -234,7 +234,7 @@ def test_an_invalid_joint_reading_stops_the_robot_and_is_recorded_not_planned_fr
         observed = loop.observe()
         stops = []
         real_stop = robot.stop
-        robot.stop = lambda: (stops.append(True), real_stop())[1]
+        robot.stop = lambda reason: (stops.append(True), real_stop(reason))[1]
         checks = []
         real_check = loop.checker.check
         loop.checker.check = lambda *a, **k: (checks.append(a), real_check(*a, **k))[1]
@@ -243,6 +243,7 @@ def test_an_invalid_joint_reading_stops_the_robot_and_is_recorded_not_planned_fr
         out = loop.finish_step(observed, Proposal((), None, None, (), {}), Choice(Decision.overridden(pick), pick))
         assert out.stopped and not out.executed and out.execution.status.value == "stopped"
         assert stops == [True] and checks == [] and robot.executed == []  # stopped, nothing planned or moved
+        assert robot.joint_names[joint] in (robot.stop_latched or "")  # latched in the robot, with why
         name = robot.joint_names[joint]
         assert words in out.verdicts[0].reasons[0] and name in out.verdicts[0].reasons[0]
         after = setup.sim.obj.state_arrays()
@@ -279,5 +280,28 @@ def test_an_emergency_stop_blocks_execution_until_a_person_clears_it(store):
         assert kinds == [("emergency_stop", "operator pressed E-STOP"), ("emergency_stop_cleared", "operator pressed E-STOP")]
         out = loop.finish_step(loop.observe(), Proposal((), None, None, (), {}), Choice(Decision.overridden(pick), pick))
         assert out.executed and len(robot.executed) == 1
+    finally:
+        setup.close()
+
+
+def test_a_stop_the_robot_reports_latches_the_loop_and_one_release_clears_both(store):
+    """The robot's own stop (its button, a driver's stop) latches in the robot; the loop says so too
+    (event, ``halted``), nothing runs, and ``clear_emergency_stop`` releases both."""
+    from hardware.sim.fake_robot import Fault, FaultKind
+
+    setup = build_sim_loop("rope", store, "guided", seed=0)
+    try:
+        loop, robot = setup.loop, setup.loop.robot
+        observed = loop.observe()
+        pick = Action(loop.task.primitive, [[0.15, -0.05, 0.01], [0.25, 0.15, 0.01]], loop.task.params)
+        robot.inject(Fault(FaultKind.STOP, at=0.3, message="stop button on the teach pendant"))
+        out = loop.finish_step(observed, Proposal((), None, None, (), {}), Choice(Decision.overridden(pick), pick))
+        assert out.stopped and robot.stop_latched is not None
+        assert loop.halted == "the robot stopped: stop button on the teach pendant"
+        (ev,) = [e for e in store.events(loop.session_id) if e.kind == "emergency_stop"]
+        assert ev.payload["cause"] == "robot"
+        assert robot.home().status.value == "refused"  # latched: not even home
+        assert loop.clear_emergency_stop() == "the robot stopped: stop button on the teach pendant"
+        assert loop.halted is None and robot.stop_latched is None and robot.home().ok
     finally:
         setup.close()

@@ -107,9 +107,38 @@ def test_injected_faults_halt_mid_motion_and_the_arms_can_go_home(rope_rig, chec
     assert sim.steps_taken == 0  # halted before the rope was touched
     q = robot.joint_state().positions
     assert not np.allclose(q, checker.world.home)
+    if kind is FaultKind.STOP:  # a stop latches: nothing moves, not even home, until it is released
+        refused = robot.home()
+        assert refused.status is ExecutionStatus.REFUSED and "latched" in refused.message
+        assert np.allclose(robot.joint_state().positions, q)
+        assert robot.clear_stop() is not None and robot.stop_latched is None
     back = robot.home()
     assert back.ok, back.message
     assert np.allclose(robot.joint_state().positions, checker.world.home)
+
+
+def test_a_stop_before_execute_is_never_lost_and_only_clear_stop_releases_it(rope_rig, checker):
+    """execute() used to clear the stop flag on its way in, so a stop pressed between the check and
+    the execution was forgotten and the plan ran."""
+    robot, _, sim = rope_rig
+    p = plan(checker)
+    robot.stop("operator pressed E-STOP")
+    assert robot.stop_latched == "operator pressed E-STOP"
+    n0 = len(robot.executed)
+    for _ in range(2):  # refused every time, not just once
+        result = robot.execute(p)
+        assert result.status is ExecutionStatus.REFUSED and "operator pressed E-STOP" in result.message
+    assert len(robot.executed) == n0 and sim.steps_taken == 0
+    robot.stop("pressed again")  # the first reason stays: it is why the arms stopped
+    assert robot.clear_stop() == "operator pressed E-STOP" and robot.clear_stop() is None
+    assert robot.execute(p).ok and sim.steps_taken == 1
+
+
+def test_a_disconnect_halts_without_latching(rope_rig, checker):
+    robot, _, _ = rope_rig
+    robot.disconnect()
+    robot.connect()
+    assert robot.stop_latched is None and robot.execute(plan(checker)).ok
 
 
 def test_a_lost_connection_needs_a_reconnect_before_anything_moves(rope_rig, checker):
@@ -149,6 +178,7 @@ def test_stop_from_another_thread_interrupts_a_running_execute(rope_rig, checker
     assert 0.0 < result.duration_s < p.duration  # halted part-way through the plan
     assert sim.steps_taken == 0
     robot.time_scale = 0.0
+    assert robot.clear_stop() == "stop() was called"
     assert robot.home().ok
 
 

@@ -114,8 +114,8 @@ def test_only_execute_and_home_can_move_the_arms(rig):
     gated; everything else only reads state or stops."""
     robot, sim, v, steps = rig
     public = {n for n in dir(robot) if not n.startswith("_") and callable(getattr(robot, n))}
-    assert public == {"connect", "disconnect", "execute", "home", "stop", "joint_state", "inject", "clear_faults",
-                      "corrupt_reading"}
+    assert public == {"connect", "disconnect", "execute", "home", "stop", "clear_stop", "joint_state", "inject",
+                      "clear_faults", "corrupt_reading"}
     assert RobotBase.execute is type(robot).execute and RobotBase.home is type(robot).home
     before, q0 = sim.obj.state_arrays(), robot.joint_state().positions.copy()
     robot.stop()
@@ -123,5 +123,6 @@ def test_only_execute_and_home_can_move_the_arms(rig):
     robot.corrupt_reading(3, float("nan"))  # changes what the arm reports, not where it is
     robot.clear_faults()
     assert unmoved(robot, sim, steps, before, q0)
+    assert robot.clear_stop() is not None  # the stop above latched; released, the gated plan runs
     result = robot.execute(v.plan)
     assert result.ok and steps == [1] and robot.executed == [v.plan]
