@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from datetime import UTC, datetime
 from hashlib import sha256
 from importlib import metadata
@@ -23,6 +21,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 
+from hardware.files import atomic_write
 from hardware.tasks import TaskSpec, get_task
 from policy.config import DiffusionConfig, ModelConfig, read_config, to_dict
 from policy.model import DiffusionPolicy, build_net, digest, weights_bytes
@@ -53,20 +52,6 @@ def code_version() -> dict[str, str]:
         h.update(f.name.encode())
         h.update(f.read_bytes())
     return {"package": version, "policy_sources_sha256": h.hexdigest()[:16]}
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write via a temporary file and rename, so an interrupted save never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; checkpoints are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def describe(policy: DiffusionPolicy) -> dict[str, Any]:

@@ -27,10 +27,10 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch import nn
 
+from hardware.files import atomic_write
 from hardware.tasks import TaskSpec, get_task
 from policy.checkpoint import (
     CheckpointError,
-    atomic_write,
     check_compatible,
     code_version,
     folder_file,

@@ -25,10 +25,10 @@ import torch.distributed as dist
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from hardware.files import atomic_write
 from hardware.tasks import TaskSpec, get_task
 from policy.checkpoint import (
     CheckpointError,
-    atomic_write,
     check_compatible,
     compare,
     describe,

@@ -16,7 +16,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sessions.blobs import is_temp_name, temp_pid
+from hardware.files import is_temp_name, temp_pid
 from sessions.locks import RELEASED, WriterInfo, probe
 
 BLOB_DIRS = ("blobs", "targets")  # where the store writes files that rows refer to

@@ -24,7 +24,6 @@ import hashlib
 import itertools
 import json
 import os
-import secrets
 import shutil
 import time
 from collections.abc import Iterable, Sequence
@@ -33,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hardware.files import atomic_folder
 from policy.config import ModelConfig
 from policy.normalize import fixed_count
 from sessions.errors import DuplicateError, InvalidRecordError, UnknownSessionError
@@ -499,9 +499,8 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
                           for f in feats)
     frames_per_file = max(1, (cfg.max_file_mb * 1024 * 1024) // bytes_per_frame)
 
-    tmp = out.parent / f".{out.name}.partial-{secrets.token_hex(4)}"
-    tmp.mkdir(parents=True)
-    try:
+    # Built in a hidden sibling, fsynced, renamed to `out` at the end; an earlier export there (--force) goes first.
+    with atomic_folder(out, replace=shutil.rmtree) as tmp:
         moments = {f.name: _Moments() for f in feats if f.stats is not None}
         ep_rows: list[dict] = []
         chunk = file = 0
@@ -554,12 +553,6 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
         info = _info(feats, cfg, len(episodes), index, task_strings, infos, episodes, n, k)
         _write_json(tmp / INFO_PATH, info)
         (tmp / "README.md").write_text(_readme(info, feats), encoding="utf-8")
-        if out.exists():
-            shutil.rmtree(out) if any(out.iterdir()) else out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return LeRobotExportReport(out, tuple(dict.fromkeys(e.info.id for e in episodes)), len(episodes), index,
                                tuple(task_strings), n_files, cfg.n_points, n, k, tuple(skipped))
 

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from hardware.files import atomic_folder
 from sessions import codec
 from sessions.errors import DuplicateError, ExportFormatError, InvalidRecordError, UnknownSessionError
 from sessions.records import AnnotationKind, StepKey, StepRecord, StoredStep
@@ -97,9 +96,8 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DuplicateError(f"export folder {out} exists and is not empty: choose a new folder")
     info = store.get_session(session_id)
-    tmp = out.parent / f".{out.name}.partial-{secrets.token_hex(4)}"
-    (tmp / "states").mkdir(parents=True)
-    try:
+    with atomic_folder(out) as tmp:  # built in a hidden sibling, fsynced, renamed to `out` at the end
+        (tmp / "states").mkdir()
         lines: list[dict] = []
         annotations: list[dict] = []
         trials = store.trials(session_id)
@@ -136,12 +134,6 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
             for rec in [header, *lines, *annotations, *events]:
                 fh.write(codec.dumps(rec) + "\n")
         (tmp / "README.md").write_text(_README.format(session=info.id, task=info.task, steps=n_steps), encoding="utf-8")
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return ExportReport(info.id, out, len(trials), n_steps, len(annotations), len(events))
 
 

@@ -32,9 +32,10 @@ from typing import Protocol, runtime_checkable
 
 from hardware.annotation import RankingAnnotation
 from hardware.cloud import PointCloud
+from hardware.files import atomic_write, ensure_dir, is_temp_name
 from hardware.primitives import Action, PrimitiveKind, PrimitiveParams
 from sessions import codec, locks
-from sessions.blobs import atomic_write, ensure_dir, is_temp_name, read_blob, stale_temp, sweep_temp_files
+from sessions.blobs import read_blob, stale_temp, sweep_temp_files
 from sessions.errors import (
     BlobError,
     CorruptBlobError,

@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import sys
 
-from sessions.blobs import atomic_write
+from hardware.files import atomic_write
 from sessions.codec import npz_bytes, observation_arrays
 from sessions.store import SQLiteSessionStore
 from sessions.synthetic import synthetic_step

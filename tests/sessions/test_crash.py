@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hardware.files import TEMP_MARK
 from sessions import SQLiteSessionStore, StepKey
-from sessions.blobs import TEMP_MARK
 from tests.sessions.conftest import assert_same_step
 from tests.sessions.crash_writer import aux_for, expected_step
 from tests.waiting import deadline
