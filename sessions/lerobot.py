@@ -33,12 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from hardware.files import atomic_folder
+from hardware.version import code_version
 from policy.config import ModelConfig
 from policy.normalize import fixed_count
 from sessions.errors import DuplicateError, InvalidRecordError, UnknownSessionError
 from sessions.portable import _session_json
 from sessions.records import UNUSABLE_OUTCOMES, DecisionKind, SessionInfo, StoredStep, TrialInfo
-from sessions.store import SessionStore, code_version
+from sessions.store import SessionStore
 
 CODEBASE_VERSION = "v3.0"
 FORMAT = "deformpam-lerobot-export"
@@ -599,7 +600,7 @@ def _info(feats: list[_Feature], cfg: LeRobotExportConfig, n_episodes: int, n_fr
         "features": {f.name: f.info() for f in feats},
         "deformpam": {
             "format": FORMAT, "format_version": FORMAT_VERSION, "exported": time.time(),
-            "exported_by": code_version(),
+            "exported_by": str(code_version()),
             "video": NO_VIDEO,
             "n_points": cfg.n_points, "n_candidates": n, "n_auxiliary": k,
             "padding": ("Sets that vary per step are padded to a fixed size: candidates.* to n_candidates, "

@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from hardware.files import atomic_folder
+from hardware.version import code_version
 from sessions import codec
 from sessions.errors import DuplicateError, ExportFormatError, InvalidRecordError, UnknownSessionError
 from sessions.records import AnnotationKind, StepKey, StepRecord, StoredStep
-from sessions.store import SCHEMA_VERSION, SessionStore, check_session_id, code_version
+from sessions.store import SCHEMA_VERSION, SessionStore, check_session_id
 
 FORMAT = "deformpam-session-export"
 FORMAT_VERSION = 1
@@ -128,7 +129,7 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
         events = [{"type": "event", "time": e.time, "kind": e.kind, "trial": e.trial, "step": e.step,
                    "payload": e.payload} for e in store.events(session_id)]
         header = {"type": "header", "format": FORMAT, "format_version": FORMAT_VERSION, "schema_version": SCHEMA_VERSION,
-                  "exported": time.time(), "exported_by": code_version(), "session": _session_json(info),
+                  "exported": time.time(), "exported_by": str(code_version()), "session": _session_json(info),
                   "counts": {"trials": len(trials), "steps": n_steps, "annotations": len(annotations), "events": len(events)}}
         with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
             for rec in [header, *lines, *annotations, *events]:

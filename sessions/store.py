@@ -34,6 +34,7 @@ from hardware.annotation import RankingAnnotation
 from hardware.cloud import PointCloud
 from hardware.files import atomic_write, ensure_dir, is_temp_name
 from hardware.primitives import Action, PrimitiveKind, PrimitiveParams
+from hardware.version import code_version as running_code_version  # `code_version` is a field name here
 from sessions import codec, locks
 from sessions.blobs import read_blob, stale_temp, sweep_temp_files
 from sessions.errors import (
@@ -163,19 +164,6 @@ def default_root(explicit: str | os.PathLike | None = None) -> Path:
         return Path(explicit)
     env = os.environ.get(ENV_VAR)
     return Path(env) if env else DEFAULT_ROOT
-
-
-def code_version() -> str:
-    """The installed deformpam version, recorded with every session."""
-    try:
-        from importlib.metadata import version
-
-        return version("deformpam")
-    except Exception:  # not installed (a bare checkout)
-        return "unknown"
-
-
-_code_version = code_version
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -363,7 +351,7 @@ class SQLiteSessionStore:
             conn.close()
             raise SchemaVersionError(
                 f"{self.db_path} was written with session schema version {version}; this deformpam "
-                f"({code_version()}) reads up to version {SCHEMA_VERSION}. Upgrade deformpam to open it."
+                f"({running_code_version()}) reads up to version {SCHEMA_VERSION}. Upgrade deformpam to open it."
             )
         if version < 1:
             conn.close()
@@ -398,7 +386,7 @@ class SQLiteSessionStore:
                     conn.execute(stmt)
             conn.executemany(
                 "INSERT INTO meta (key, value) VALUES (?, ?)",
-                [("schema_version", str(SCHEMA_VERSION)), ("created", repr(time.time())), ("code_version", code_version())],
+                [("schema_version", str(SCHEMA_VERSION)), ("created", repr(time.time())), ("code_version", str(running_code_version()))],
             )
             conn.execute("COMMIT")
         except BaseException:
@@ -520,7 +508,7 @@ class SQLiteSessionStore:
         check_session_id(session_id)
         info = SessionInfo(
             id=session_id, task=task_name, mode=mode, operator=operator, primitive=prim, params=prm,
-            cell_hash=cell_hash, policy=policy, code_version=code_version or _code_version(),
+            cell_hash=cell_hash, policy=policy, code_version=code_version or str(running_code_version()),
             created=created, notes=notes,
         )
         try:
