@@ -13,7 +13,6 @@ Checkpoint: ``reward.json`` + ``reward.safetensors`` (encoder and head), recordi
 from __future__ import annotations
 
 import copy
-import json
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,24 +21,14 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load
-from safetensors.torch import save as st_save
 from torch import nn
 
-from hardware.files import atomic_write
 from hardware.tasks import TaskSpec, get_task
-from policy.checkpoint import (
-    CheckpointError,
-    check_compatible,
-    code_version,
-    folder_file,
-    load_policy,
-    load_state_checked,
-)
+from policy import checkpoint_io as ckpt
+from policy.checkpoint import CheckpointError, load_policy
 from policy.config import ModelConfig, read_config, to_dict
 from policy.data import AugmentConfig
-from policy.model import DiffusionPolicy, digest, resolve_device
+from policy.model import DiffusionPolicy, resolve_device
 from policy.network import Context, DenoiserBlock, PointCloudEncoder, fourier
 from policy.normalize import Normalizer
 from policy.pairs import PairConfig, count_pairs
@@ -60,6 +49,7 @@ FORMAT = "deformpam-reward"
 FORMAT_VERSION = 1
 META_FILE = "reward.json"
 WEIGHTS_FILE = "reward.safetensors"
+REQUIRED = ("task", "model", "normalization", "weights")
 
 
 class RewardHead(nn.Module):
@@ -150,7 +140,7 @@ class ExplicitRewardModel:
     @property
     def model_id(self) -> str:
         if self._model_id is None:
-            self._model_id = digest(_weights(self.net))[:16]
+            self._model_id = ckpt.digest(ckpt.weights_bytes(self.net))[:16]
         return self._model_id
 
     @classmethod
@@ -182,72 +172,42 @@ class ExplicitRewardModel:
         return self.net.head(ctx, x, centre)[0].cpu().numpy().astype(np.float32)
 
     def save(self, directory, training: dict | None = None) -> str:
-        d = Path(directory)
-        blob = _weights(self.net)
-        h = digest(blob)
+        blob = ckpt.weights_bytes(self.net)
+        weights = ckpt.weights_record(self.net, blob, WEIGHTS_FILE)
         meta = {
             "format": FORMAT, "format_version": FORMAT_VERSION, "task": self.task.name,
             "primitive": self.task.primitive.value, "model": to_dict(self.model_config),
-            "head_layers": self.head_layers, "normalization": to_dict(self.normalizer), "model_id": h[:16],
-            "sl_model_id": self.sl_model_id, "encoder_of": self.encoder_of,
-            "weights": {"file": WEIGHTS_FILE, "bytes": len(blob), "sha256": h,
-                        "n_params": sum(p.numel() for p in self.net.parameters())},
-            "training": training or {}, "code_version": code_version(),
+            "head_layers": self.head_layers, "normalization": to_dict(self.normalizer),
+            "model_id": weights["sha256"][:16], "sl_model_id": self.sl_model_id, "encoder_of": self.encoder_of,
+            "weights": weights, "training": training or {}, "code_version": ckpt.code_version().to_json(),
             "saved_at": datetime.now(UTC).isoformat(timespec="seconds"),
         }
-        atomic_write(d / WEIGHTS_FILE, blob)
-        atomic_write(d / META_FILE, (json.dumps(meta, indent=2) + "\n").encode())
-        self._model_id = h[:16]
-        return h[:16]
+        ckpt.write_checkpoint(directory, meta, blob, meta_file=META_FILE)
+        self._model_id = weights["sha256"][:16]
+        return self._model_id
 
     @classmethod
     def load(cls, directory, task: TaskSpec | str | None = None, *, device="auto") -> ExplicitRewardModel:
         """Load a reward checkpoint (JSON + safetensors only; size and sha256 checked first)."""
         where = f"reward checkpoint {directory}"
-        path = Path(directory) / META_FILE
-        if not path.is_file():
-            raise CheckpointError(f"{path} does not exist: {directory} is not a reward checkpoint folder")
-        try:
-            meta = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CheckpointError(f"{path} is corrupt or truncated (not valid JSON: {exc})") from None
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-            raise CheckpointError(f"{path} is not a {FORMAT} v{FORMAT_VERSION} file")
+        meta = ckpt.read_meta(directory, meta_file=META_FILE, fmt=FORMAT, versions=(FORMAT_VERSION,),
+                              required=REQUIRED, kind="reward")
         want = get_task(task) if isinstance(task, str) else task
         try:
             task_spec = want or get_task(meta["task"])
-            check_compatible(meta, task_spec, None, where)
+            ckpt.check_compatible(meta, task_spec, None, where)
             mcfg = read_config(ModelConfig, meta["model"], "model", legacy=True)[0]
         except (KeyError, ValueError, TypeError) as exc:
             if isinstance(exc, CheckpointError):
                 raise
             raise CheckpointError(f"{where}: {exc}") from None
         net = RewardNet(mcfg, int(meta.get("head_layers", 2)))
-        load_state_checked(net, _read_weights(directory, meta), where)
+        tensors = ckpt.read_weights(directory, meta, default_file=WEIGHTS_FILE, meta_file=META_FILE)
+        ckpt.load_state_checked(net, tensors, where)
         model = cls(task_spec, mcfg, net, sl_model_id=meta.get("sl_model_id"), head_layers=int(meta.get("head_layers", 2)),
                     device=device, meta=meta, encoder_of=meta.get("encoder_of"))
         model._model_id = meta["weights"]["sha256"][:16]
         return model
-
-
-def _read_weights(directory, meta: dict) -> dict[str, torch.Tensor]:
-    """The head's tensors after size and sha256 checks against reward.json (safetensors: no code runs)."""
-    w = meta.get("weights") or {}
-    path = folder_file(directory, w.get("file"), "weights.file", WEIGHTS_FILE)
-    if not path.is_file():
-        raise CheckpointError(f"weights file {path} is missing")
-    blob = path.read_bytes()
-    if len(blob) != w.get("bytes") or digest(blob) != w.get("sha256"):
-        raise CheckpointError(f"weights file {path} is truncated or corrupt: {len(blob)} bytes and its sha256 do "
-                              f"not match {META_FILE}")
-    try:
-        return st_load(blob)
-    except (SafetensorError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"weights file {path} cannot be read as safetensors: {exc}") from None
-
-
-def _weights(net: nn.Module) -> bytes:
-    return st_save({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()})
 
 
 class ExplicitScorer:

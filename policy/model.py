@@ -7,21 +7,26 @@ weights (``model_id``) and which seed produced it, so a session can reproduce it
 
 from __future__ import annotations
 
-import hashlib
+import logging
 import secrets
 from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import save as st_save
 
 from hardware.cloud import PointCloud
 from hardware.primitives import Action, PrimitiveKind
 from hardware.tasks import TaskSpec, get_task
-from policy.config import DiffusionConfig, ModelConfig
+from policy import checkpoint_io as ckpt
+from policy.checkpoint_io import CheckpointError, digest, weights_bytes
+from policy.config import DiffusionConfig, ModelConfig, read_config, to_dict
 from policy.diffusion import Diffusion
 from policy.network import Context, PolicyNet
 from policy.normalize import Frame, Normalizer
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,16 +76,6 @@ class EncodedState:
     frame: Frame
     centre: torch.Tensor | None
     xyz: torch.Tensor
-
-
-def weights_bytes(net: torch.nn.Module) -> bytes:
-    """The safetensors serialisation of the weights: what a checkpoint stores and ``model_id`` hashes."""
-    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    return st_save(state)
-
-
-def digest(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -179,15 +174,61 @@ class DiffusionPolicy:
 
     # -- checkpoints ------------------------------------------------------------------------------
     def save(self, directory, training: dict | None = None) -> str:
-        """Write ``policy.json`` + ``model.safetensors`` into ``directory``; returns the model_id."""
-        from policy.checkpoint import save_policy
-
-        return save_policy(self, directory, training=training)
+        """Write ``policy.json`` + ``model.safetensors`` into ``directory``; returns the model_id
+        (sha256 prefix of the weights file)."""
+        blob = weights_bytes(self.net)
+        weights = ckpt.weights_record(self.net, blob, ckpt.WEIGHTS_FILE)
+        meta = {
+            "format": ckpt.FORMAT,
+            "format_version": ckpt.FORMAT_VERSION,
+            **describe(self),
+            "model_id": weights["sha256"][:16],
+            "weights": weights,
+            "training": training or {},
+            "code_version": ckpt.code_version().to_json(),
+            "saved_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+        ckpt.write_checkpoint(directory, meta, blob)
+        self._model_id = weights["sha256"][:16]
+        return self._model_id
 
     @classmethod
     def load(cls, directory, task: TaskSpec | str | None = None, *, model: ModelConfig | None = None,
              device: str | torch.device | None = "auto") -> DiffusionPolicy:
-        """Load a checkpoint (never unpickles); refuse one for another task or shape, naming the field."""
-        from policy.checkpoint import load_policy
+        """Load a checkpoint folder (never unpickles). ``task``/``model``, when given, must match the
+        checkpoint; one for another task or shape is refused naming the field."""
+        where = f"checkpoint {directory}"
+        meta = ckpt.read_meta(directory)
+        want = get_task(task) if isinstance(task, str) else task
+        ckpt.check_compatible(meta, want, model, where)
+        legacy = meta["format_version"] == 1
+        try:
+            task_spec = get_task(meta["task"])
+            mcfg, used_m = read_config(ModelConfig, meta["model"], "model", legacy)
+            dcfg, used_d = read_config(DiffusionConfig, meta["diffusion"], "diffusion", legacy)
+        except (ValueError, TypeError) as exc:
+            raise CheckpointError(f"{where}: {exc}") from None
+        used = {k: v for k, v in (("model", used_m), ("diffusion", used_d)) if v}
+        if used:  # recorded, not silent: which fields this (format 1) file lacked and what was assumed
+            meta = {**meta, "defaults_used": used}
+            log.info("%s predates fields %s: their legacy values were used", where, used)
+        if want is None:
+            ckpt.check_compatible(meta, task_spec, None, where)
+        tensors = ckpt.read_weights(directory, meta)
+        net = build_net(mcfg)
+        ckpt.load_state_checked(net, tensors, where)
+        policy = cls(task_spec, mcfg, dcfg, net=net, device=device)
+        policy._model_id = meta["weights"]["sha256"][:16]
+        policy.checkpoint_meta = meta
+        return policy
 
-        return load_policy(directory, task=task, model=model, device=device)
+
+def describe(policy: DiffusionPolicy) -> dict[str, Any]:
+    """The identity fields of a policy (everything a checkpoint is compared on)."""
+    return {
+        "task": policy.task.name,
+        "primitive": policy.task.primitive.value,
+        "model": to_dict(policy.model_config),
+        "diffusion": to_dict(policy.diffusion_config),
+        "normalization": to_dict(policy.normalizer),
+    }

@@ -198,3 +198,27 @@ def test_new_checkpoints_are_written_in_the_current_format(saved):
     meta = json.loads((d / "policy.json").read_text())
     assert meta["format_version"] == FORMAT_VERSION == 2
     assert "defaults_used" not in load_policy(d, device="cpu").checkpoint_meta
+
+
+def test_the_code_digest_covers_the_model_and_training_modules_only():
+    from hardware.version import CodeVersion
+    from policy.checkpoint_io import code_version, model_sources
+
+    names = {p.name for p in model_sources()}
+    assert {"network.py", "model.py", "config.py", "diffusion.py", "normalize.py", "data.py", "train_sl.py", "dpo.py",
+            "explicit.py", "checkpoint_io.py"} <= names
+    assert not {n for n in names if n.startswith(("bench", "toy"))} and "__init__.py" not in names
+    record = code_version().to_json()
+    assert set(record) == {"package", "policy_sources_sha256"}  # the form policy.json has always had
+    assert CodeVersion.from_json(record).sources == "policy"
+
+
+def test_shipped_checkpoints_still_load_with_their_recorded_identity():
+    from policy.shipped import shipped_checkpoints, shipped_tasks
+
+    assert {"tshirt", "rope"} <= set(shipped_tasks())
+    for task in ("tshirt", "rope"):
+        for d in shipped_checkpoints(task).values():
+            recorded = json.loads((d / "policy.json").read_text())
+            pol = load_policy(d, task, device="cpu")
+            assert pol.model_id == recorded["model_id"] and pol.checkpoint_meta["code_version"] == recorded["code_version"]
