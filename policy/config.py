@@ -8,19 +8,32 @@ named field by field.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import types
+import typing
 from dataclasses import dataclass, fields
 from typing import Any
 
 from hardware.tasks import TaskSpec
 
 
-def _tuple_fields(cls) -> set[str]:
-    return {f.name for f in fields(cls) if str(f.type).startswith("tuple")}
-
-
 def to_dict(cfg) -> dict[str, Any]:
-    """JSON-ready dict of a config dataclass (tuples become lists)."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}
+    """JSON-ready dict of a config dataclass: nested config dataclasses become dicts, tuples lists.
+
+    The one writer of every config in a checkpoint, training state or summary (ModelConfig, DiffusionConfig,
+    TrainConfig, DPOConfig, RewardConfig, PairConfig, AugmentConfig, the Normalizer); ``from_dict`` reads it back.
+    """
+    return {f.name: _to_json(getattr(cfg, f.name)) for f in fields(cfg)}
+
+
+def _to_json(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return to_dict(value)
+    if isinstance(value, (tuple, list)):
+        return [_to_json(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _to_json(v) for k, v in value.items()}
+    return value
 
 
 #: Values of fields added after a config was first written: a file without the field was written by
@@ -36,15 +49,48 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
 
 
 def from_dict(cls, data: dict[str, Any]):
-    """Build ``cls`` from ``data``; unknown keys are an error (they mean another code version), and
-    missing keys added later take their legacy value (``LEGACY_VALUES``)."""
+    """Build ``cls`` from ``to_dict``'s form: nested config dataclasses and tuples are rebuilt from their
+    field types. Unknown keys are an error (they mean another code version), and missing keys added later
+    take their legacy value (``LEGACY_VALUES``), at every level."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__} is read from a table of fields, got {type(data).__name__}")
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
         raise ValueError(f"{cls.__name__} does not have field(s) {unknown}")
-    tup = _tuple_fields(cls)
     data = {**{k: v for k, v in LEGACY_VALUES.get(cls.__name__, {}).items() if k not in data}, **data}
-    return cls(**{k: (tuple(v) if k in tup else v) for k, v in data.items()})
+    hints = _field_types(cls)
+    return cls(**{k: _from_json(hints.get(k), v) for k, v in data.items()})
+
+
+@functools.cache
+def _field_types(cls) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(cls)
+    except NameError:  # an annotation only a type checker sees: fall back to the written types
+        return {f.name: f.type for f in fields(cls)}
+
+
+def _from_json(tp: Any, value: Any) -> Any:
+    if value is None or tp is None:
+        return value
+    if isinstance(tp, str):  # unresolved annotation: only tuples can be told from the text
+        return tuple(value) if tp.startswith("tuple") and isinstance(value, list) else value
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(options) != 1:
+            return value
+        tp = options[0]
+    if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+        return from_dict(tp, value)
+    if (tp is tuple or typing.get_origin(tp) is tuple) and isinstance(value, (list, tuple)):
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_from_json(args[0], v) for v in value)
+        if len(args) == len(value):
+            return tuple(_from_json(a, v) for a, v in zip(args, value, strict=True))
+        return tuple(value)
+    return value
 
 
 def read_config(cls, data: dict[str, Any], section: str, legacy: bool) -> tuple[Any, dict[str, Any]]:

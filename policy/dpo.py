@@ -27,7 +27,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 
 from policy.checkpoint import CheckpointError, compare, describe, load_policy, read_meta, save_policy
-from policy.config import from_dict, to_dict
+from policy.config import to_dict
 from policy.data import AugmentConfig
 from policy.diffusion import Diffusion
 from policy.model import DiffusionPolicy, digest, weights_bytes
@@ -117,26 +117,6 @@ class DPOConfig:
                        epochs=int(self.epochs if self.epochs is not None else (GPU_DEFAULT_EPOCHS if cuda else CPU_DEFAULT_EPOCHS)),
                        lr=float(self.lr if self.lr is not None else (GPU_DEFAULT_LR if cuda else CPU_DEFAULT_LR)),
                        pairs=self.pairs or PairConfig(), augment=self.augment or AugmentConfig.for_task(policy.task, policy.model_config.canonical_yaw))
-
-
-def config_to_dict(cfg: DPOConfig) -> dict[str, Any]:
-    d = to_dict(cfg)
-    for k in ("pairs", "augment"):
-        v = getattr(cfg, k)
-        d[k] = None if v is None else to_dict(v)
-    return d
-
-
-def config_from_dict(data: dict[str, Any]) -> DPOConfig:
-    """DPOConfig from its JSON form (nested pair/augment configs included)."""
-    d = dict(data)
-    if d.get("pairs") is not None:
-        d["pairs"] = from_dict(PairConfig, d["pairs"])
-    if d.get("augment") is not None:
-        d["augment"] = from_dict(AugmentConfig, d["augment"])
-    if "betas" in d:
-        d["betas"] = tuple(d["betas"])
-    return from_dict(DPOConfig, d)
 
 
 # -- the loss ------------------------------------------------------------------------------------------
@@ -327,7 +307,7 @@ def _run_identity(sl: DiffusionPolicy, cfg: DPOConfig, prepared, train_idx, val_
         "stage": "dpo",
         "reference_model_id": sl.model_id,
         "policy": describe(sl),
-        "config": {k: v for k, v in config_to_dict(cfg).items() if k not in _RESUME_FREE},
+        "config": {k: v for k, v in to_dict(cfg).items() if k not in _RESUME_FREE},
         "data": {"states_train": len(train_idx), "states_val": len(val_idx),
                  "pairs_train": int(sum(len(prepared[i].pairs) for i in train_idx))},
     }))
@@ -395,7 +375,7 @@ def _summary(sl, sl_path, cfg: DPOConfig, st: PairProgress, beta_t: float, state
         "device": str(dev),
         "world_size": dd.world,
         "resumed_from_epoch": resumed_from,
-        "config": config_to_dict(cfg),
+        "config": to_dict(cfg),
         "history": st.history,
         "reference_digest": digest(weights_bytes(ref))[:16],
     }

@@ -311,7 +311,7 @@ def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardCo
         "final_train_loss": history[-1]["train_loss"], "final_train_acc": history[-1]["train_acc"],
         "final_val_loss": history[-1]["val_loss"], "final_val_acc": history[-1]["val_acc"],
         "train_wall_s": wall, "device": str(dev),
-        "config": {**to_dict(cfg), "pairs": to_dict(cfg.pairs), "augment": to_dict(cfg.augment)},
+        "config": to_dict(cfg),
         "history": history,
     }
     out = Path(out_dir)

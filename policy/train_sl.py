@@ -36,7 +36,7 @@ from policy.checkpoint import (
     read_meta,
     save_policy,
 )
-from policy.config import DiffusionConfig, ModelConfig, from_dict, read_config, to_dict
+from policy.config import DiffusionConfig, ModelConfig, read_config, to_dict
 from policy.data import AugmentConfig, Batch, SLState, collate, prepare_states, split_by_trial, trial_of
 from policy.diffusion import Diffusion
 from policy.model import DiffusionPolicy, build_net, resolve_device, weights_bytes
@@ -577,12 +577,3 @@ def _save_all(out: Path, policy: DiffusionPolicy, net: PolicyNet, ema: EMA | Non
     })
 
 
-def load_config(data: dict[str, Any]) -> TrainConfig:
-    """TrainConfig from its JSON form (nested model/diffusion/augment configs included)."""
-    d = dict(data)
-    for key, cls in (("model", ModelConfig), ("diffusion", DiffusionConfig), ("augment", AugmentConfig)):
-        if d.get(key) is not None:
-            d[key] = from_dict(cls, d[key])
-    if "betas" in d:
-        d["betas"] = tuple(d["betas"])
-    return from_dict(TrainConfig, d)

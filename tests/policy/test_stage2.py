@@ -10,15 +10,13 @@ import pytest
 import torch
 
 from policy.checkpoint import CheckpointError, load_policy
-from policy.config import ModelConfig
+from policy.config import ModelConfig, from_dict, to_dict
 from policy.data import AugmentConfig
 from policy.dpo import (
     CPU_DEFAULT_EPOCHS,
     CPU_DEFAULT_LR,
     DEFAULT_BETA,
     DPOConfig,
-    config_from_dict,
-    config_to_dict,
     dpo_loss,
     dpo_margin,
     dpo_reference_id,
@@ -199,6 +197,6 @@ def test_dpo_defaults_and_config_round_trip(stage2):
     gpu = DPOConfig().resolved(sl, torch.device("cuda"))
     assert gpu.lr == 1e-5 and gpu.epochs == 200  # the paper's schedule
     assert DPOConfig(lr=3e-5).resolved(sl, torch.device("cpu")).lr == 3e-5
-    assert config_from_dict(json.loads(json.dumps(config_to_dict(cpu)))) == cpu
+    assert from_dict(DPOConfig, json.loads(json.dumps(to_dict(cpu)))) == cpu
     with pytest.raises(ValueError, match="loss must be one of"):
         DPOConfig(loss="hinge")

@@ -6,12 +6,12 @@ import torch
 
 from hardware.tasks import get_task
 from policy.checkpoint import CheckpointError
-from policy.config import ModelConfig, to_dict
+from policy.config import ModelConfig, from_dict, to_dict
 from policy.data import AugmentConfig, SLSample, SLState, augment, collate, prepare_states, split_by_trial
 from policy.model import DiffusionPolicy
 from policy.normalize import Normalizer
 from policy.toy import assign_modes, toy_states
-from policy.train_sl import CPU_DEFAULT_EPOCHS, TrainConfig, load_config, lr_at, train
+from policy.train_sl import CPU_DEFAULT_EPOCHS, TrainConfig, lr_at, train
 
 
 def tiny_cfg(**kw) -> TrainConfig:
@@ -152,7 +152,7 @@ def test_schedule_defaults():
 def test_train_config_round_trips_through_json():
     cfg = TrainConfig(epochs=7, model=ModelConfig.tiny(), augment=AugmentConfig(rotate_deg=30)).resolved(
         get_task("tshirt"), torch.device("cpu"))
-    back = load_config(json.loads(json.dumps(to_dict(cfg))))
+    back = from_dict(TrainConfig, json.loads(json.dumps(to_dict(cfg))))
     assert back == cfg
 
 
