@@ -16,11 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from hardware.camera_spec import CameraSpec, look_at
 from hardware.cloud import CameraIntrinsics
 from hardware.errors import CellConfigError
 from hardware.geometry import Box
 from hardware.primitives import PrimitiveKind
-from hardware.sim.camera import CameraSpec, look_at
 
 DEFAULT_CELL_NAME = "default"
 

@@ -692,3 +692,19 @@ def _trapezoid_time(s: float, total: float, acc: float) -> float:
     if s <= total / 2:
         return float(np.sqrt(2 * s / acc))
     return 2 * th - float(np.sqrt(max(2 * (total - s) / acc, 0.0)))
+
+
+def feasible(task: TaskSpec, cell=None):
+    """A predicate for labels: True when ``precheck`` finds nothing and the full safety check of ``cell``
+    (the default cell file when None; built on first use) accepts the action from home. Labels must be
+    executable; the pre-check alone is deliberately permissive (it only refuses what never passes)."""
+    holder: dict = {}
+
+    def ok(action) -> bool:
+        if precheck(action, task):
+            return False
+        if "checker" not in holder:
+            holder["checker"] = SafetyChecker(cell or load_cell(), task)
+        return bool(holder["checker"].check(action).ok)
+
+    return ok

@@ -26,22 +26,3 @@ def precheck(action: Action, task: TaskSpec) -> tuple[CheckFailure, ...]:
                 f"fling grasps are {100 * d:.1f} cm apart on the table; the two hands need at least "
                 f"{100 * need:.0f} cm between them", distance=d, limit=need))
     return tuple(out)
-
-
-def feasible(task: TaskSpec, cell=None):
-    """A predicate for labels: True when ``precheck`` finds nothing and the full safety check of ``cell``
-    (the default cell file when None; built on first use) accepts the action from home. Labels must be
-    executable; the pre-check alone is deliberately permissive (it only refuses what never passes)."""
-    holder: dict = {}
-
-    def ok(action) -> bool:
-        if precheck(action, task):
-            return False
-        if "checker" not in holder:
-            from hardware.cell import load_cell
-            from hardware.safety.checker import SafetyChecker
-
-            holder["checker"] = SafetyChecker(cell or load_cell(), task)
-        return bool(holder["checker"].check(action).ok)
-
-    return ok

@@ -24,7 +24,7 @@ def make_expert(task_name: str, vetted: bool = True) -> Expert:
     inner = _raw_expert(task_name)
     if not vetted:
         return inner
-    from hardware.safety.precheck import feasible
+    from hardware.safety.checker import feasible  # deferred: the checker loads pybullet and OMPL
     from hardware.sim.vetted import VettedExpert
 
     task = get_task(task_name)
