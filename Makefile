@@ -1,6 +1,8 @@
 # The two commands of the README. Each bootstraps .venv first (scripts/bootstrap.sh).
 SHELL := /bin/bash
 PY := .venv/bin/python
+# The import contracts of pyproject.toml [tool.importlinter] (layers, no cycles); no cache file left behind.
+LINT_IMPORTS := .venv/bin/lint-imports --no-cache --no-logo
 export PYTHONDONTWRITEBYTECODE := 1
 # One pytest-xdist worker per core; a test file stays on one worker (its module fixtures are built once).
 # `make test WORKERS=0` runs the suite in one process.
@@ -18,6 +20,7 @@ demo: venv
 test:
 	@bash scripts/bootstrap.sh --test
 	@$(PY) -m ruff check --quiet .
+	@out=$$($(LINT_IMPORTS) 2>&1) || { echo "$$out"; exit 1; }  # quiet when every contract is kept
 	@$(PY) -m pytest -q $(XDIST) 2>&1 | grep -v -E '^nanobind: leaked|^ - leaked|^nanobind: this is likely|^nanobind: ' ; exit $${PIPESTATUS[0]}
 
 # make test plus the full-size versions of the count-sized heavy tests (the fuzz at 2010 actions).
@@ -31,6 +34,7 @@ lock:
 
 lint: venv
 	@$(PY) -m ruff check .
+	@$(LINT_IMPORTS)
 
 bench: venv
 	@$(PY) -m console.cli bench sim
