@@ -11,18 +11,18 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from hardware.files import atomic_folder
+from hardware.version import code_version
 from sessions import codec
 from sessions.errors import DuplicateError, ExportFormatError, InvalidRecordError, UnknownSessionError
 from sessions.records import AnnotationKind, StepKey, StepRecord, StoredStep
-from sessions.store import SCHEMA_VERSION, SessionStore, check_session_id, code_version
+from sessions.store import SCHEMA_VERSION, SessionStore, check_session_id
 
 FORMAT = "deformpam-session-export"
 FORMAT_VERSION = 1
@@ -97,9 +97,8 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DuplicateError(f"export folder {out} exists and is not empty: choose a new folder")
     info = store.get_session(session_id)
-    tmp = out.parent / f".{out.name}.partial-{secrets.token_hex(4)}"
-    (tmp / "states").mkdir(parents=True)
-    try:
+    with atomic_folder(out) as tmp:  # built in a hidden sibling, fsynced, renamed to `out` at the end
+        (tmp / "states").mkdir()
         lines: list[dict] = []
         annotations: list[dict] = []
         trials = store.trials(session_id)
@@ -130,18 +129,12 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
         events = [{"type": "event", "time": e.time, "kind": e.kind, "trial": e.trial, "step": e.step,
                    "payload": e.payload} for e in store.events(session_id)]
         header = {"type": "header", "format": FORMAT, "format_version": FORMAT_VERSION, "schema_version": SCHEMA_VERSION,
-                  "exported": time.time(), "exported_by": code_version(), "session": _session_json(info),
+                  "exported": time.time(), "exported_by": str(code_version()), "session": _session_json(info),
                   "counts": {"trials": len(trials), "steps": n_steps, "annotations": len(annotations), "events": len(events)}}
         with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
             for rec in [header, *lines, *annotations, *events]:
                 fh.write(codec.dumps(rec) + "\n")
         (tmp / "README.md").write_text(_README.format(session=info.id, task=info.task, steps=n_steps), encoding="utf-8")
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return ExportReport(info.id, out, len(trials), n_steps, len(annotations), len(events))
 
 
