@@ -30,7 +30,7 @@ from textual.widgets import DataTable, Footer, RichLog, Static
 from console.app_keys import FALLBACKS, GATED, KEYS, WIDGET_KEYS, availability
 from console.app_screens import ConfirmScreen, KeysScreen, ReviewScreen
 from console.app_widgets import GREY, StatusLine, _fmt_params, fmt_timings, metric_plot
-from console.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
+from console.runtime.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
 from hardware.annotation import RankingAnnotation
 from hardware.primitives import Action
 from hardware.safety.types import Verdict

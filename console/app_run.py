@@ -36,11 +36,11 @@ def run_console(task, mode: str, store, *, method=None, seed: int = 0, n_candida
     """Start the viewer (its URL printed; 127.0.0.1 unless ``host`` says otherwise) and the Textual app
     on a new session of the simulated cell; needs a terminal."""
     from console.app import ConsoleApp
-    from console.headless import build_sim_loop
+    from console.runtime.wiring import build_cell_loop
     from console.viewer import Viewer
 
     require_terminal()
-    setup = build_sim_loop(task, store, mode, seed=seed, method=method, n_candidates=n_candidates,
+    setup = build_cell_loop(task, store, mode, seed=seed, method=method, n_candidates=n_candidates,
                            operator="console")
     viewer = None
     try:

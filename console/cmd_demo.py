@@ -118,7 +118,7 @@ def preamble(task, checkpoints: dict[str, str], metrics, seed: int, *, headless:
 def _headless(args: argparse.Namespace, task, method, store) -> int:
     import numpy as np
 
-    from console.headless import run_headless
+    from console.runtime.headless import run_headless
     from hardware.topdown import save_topdown
 
     console = Console()

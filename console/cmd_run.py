@@ -80,7 +80,8 @@ def method_from_args(args: argparse.Namespace, task: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.headless import autonomous_choice, expert_choice, oracle_choice, run_headless
+    from console.runtime.headless import run_headless
+    from console.runtime.operators import stand_in
     from hardware.tasks import get_task
     from sessions import open_store
 
@@ -98,8 +99,7 @@ def run(args: argparse.Namespace) -> int:
     method = method_from_args(args, task.name)
     if args.mode in ("ranking", "autonomous") and method is None:
         raise ValueError(f"--mode {args.mode} needs --policy CKPT (a policy that proposes candidates)")
-    choose = {"guided": lambda: expert_choice(args.k_aux), "ranking": oracle_choice,
-              "autonomous": autonomous_choice}[args.mode]()
+    choose = stand_in(args.mode, k_aux=args.k_aux)
     console = Console(stderr=args.json)
     store = open_store(args.sessions)
     steps = task.max_steps if args.steps is None else args.steps

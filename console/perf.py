@@ -4,7 +4,7 @@ Each figure comes from the bench that owns it (``hardware.sim.rollout.time_primi
 ``policy.bench_score.bench_score``, ``hardware.bench.bench_safety``, ``sessions.bench.bench_record``,
 ``console.viewer.bench.bench_update``), so the summary and the detailed benches cannot drift apart. On top,
 the decision latency of whole steps on the simulated cell, wired as a real cell is
-(``console.headless.build_sim_loop``): capture → segmentation → propose + score → safety check until a
+(``console.runtime.wiring.build_cell_loop``): capture → segmentation → propose + score → safety check until a
 candidate passes, i.e. from the camera to a checked plan, one median over ``steps`` steps.
 """
 
@@ -108,7 +108,7 @@ def decision_latency(cfg: PerfConfig, method) -> tuple[Figure, dict[str, Figure]
 
     Each chosen plan is executed (untimed) so the next step sees a new state; a step where no candidate
     passes the check still counts (the decision ended, without a plan) and is counted in ``no_plan``."""
-    from console.headless import build_sim_loop
+    from console.runtime.wiring import build_cell_loop
     from hardware.errors import SegmentationError
     from sessions import SQLiteSessionStore
 
@@ -118,7 +118,7 @@ def decision_latency(cfg: PerfConfig, method) -> tuple[Figure, dict[str, Figure]
 
     with tempfile.TemporaryDirectory(prefix="deformpam-perf-") as tmp:
         store = SQLiteSessionStore(Path(tmp))
-        setup = build_sim_loop(cfg.task, store, "autonomous", seed=cfg.seed, method=method, n_candidates=cfg.n)
+        setup = build_cell_loop(cfg.task, store, "autonomous", seed=cfg.seed, method=method, n_candidates=cfg.n)
         loop = setup.loop
 
         def check(action):
@@ -165,7 +165,7 @@ def decision_latency(cfg: PerfConfig, method) -> tuple[Figure, dict[str, Figure]
     parts = {k: Figure(_ms(v), "ms", len(v), what[k], "console.perf.decision_latency") for k, v in phases.items()}
     fig = Figure(_ms(total), "ms", len(total),
                  "one step from capture to a checked plan: capture + segment + propose + score + check",
-                 "console.perf.decision_latency (console.headless.build_sim_loop, method deformpam)")
+                 "console.perf.decision_latency (console.runtime.wiring.build_cell_loop, method deformpam)")
     return fig, parts, counts
 
 

@@ -23,7 +23,7 @@ from hardware.tasks import get_task
 from sessions import Selection, build_preference_dataset, build_sl_dataset, open_store
 
 if TYPE_CHECKING:  # the step loop (PyBullet, torch) is imported by the stages that run it, not by --help
-    from console.headless import RunReport
+    from console.runtime.headless import RunReport
 
 #: (stage-1 states, stage-2 preference states) of the paper (Sec. IV); K = 9 auxiliary actions.
 PAPER_SIZES = {"granular": (400, 200), "rope": (200, 100), "tshirt": (200, 146)}
@@ -269,7 +269,8 @@ class Pipeline:
     # -- stages ------------------------------------------------------------------------------------
     def collect_stage1(self) -> dict[str, Any]:
         c = self.cfg
-        from console.headless import expert_choice, run_headless
+        from console.runtime.headless import run_headless
+        from console.runtime.operators import expert_choice
 
         rep = run_headless(c.task, "guided", self.store, states=c.stage1_states, seed=c.seed,
                            choose=expert_choice(c.k_aux),
@@ -297,7 +298,8 @@ class Pipeline:
         return {"checkpoint": str(self.out / name), "states": len(data.states), "summary": summary}
 
     def collect_stage2(self, sl_dir: Path) -> dict[str, Any]:
-        from console.headless import oracle_choice, run_headless
+        from console.runtime.headless import run_headless
+        from console.runtime.operators import oracle_choice
         from policy.methods import build_method
 
         c = self.cfg
@@ -332,7 +334,7 @@ class Pipeline:
 
     def evaluate(self, name: str, checkpoints: dict[str, Path], *, n: int, trials: int,
                  label: str | None = None) -> MethodResult:
-        from console.headless import run_headless
+        from console.runtime.headless import run_headless
         from policy.methods import build_method
 
         c = self.cfg

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from console.app import ConsoleApp
-from console.headless import build_sim_loop
+from console.runtime.wiring import build_cell_loop
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
 from tests.waiting import deadline
@@ -27,7 +27,7 @@ class ExpertProposer:
 
 @pytest.fixture
 def setup(store):
-    st = build_sim_loop("rope", store, "guided", seed=1)
+    st = build_cell_loop("rope", store, "guided", seed=1)
     st.loop.proposer = ExpertProposer(st.sim)
     yield st
     st.close()
@@ -155,7 +155,7 @@ async def test_autonomous_mode_runs_ras_on_a_tiny_policy(store):
         def score(self, cloud, candidates):
             return -np.asarray(candidates)[:, 0, 0]
 
-    st = build_sim_loop("rope", store, "autonomous", seed=2,
+    st = build_cell_loop("rope", store, "autonomous", seed=2,
                         proposer=DiffusionPolicy(get_task("rope"), ModelConfig.tiny(n_points=256), seed=0),
                         scorer=ByX(), n_candidates=4)
     try:

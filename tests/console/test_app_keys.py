@@ -12,8 +12,8 @@ from textual.command import CommandPalette
 from console.app import ConsoleApp
 from console.app_keys import KEYS, availability
 from console.app_screens import ConfirmScreen, KeysScreen, ReviewScreen
-from console.headless import build_sim_loop
-from console.loop import Choice
+from console.runtime.loop import Choice
+from console.runtime.wiring import build_cell_loop
 from sessions import Decision
 from tests.console.test_app import ExpertProposer, ready, steps, wait_until
 
@@ -29,7 +29,7 @@ class ByX:
 
 @pytest.fixture
 def setup(store):
-    st = build_sim_loop("rope", store, "guided", seed=1, scorer=ByX())
+    st = build_cell_loop("rope", store, "guided", seed=1, scorer=ByX())
     st.loop.proposer = ExpertProposer(st.sim)
     yield st
     st.close()
@@ -226,7 +226,7 @@ async def test_u_and_t_say_what_they_will_do_and_do_nothing_on_cancel(setup, sto
 
 @pytest.mark.asyncio
 async def test_ras_asks_once_then_g_pauses_and_resumes_without_asking(store):
-    st = build_sim_loop("rope", store, "autonomous", seed=1, scorer=ByX())
+    st = build_cell_loop("rope", store, "autonomous", seed=1, scorer=ByX())
     st.loop.proposer = ExpertProposer(st.sim)
     try:
         app = ConsoleApp(st.loop, mode="autonomous")

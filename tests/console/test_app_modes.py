@@ -9,7 +9,7 @@ import pytest
 from console.app import ConsoleApp
 from console.app_screens import ConfirmScreen, ReviewScreen
 from console.app_widgets import metric_plot
-from console.headless import build_sim_loop
+from console.runtime.wiring import build_cell_loop
 from hardware.safety.types import CheckFailure, Verdict
 from tests.console.test_app import ExpertProposer, ready, steps, wait_until
 
@@ -39,7 +39,7 @@ class Refusing:
 
 @pytest.fixture
 def setup(store):
-    st = build_sim_loop("rope", store, "guided", seed=1, scorer=ByX())
+    st = build_cell_loop("rope", store, "guided", seed=1, scorer=ByX())
     st.loop.proposer = ExpertProposer(st.sim)
     st.loop.start_trial(seed=1, initial_metrics=st.sim.metrics())
     yield st
@@ -138,7 +138,7 @@ async def test_mode_switches_start_a_new_session_and_are_recorded(setup, store):
 
 @pytest.mark.asyncio
 async def test_mode_switches_are_refused_without_a_proposer_and_during_execution(store):
-    st = build_sim_loop("rope", store, "guided", seed=1)
+    st = build_cell_loop("rope", store, "guided", seed=1)
     try:
         app = ConsoleApp(st.loop)
         sid = st.loop.session_id

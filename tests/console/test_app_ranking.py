@@ -10,7 +10,7 @@ import pytest
 
 from console.app import ConsoleApp
 from console.app_screens import ConfirmScreen
-from console.headless import build_sim_loop
+from console.runtime.wiring import build_cell_loop
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
 from policy.pairs import A0, preference_pairs
@@ -21,7 +21,7 @@ from tests.console.test_app import ExpertProposer, ready, steps, wait_until
 @pytest.fixture
 def ranking(store):
     """A ranking session of the rope task; the expert's actions stand in for the SL policy."""
-    st = build_sim_loop("rope", store, "ranking", seed=1)
+    st = build_cell_loop("rope", store, "ranking", seed=1)
     st.loop.proposer = ExpertProposer(st.sim)
     yield st
     st.close()

@@ -7,14 +7,14 @@ import pytest
 
 from console.app import ConsoleApp
 from console.app_screens import ConfirmScreen
-from console.headless import build_sim_loop
+from console.runtime.wiring import build_cell_loop
 from hardware.sim.registry import make_cell
 from tests.console.test_app import ExpertProposer, ready, steps, wait_until
 
 
 @pytest.fixture
 def setup(store):
-    st = build_sim_loop("rope", store, "guided", seed=1)
+    st = build_cell_loop("rope", store, "guided", seed=1)
     st.loop.proposer = ExpertProposer(st.sim)
     yield st
     st.close()

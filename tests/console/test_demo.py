@@ -41,8 +41,8 @@ def test_each_picture_is_titled_with_the_metrics_of_the_state_it_shows(tmp_path)
     """The picture draws the observation a step decided on; its title must score that state, not the
     one after the step (issue 17: a thin strip at coverage 0.32 was titled 0.65)."""
     from console.cmd_demo import step_pictures
-    from console.headless import run_headless
-    from console.loop import Choice
+    from console.runtime.headless import run_headless
+    from console.runtime.loop import Choice
     from hardware.metrics import evaluate
     from hardware.sim.registry import make_expert
     from hardware.tasks import get_task

@@ -66,7 +66,7 @@ def test_a_rerun_skips_finished_stages_and_other_settings_are_refused(quick_run)
 
 
 def test_curves_hold_the_last_value_when_a_step_executes_nothing(tmp_path):
-    from console.headless import run_headless
+    from console.runtime.headless import run_headless
 
     store = open_store(tmp_path / "s")
     try:

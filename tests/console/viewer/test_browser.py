@@ -138,12 +138,12 @@ async def test_a_click_on_a_candidate_in_chromium_moves_the_selection_in_the_con
     import asyncio
 
     from console.app import ConsoleApp
-    from console.headless import build_sim_loop
+    from console.runtime.wiring import build_cell_loop
     from sessions import open_store
     from tests.console.test_app import ready, wait_until
 
     store = open_store(tmp_path / "sessions")
-    setup = build_sim_loop("rope", store, "guided", seed=1)
+    setup = build_cell_loop("rope", store, "guided", seed=1)
     setup.loop.proposer = RingProposer()
     viewer = Viewer(port=0)
     browser = None

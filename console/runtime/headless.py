@@ -1,9 +1,9 @@
 """Headless runs of the step loop on the simulated cell: for scripts, tests, data collection.
 
-The same ``CellLoop`` as the Textual app, with the decisions made by scripted stand-ins for
-the operator: the simulated cell's expert (guided mode: a0 and K auxiliary actions), its
-lookahead oracle (ranking mode: a0 and a ranking of the policy's candidates), or reward-guided
-action selection (autonomous mode).
+The same ``CellLoop`` as the Textual app (wired by ``console.runtime.wiring.build_cell_loop``), with the
+decisions made by scripted stand-ins for the operator (``console.runtime.operators``): the simulated
+cell's expert (guided mode: a0 and K auxiliary actions), its lookahead oracle (ranking mode: a0 and a
+ranking of the policy's candidates), or reward-guided action selection (autonomous mode).
 """
 
 from __future__ import annotations
@@ -11,108 +11,17 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from console.loop import (
-    CellLoop,
-    Choice,
-    Observed,
-    Proposal,
-    StepOutcome,
-    ranked_choice,
-    ras_choice,
-    session_mode,
-)
-from hardware.cell import CellConfig, load_cell
+from console.runtime.loop import StepOutcome, session_mode
+from console.runtime.operators import ChooseFn, stand_in
+from console.runtime.wiring import build_cell_loop
 from hardware.errors import SegmentationError
-from hardware.robot import make_devices
-from hardware.safety.checker import SafetyChecker
-from hardware.segmentation import Open3DSegmenter
-from hardware.sim.annotator import LookaheadAnnotator
-from hardware.sim.base import SimCell
-from hardware.sim.registry import make_cell, make_expert
-from hardware.tasks import TaskSpec, get_task
-from sessions import Decision, SessionMode, SessionStore, Stage1Annotation, TrialOutcome
-
-if TYPE_CHECKING:
-    from hardware.metrics import Metrics
-
-
-@dataclass
-class SimSetup:
-    """A simulated cell wired like a real one: the loop, and the SimCell behind the fake devices."""
-
-    loop: CellLoop
-    sim: SimCell
-
-    def close(self) -> None:
-        for dev in (self.loop.robot, self.loop.camera):
-            if dev.is_connected:
-                dev.disconnect()
-
-
-def build_sim_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode | str, *, seed: int = 0,
-                   proposer=None, scorer=None, method=None, n_candidates: int = 8, operator: str = "scripted",
-                   cell: CellConfig | None = None, policy_ids: dict[str, str] | None = None) -> SimSetup:
-    """Devices from the cell file (fake drivers on ``sim``), segmenter, checker and a new session.
-    ``method`` (a ``policy.methods.Method``) replaces ``proposer`` + ``scorer`` when given; its
-    checkpoint identities are recorded as the session's policy."""
-    task = get_task(task) if isinstance(task, str) else task
-    cell = cell or load_cell()
-    sim = make_cell(task.name, seed)
-    checker = SafetyChecker(cell, task)
-    robot, camera = make_devices(cell, sim=sim, robot={"checker": checker}, camera={"seed": seed})
-    robot.connect()
-    camera.connect()
-    policy = dict(policy_ids or {})
-    if method is not None:
-        policy = {"method": method.name} | dict(getattr(method, "identities", {})) | policy
-    info = store.create_session(task, session_mode(str(mode)), operator, policy=policy)
-
-    def reset_cell(trial_seed: int) -> Metrics:  # the simulated cell's reset phase: a new seeded object
-        sim.reset(trial_seed)
-        return sim.metrics()
-
-    loop = CellLoop(task, store, info.id, robot, camera, Open3DSegmenter(task, cell), checker,
-                    proposer=proposer, scorer=scorer, method=method, n_candidates=n_candidates, seed=seed,
-                    reset_cell=reset_cell)
-    return SimSetup(loop, sim)
-
+from hardware.tasks import get_task
+from sessions import SessionStore, TrialOutcome
 
 MAX_BLIND_TRIALS = 5  # trials in a row failing to see the object at their first step before a run gives up
-ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
-
-
-def expert_choice(k_aux: int = 9) -> ChooseFn:
-    """Guided mode's stand-in operator: the expert's a0 is executed, a0 + K auxiliary are recorded."""
-    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
-        ann = make_expert(setup.sim.task.name).annotate(setup.sim, k=k_aux, rng=rng)
-        return Choice(Decision.overridden(ann.a0), ann.a0, stage1=Stage1Annotation(ann.a0, ann.auxiliary))
-    return choose
-
-
-def oracle_choice(k_expert: int = 9) -> ChooseFn:
-    """Ranking mode's stand-in operator: the lookahead oracle ranks the candidates and gives a0."""
-    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
-        if not proposal.candidates:
-            raise ValueError("ranking mode needs a policy that proposes candidates (--policy CKPT)")
-        oracle = LookaheadAnnotator(make_expert(setup.sim.task.name), k_expert=k_expert)
-        res = oracle.annotate(setup.sim, list(proposal.candidates), rng=rng)
-        return ranked_choice(proposal.candidates, res.annotation)
-    return choose
-
-
-def autonomous_choice() -> ChooseFn:
-    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
-        return ras_choice(proposal)
-    return choose
-
-
-CHOOSERS: dict[str, Callable[[], ChooseFn]] = {
-    "guided": expert_choice, "ranking": oracle_choice, "autonomous": autonomous_choice,
-}
 
 
 @dataclass
@@ -147,9 +56,9 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     ``perception_failed`` event with the segmenter's message; the run goes on with the next trial. An
     emergency stop (e.g. an invalid joint reading) ends its trial as ``stopped`` and the run."""
     spec = get_task(task)
-    choose = choose or CHOOSERS[str(session_mode(mode))]()
-    setup = build_sim_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer, method=method,
-                           n_candidates=n_candidates, policy_ids=policy_ids)
+    choose = choose or stand_in(session_mode(mode))
+    setup = build_cell_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer, method=method,
+                            n_candidates=n_candidates, policy_ids=policy_ids)
     loop = setup.loop
     report = RunReport(loop.session_id, spec.name, str(mode))
     rng = np.random.default_rng(seed + 7919)

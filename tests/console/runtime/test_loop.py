@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from console.cli import main
-from console.headless import build_sim_loop, expert_choice, run_headless
-from console.loop import Choice, Proposal
+from console.runtime.headless import run_headless
+from console.runtime.loop import Choice, Proposal
+from console.runtime.operators import expert_choice
+from console.runtime.wiring import build_cell_loop
 from hardware.primitives import Action
 from policy import DiffusionPolicy
 from policy.config import ModelConfig
@@ -29,7 +31,7 @@ def test_guided_run_records_expert_annotations_and_safe_executions(store):
 
 
 def test_an_unsafe_choice_never_reaches_the_robot(store):
-    setup = build_sim_loop("rope", store, "guided", seed=0)
+    setup = build_cell_loop("rope", store, "guided", seed=0)
     try:
         loop = setup.loop
         before = setup.sim.obj.state_arrays()
@@ -116,7 +118,7 @@ def test_autonomous_run_with_a_method_reuses_its_scores_and_order(store, tmp_pat
     assert rec.scorer == method.scorer.identity and len(rec.rewards) == 4
     assert store.get_session(report.session).policy["method"] == "deformpam"
     # the loop's proposal is the method's own decision for the same cloud and seed, bit for bit
-    setup = build_sim_loop("rope", store, "autonomous", seed=4, method=method, n_candidates=4)
+    setup = build_cell_loop("rope", store, "autonomous", seed=4, method=method, n_candidates=4)
     try:
         observed = setup.loop.observe()
         proposal = setup.loop.propose(observed.cloud, seed=123)
@@ -155,9 +157,9 @@ def test_run_cli_builds_the_method_its_checkpoints_name(tmp_path, capsys):
 
 
 def test_captured_target_metrics_score_against_the_latest_capture(store):
-    from console.loop import captured_target_metrics
+    from console.runtime.loop import captured_target_metrics
 
-    setup = build_sim_loop("rope", store, "guided", seed=0)
+    setup = build_cell_loop("rope", store, "guided", seed=0)
     try:
         cloud = setup.loop.observe().cloud
         fn = captured_target_metrics(store, setup.loop.task)
@@ -227,7 +229,7 @@ def test_a_run_that_never_sees_the_object_gives_up_with_the_reason(store, monkey
 @pytest.mark.parametrize(("joint", "value", "words"), [(3, float("nan"), "not a finite angle"),
                                                      (12, 9.0, "beyond its limits")])
 def test_an_invalid_joint_reading_stops_the_robot_and_is_recorded_not_planned_from(store, joint, value, words):
-    setup = build_sim_loop("rope", store, "guided", seed=0)
+    setup = build_cell_loop("rope", store, "guided", seed=0)
     try:
         loop, robot = setup.loop, setup.loop.robot
         before = setup.sim.obj.state_arrays()
@@ -260,7 +262,7 @@ def test_an_invalid_joint_reading_stops_the_robot_and_is_recorded_not_planned_fr
 
 def test_an_emergency_stop_blocks_execution_until_a_person_clears_it(store):
     """Issue 17: after a stop nothing may run until it is cleared explicitly, and both are recorded."""
-    setup = build_sim_loop("rope", store, "guided", seed=0)
+    setup = build_cell_loop("rope", store, "guided", seed=0)
     try:
         loop, robot = setup.loop, setup.loop.robot
         loop.start_trial(seed=0)
@@ -289,7 +291,7 @@ def test_a_stop_the_robot_reports_latches_the_loop_and_one_release_clears_both(s
     (event, ``halted``), nothing runs, and ``clear_emergency_stop`` releases both."""
     from hardware.sim.fake_robot import Fault, FaultKind
 
-    setup = build_sim_loop("rope", store, "guided", seed=0)
+    setup = build_cell_loop("rope", store, "guided", seed=0)
     try:
         loop, robot = setup.loop, setup.loop.robot
         observed = loop.observe()

@@ -1,0 +1,56 @@
+"""Scripted stand-ins for the operator, one per session mode (``STAND_INS``): the simulated cell's expert
+(guided: a0 and K auxiliary actions), its lookahead oracle (ranking: a0 and a ranking of the policy's
+candidates), reward-guided action selection (autonomous)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from console.runtime.loop import Choice, Observed, Proposal, ranked_choice, ras_choice, session_mode
+from console.runtime.wiring import SimSetup
+from hardware.sim.annotator import LookaheadAnnotator
+from hardware.sim.registry import make_expert
+from sessions import Decision, SessionMode, Stage1Annotation
+
+ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
+
+
+def expert_choice(k_aux: int = 9) -> ChooseFn:
+    """Guided mode's stand-in operator: the expert's a0 is executed, a0 + K auxiliary are recorded."""
+    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
+        ann = make_expert(setup.sim.task.name).annotate(setup.sim, k=k_aux, rng=rng)
+        return Choice(Decision.overridden(ann.a0), ann.a0, stage1=Stage1Annotation(ann.a0, ann.auxiliary))
+    return choose
+
+
+def oracle_choice(k_expert: int = 9) -> ChooseFn:
+    """Ranking mode's stand-in operator: the lookahead oracle ranks the candidates and gives a0."""
+    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
+        if not proposal.candidates:
+            raise ValueError("ranking mode needs a policy that proposes candidates (--policy CKPT)")
+        oracle = LookaheadAnnotator(make_expert(setup.sim.task.name), k_expert=k_expert)
+        res = oracle.annotate(setup.sim, list(proposal.candidates), rng=rng)
+        return ranked_choice(proposal.candidates, res.annotation)
+    return choose
+
+
+def autonomous_choice() -> ChooseFn:
+    def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
+        return ras_choice(proposal)
+    return choose
+
+
+#: The stand-in operator of each mode that has one (the one table: run_headless and ``deformpam run``).
+STAND_INS: dict[SessionMode, Callable[..., ChooseFn]] = {
+    SessionMode.GUIDED: expert_choice, SessionMode.RANKING: oracle_choice, SessionMode.AUTONOMOUS: autonomous_choice,
+}
+
+
+def stand_in(mode: SessionMode | str, *, k_aux: int = 9) -> ChooseFn:
+    """The stand-in operator of ``mode`` from ``STAND_INS``; ``k_aux``: the auxiliary actions guided mode
+    records per state (the other modes' stand-ins keep their defaults)."""
+    mode = session_mode(str(mode))
+    make = STAND_INS[mode]
+    return make(k_aux) if mode is SessionMode.GUIDED else make()
