@@ -10,5 +10,5 @@ from __future__ import annotations
 
 TASKS = ("granular", "rope", "tshirt")  # hardware.tasks.TASKS
 PRESETS = ("default", "small", "tiny")  # policy.config.PRESETS
-PIPELINE_METHODS = ("sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random")  # console.pipeline.ALL_METHODS
+PIPELINE_METHODS = ("sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random")  # console.experiments.pipeline.ALL_METHODS
 SESSIONS_ENV = "DEFORMPAM_SESSIONS"  # sessions.store.ENV_VAR

@@ -10,8 +10,9 @@ import argparse
 import sys
 
 from console import cmd_bench, cmd_demo, cmd_run, cmd_sessions, cmd_sim, cmd_train
+from console.experiments import command as experiment
 
-COMMANDS = (cmd_demo, cmd_run, cmd_sim, cmd_bench, cmd_sessions, cmd_train)
+COMMANDS = (cmd_demo, cmd_run, cmd_sim, experiment, cmd_bench, cmd_sessions, cmd_train)
 
 
 def build_parser() -> argparse.ArgumentParser:

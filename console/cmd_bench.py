@@ -12,8 +12,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from console import cmd_bench_learning, cmd_pipeline
+from console import cmd_bench_learning
 from console.choices import TASKS
+from console.experiments import command as experiment
 
 
 def _bench(bsub: argparse._SubParsersAction, name: str, func, help: str, description: str,
@@ -99,7 +100,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     perf.add_argument("-n", "--candidates", type=int, default=8, help="candidates per decision (default 8)")
     perf.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
-    cmd_pipeline.register(bsub)
+    experiment.add_parser(bsub, "pipeline", experiment.HELP + " (the same as 'deformpam experiment')")
     cmd_bench_learning.register(bsub, _bench)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 

@@ -65,7 +65,7 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
 
 
 def bench_ceiling(args: argparse.Namespace) -> int:
-    from console.pipeline_report import mean_ci
+    from console.experiments.report import mean_ci
     from hardware.sim.ceiling import RULES, run_rule
     from hardware.sim.registry import make_expert
     from hardware.tasks import get_task

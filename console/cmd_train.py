@@ -84,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also use the optimal actions annotated in stage-2 sessions (the SL+SL baseline)")
     s.add_argument("--model", choices=list(PRESETS), default=None,
                    help="network preset: default (the paper-sized network), small (the CPU preset that "
-                        "'bench pipeline' trains), tiny (smoke tests); default: the checkpoint's own when "
+                        "'deformpam experiment' trains), tiny (smoke tests); default: the checkpoint's own when "
                         "resuming, else 'default'")
     s.add_argument("--fidelity-every", type=int, default=0, metavar="E",
                    help="every E epochs, also measure sample fidelity on the validation states (share of 32 "

@@ -54,7 +54,7 @@ def run_python(*args: str) -> subprocess.CompletedProcess:
 
 def test_the_command_list_covers_every_command():
     paths = command_paths(build_parser())
-    assert {("run",), ("demo",), ("sessions", "list"), ("train", "dpo"), ("bench", "pipeline")} <= set(paths)
+    assert {("run",), ("demo",), ("sessions", "list"), ("train", "dpo"), ("experiment",), ("bench", "pipeline")} <= set(paths)
     assert len(paths) > 20
 
 
@@ -87,7 +87,7 @@ def test_pybullet_loads_without_its_banner():
 
 def test_the_cli_choices_match_the_packages_tables():
     from console import choices
-    from console.pipeline import ALL_METHODS
+    from console.experiments.pipeline import ALL_METHODS
     from hardware.tasks import TASKS
     from policy.config import PRESETS
     from sessions.store import ENV_VAR

@@ -117,7 +117,7 @@ class PipelineConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     def command(self, out: Path | None = None) -> str:
-        """The ``deformpam bench pipeline`` command that makes this configuration (on this device kind)."""
+        """The ``deformpam experiment`` command that makes this configuration (on this device kind)."""
         base = PipelineConfig.for_task(self.task, device=self.device)
         quick = PipelineConfig.for_task(self.task, quick=True, device=self.device)
         ref, args = (quick, ["--quick"]) if self.model == "tiny" and quick.stage1_states == self.stage1_states \
@@ -137,7 +137,7 @@ class PipelineConfig:
             args.append("--no-sweep")
         if out is not None:
             args.append(f"--out {out}")
-        return " ".join(["deformpam bench pipeline --task", self.task, *args])
+        return " ".join(["deformpam experiment --task", self.task, *args])
 
 
 def same_settings(stored: dict[str, Any], config: PipelineConfig) -> bool:

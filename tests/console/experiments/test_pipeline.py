@@ -1,4 +1,4 @@
-"""The end-to-end experiment (``deformpam bench pipeline --quick``): every stage runs through the product's
+"""The end-to-end experiment (``deformpam experiment --quick``): every stage runs through the product's
 own path and the report has its structure. Numbers are not checked here (they are the benchmark's)."""
 
 import json
@@ -8,17 +8,27 @@ import numpy as np
 import pytest
 
 from console.cli import main
-from console.pipeline import ALL_METHODS, Pipeline, PipelineConfig, curves_of
-from console.pipeline_report import check_claims, mean_ci, summary_table
+from console.experiments.pipeline import ALL_METHODS, Pipeline, PipelineConfig, curves_of
+from console.experiments.report import check_claims, mean_ci, summary_table
 from sessions import open_store
 
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline") / "rope"
-    code = main(["bench", "pipeline", "--task", "rope", "--quick", "--out", str(out), "--json"])
+    code = main(["experiment", "--task", "rope", "--quick", "--out", str(out), "--json"])
     assert code == 0
     return out
+
+
+def test_bench_pipeline_is_the_experiment_under_its_first_name():
+    from console.cli import build_parser
+
+    argv = ["--task", "tshirt", "--scale", "0.5", "--methods", "sl", "--no-sweep", "--out", "runs/x", "--json"]
+    ours = vars(build_parser().parse_args(["experiment", *argv]))
+    alias = vars(build_parser().parse_args(["bench", "pipeline", *argv]))
+    assert (ours.pop("command"), alias.pop("command"), alias.pop("bench")) == ("experiment", "bench", "pipeline")
+    assert ours == alias  # the same options and defaults, and the same function runs them
 
 
 def test_quick_pipeline_writes_the_report_and_records_sessions(quick_run, capsys):
@@ -83,7 +93,7 @@ def test_summary_statistics_and_claims_from_known_numbers():
     assert m == pytest.approx(2.0) and h == pytest.approx(1.96 * 1.0 / np.sqrt(3))
     assert mean_ci([5.0]) == (5.0, 0.0)
 
-    from console.pipeline import MethodResult, PipelineResult
+    from console.experiments.pipeline import MethodResult, PipelineResult
 
     def res(name, finals, steps):
         curves = [[{"iou": 0.1, "coverage": 0.1, "emd": 0.1}, {"iou": f, "coverage": f, "emd": 0.1}] for f in finals]
@@ -103,7 +113,7 @@ def test_summary_statistics_and_claims_from_known_numbers():
 
 
 def test_settings_match_ignores_fields_a_stored_run_predates_only_at_their_defaults():
-    from console.pipeline import same_settings
+    from console.experiments.pipeline import same_settings
 
     cfg = PipelineConfig.for_task("rope", quick=True)
     stored = cfg.to_dict()
@@ -136,12 +146,12 @@ def test_report_only_reports_finished_stages_and_runs_nothing(quick_run, tmp_pat
 
 
 def test_the_report_names_the_command_that_makes_the_configuration():
-    assert PipelineConfig.for_task("rope", quick=True).command() == "deformpam bench pipeline --task rope --quick"
+    assert PipelineConfig.for_task("rope", quick=True).command() == "deformpam experiment --task rope --quick"
     cfg = PipelineConfig.for_task("granular", scale=0.5, methods=("sl",), trials=5, device="cpu")
-    assert cfg.command("runs/x") == ("deformpam bench pipeline --task granular --scale 0.5 --trials 5 --methods sl "
+    assert cfg.command("runs/x") == ("deformpam experiment --task granular --scale 0.5 --trials 5 --methods sl "
                                      "--out runs/x")
     assert PipelineConfig.for_task("tshirt", sweep_ns=(), device="cpu").command() == \
-        "deformpam bench pipeline --task tshirt --no-sweep"
+        "deformpam experiment --task tshirt --no-sweep"
 
 
 def test_an_sl_only_study_collects_no_stage_2(tmp_path, capsys):

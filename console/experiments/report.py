@@ -1,4 +1,4 @@
-"""Figures, table and markdown report of an end-to-end run (``deformpam bench pipeline``).
+"""Figures, table and markdown report of an end-to-end run (``deformpam experiment``).
 
 Figures follow the paper's: per-step metric curves per method (Fig. 4), final-state heatmaps against
 the target (Fig. 6), normalised implicit reward against sampling order (Fig. 5a) and final coverage
@@ -19,7 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from console.pipeline import PipelineResult  # noqa: E402
+from console.experiments.pipeline import PipelineResult  # noqa: E402
 from hardware.tasks import TaskSpec, get_task  # noqa: E402
 from hardware.topdown import save_metric_bands  # noqa: E402
 

@@ -1,4 +1,7 @@
-"""``deformpam bench pipeline``: the paper's experiment end to end on the simulated cell."""
+"""``deformpam experiment``: the paper's experiment end to end on the simulated cell.
+
+``deformpam bench pipeline`` is the same command under its first name: both parsers come from
+``add_parser``, so they take the same options and run the same ``run``."""
 
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from console.choices import PIPELINE_METHODS, TASKS
 
 if TYPE_CHECKING:  # the pipeline (numpy, the store; the step loop in its stages) loads when it runs
-    from console.pipeline import PipelineConfig
+    from console.experiments.pipeline import PipelineConfig
 
 DESCRIPTION = """\
 The paper's experiment on the simulated cell, recorded as sessions in OUT/sessions:
@@ -32,9 +35,17 @@ are in docs/BENCHMARKS.md; --scale 0.5 about halves them); on a GPU the paper-si
 continues after the last finished stage. --quick is a structural smoke run (a few minutes)."""
 
 
+HELP = "the paper's experiment end to end: SL -> preferences -> DPO -> evaluation"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("pipeline", help="the paper's experiment end to end: SL -> preferences -> DPO -> evaluation",
-                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    """``deformpam experiment``."""
+    add_parser(sub, "experiment", HELP)
+
+
+def add_parser(sub: argparse._SubParsersAction, name: str, help: str = HELP) -> argparse.ArgumentParser:
+    """The experiment's parser under ``name``: ``experiment`` at the top level, ``pipeline`` under ``bench``."""
+    p = sub.add_parser(name, help=help, description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--scale", type=float, default=1.0, help="multiply the paper's dataset sizes (default 1)")
     p.add_argument("--quick", action="store_true", help="tiny sizes and model: checks the whole path in minutes")
@@ -56,10 +67,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="run nothing: write the report of the stages finished so far (e.g. while a run goes on)")
     p.add_argument("--json", action="store_true", help="print {task, methods, report} as JSON")
     p.set_defaults(func=run)
+    return p
 
 
 def config_from_args(args: argparse.Namespace) -> PipelineConfig:
-    from console.pipeline import PipelineConfig
+    from console.experiments.pipeline import PipelineConfig
 
     over = {k: v for k, v in (("trials", args.trials), ("sweep_trials", args.sweep_trials), ("model", args.model),
                               ("sl_epochs", args.sl_epochs), ("dpo_epochs", args.dpo_epochs),
@@ -73,8 +85,8 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.pipeline import Pipeline
-    from console.pipeline_report import write_report
+    from console.experiments.pipeline import Pipeline
+    from console.experiments.report import write_report
 
     cfg = config_from_args(args)
     out = args.out or Path("runs") / "pipeline" / (cfg.task + ("-quick" if args.quick else ""))
