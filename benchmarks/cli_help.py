@@ -5,7 +5,7 @@
 
 Same as ``deformpam bench cli --json``: the wall time of ``deformpam --help`` and of every
 ``deformpam COMMAND --help``, each in a fresh interpreter, with ``python -c pass`` as the floor and
-the load average before and after (console/bench_cli.py).
+the load average before and after (console/bench/cli_help.py).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from console.bench_cli import bench_help  # noqa: E402
+from console.bench.cli_help import bench_help  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

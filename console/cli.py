@@ -9,10 +9,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from console import cmd_bench, cmd_demo, cmd_run, cmd_sessions, cmd_sim, cmd_train
+from console import cmd_demo, cmd_run, cmd_sessions, cmd_sim, cmd_train
+from console.bench import command as bench
 from console.experiments import command as experiment
 
-COMMANDS = (cmd_demo, cmd_run, cmd_sim, experiment, cmd_bench, cmd_sessions, cmd_train)
+COMMANDS = (cmd_demo, cmd_run, cmd_sim, experiment, bench, cmd_sessions, cmd_train)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -98,7 +98,7 @@ def test_the_cli_choices_match_the_packages_tables():
 
 
 def test_bench_cli_reports_a_median_per_command_and_the_load():
-    from console.bench_cli import bench_help
+    from console.bench.cli_help import bench_help
 
     out = bench_help(repeats=2, commands=["run"])
     assert set(out["commands"]) == {"python -c pass", "deformpam --help", "deformpam run --help"}

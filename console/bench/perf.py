@@ -162,10 +162,10 @@ def decision_latency(cfg: PerfConfig, method) -> tuple[Figure, dict[str, Figure]
             "propose": f"propose N = {cfg.n} from the segmented cloud",
             "score": f"implicit reward of the {cfg.n} candidates (encoding reused)",
             "check": "SafetyChecker.check of candidates in reward order until one passes"}
-    parts = {k: Figure(_ms(v), "ms", len(v), what[k], "console.perf.decision_latency") for k, v in phases.items()}
+    parts = {k: Figure(_ms(v), "ms", len(v), what[k], "console.bench.perf.decision_latency") for k, v in phases.items()}
     fig = Figure(_ms(total), "ms", len(total),
                  "one step from capture to a checked plan: capture + segment + propose + score + check",
-                 "console.perf.decision_latency (console.runtime.wiring.build_cell_loop, method deformpam)")
+                 "console.bench.perf.decision_latency (console.runtime.wiring.build_cell_loop, method deformpam)")
     return fig, parts, counts
 
 

@@ -42,7 +42,7 @@ measured during training too and plotted next to the loss (OUT/fit.png)."""
 
 
 def register(bsub: argparse._SubParsersAction, make) -> None:
-    """Add the two benches to ``deformpam bench`` (``make`` is cmd_bench's sub-command builder)."""
+    """Add the two benches to ``deformpam bench`` (``make`` is console.bench.command's sub-command builder)."""
     c = make(bsub, "ceiling", bench_ceiling, "how well a perfect imitation of the stage-1 annotations would do",
              CEILING_DESCRIPTION, raw=True)
     c.add_argument("--task", default="rope", choices=sorted(TASKS), help="task (default rope)")

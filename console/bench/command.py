@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from console import cmd_bench_learning
+from console.bench import learning
 from console.choices import TASKS
 from console.experiments import command as experiment
 
@@ -101,7 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     perf.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
     experiment.add_parser(bsub, "pipeline", experiment.HELP + " (the same as 'deformpam experiment')")
-    cmd_bench_learning.register(bsub, _bench)
+    learning.register(bsub, _bench)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
@@ -113,7 +113,7 @@ def bench_safety(args: argparse.Namespace) -> int:
 
 
 def bench_cli(args: argparse.Namespace) -> int:
-    from console.bench_cli import bench_help
+    from console.bench.cli_help import bench_help
 
     result = bench_help(repeats=args.repeats)
     if args.json:
@@ -181,7 +181,7 @@ def bench_policy(args: argparse.Namespace) -> int:
 
 
 def bench_perf(args: argparse.Namespace) -> int:
-    from console.perf import PerfConfig, gather
+    from console.bench.perf import PerfConfig, gather
 
     _threads(args.threads)
     cfg = PerfConfig(task=args.task, steps=args.steps, repeats=args.repeats, n=args.candidates, size=args.size,

@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-import console.perf as perf
+import console.bench.perf as perf
 from console.cli import main
 from policy.rewards import DEFAULT_DRAWS
 
