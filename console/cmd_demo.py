@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             print(line)
         if headless:
             return _headless(args, task, method, store)
-        from console.app_run import run_console
+        from console.tui.run import run_console
 
         return run_console(task, args.mode, store, method=method, seed=args.seed, n_candidates=args.candidates,
                            host=args.host, port=args.port)

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from sessions import open_store
 
     if not args.headless:
-        from console.app_run import run_interactive
+        from console.tui.run import run_interactive
 
         return run_interactive(args)
     task = get_task(args.task)

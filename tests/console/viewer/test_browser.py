@@ -137,10 +137,10 @@ class RingProposer:
 async def test_a_click_on_a_candidate_in_chromium_moves_the_selection_in_the_console(tmp_path):
     import asyncio
 
-    from console.app import ConsoleApp
     from console.runtime.wiring import build_cell_loop
+    from console.tui.app import ConsoleApp
     from sessions import open_store
-    from tests.console.test_app import ready, wait_until
+    from tests.console.tui.test_app import ready, wait_until
 
     store = open_store(tmp_path / "sessions")
     setup = build_cell_loop("rope", store, "guided", seed=1)

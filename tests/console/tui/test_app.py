@@ -5,8 +5,8 @@ import time
 import numpy as np
 import pytest
 
-from console.app import ConsoleApp
 from console.runtime.wiring import build_cell_loop
+from console.tui.app import ConsoleApp
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
 from tests.waiting import deadline

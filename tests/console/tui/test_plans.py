@@ -8,11 +8,11 @@ import threading
 import numpy as np
 import pytest
 
-from console.app import ConsoleApp
-from console.app_screens import ReviewScreen
+from console.tui.app import ConsoleApp
+from console.tui.screens import ReviewScreen
 from console.viewer import PlanSketch, Viewer
-from tests.console.test_app import ready, steps, wait_until
-from tests.console.test_app_modes import Refusing, setup  # noqa: F401  (the seeded rope cell, 4 candidates)
+from tests.console.tui.test_app import ready, steps, wait_until
+from tests.console.tui.test_modes import Refusing, setup  # noqa: F401  (the seeded rope cell, 4 candidates)
 from tests.waiting import deadline
 
 

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from console.app import ConsoleApp
-from console.app_screens import ConfirmScreen, ReviewScreen
-from console.app_widgets import metric_plot
 from console.runtime.wiring import build_cell_loop
+from console.tui.app import ConsoleApp
+from console.tui.screens import ConfirmScreen, ReviewScreen
+from console.tui.widgets import metric_plot
 from hardware.safety.types import CheckFailure, Verdict
-from tests.console.test_app import ExpertProposer, ready, steps, wait_until
+from tests.console.tui.test_app import ExpertProposer, ready, steps, wait_until
 
 REASON = "arm-table clearance 3.1 cm < 6 cm (test)"
 

@@ -20,11 +20,11 @@ from textual.coordinate import Coordinate
 from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Static
 
-from console.app_widgets import GREY, StatusLine, _fmt_params
+from console.tui.widgets import GREY, StatusLine, _fmt_params
 from sessions import SessionInfo, StepKey, StoredStep
 
 if TYPE_CHECKING:
-    from console.app import ConsoleApp
+    from console.tui.app import ConsoleApp
     from console.viewer import ViewerState
     from hardware.tasks import TaskSpec
 

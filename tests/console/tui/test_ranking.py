@@ -8,14 +8,14 @@ import asyncio
 import numpy as np
 import pytest
 
-from console.app import ConsoleApp
-from console.app_screens import ConfirmScreen
 from console.runtime.wiring import build_cell_loop
+from console.tui.app import ConsoleApp
+from console.tui.screens import ConfirmScreen
 from hardware.primitives import Action
 from hardware.sim.registry import make_expert
 from policy.pairs import A0, preference_pairs
 from sessions import Selection, build_preference_dataset
-from tests.console.test_app import ExpertProposer, ready, steps, wait_until
+from tests.console.tui.test_app import ExpertProposer, ready, steps, wait_until
 
 
 @pytest.fixture

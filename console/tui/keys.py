@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 from textual.binding import Binding
 
 if TYPE_CHECKING:
-    from console.app import ConsoleApp
+    from console.tui.app import ConsoleApp
 
 ESTOP_KEYS = "space,ctrl+e"  # space: the biggest key, hit blind; ctrl+e also works inside text fields
 MOVES = ("approve", "override", "unrankable", "ras_start", "ras_resume")  # blocked while the E-STOP is engaged

@@ -2,7 +2,7 @@
 
 Blocking work (capture, segmentation, inference, safety checks, planning, execution) runs in thread
 workers; their results come back to the UI with ``call_from_thread``. Keys follow the state
-(``console.app_keys``): the footer shows what applies now, ``?`` lists every key. The emergency stop
+(``console.tui.keys``): the footer shows what applies now, ``?`` lists every key. The emergency stop
 (space or ctrl+e) is a priority binding, so it works on every screen and while a step executes; it goes
 through ``CellLoop.emergency_stop`` (recorded) and blocks execution until the operator clears it (``e``).
 ``escape`` only cancels. Whatever moves the robot or writes over stored data asks once first, except
@@ -27,10 +27,10 @@ from textual.containers import Horizontal
 from textual.coordinate import Coordinate
 from textual.widgets import DataTable, Footer, RichLog, Static
 
-from console.app_keys import FALLBACKS, GATED, KEYS, WIDGET_KEYS, availability
-from console.app_screens import ConfirmScreen, KeysScreen, ReviewScreen
-from console.app_widgets import GREY, StatusLine, _fmt_params, fmt_timings, metric_plot
 from console.runtime.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
+from console.tui.keys import FALLBACKS, GATED, KEYS, WIDGET_KEYS, availability
+from console.tui.screens import ConfirmScreen, KeysScreen, ReviewScreen
+from console.tui.widgets import GREY, StatusLine, _fmt_params, fmt_timings, metric_plot
 from hardware.annotation import RankingAnnotation
 from hardware.primitives import Action
 from hardware.safety.types import Verdict
@@ -79,7 +79,7 @@ class ConsoleApp(App):
     #plot { width: 30; padding: 0 1; border-left: solid $accent; }
     #log { height: 10; border-top: solid $accent; }
     """
-    BINDINGS = [*KEYS, *FALLBACKS]  # console.app_keys: when each applies, and why not
+    BINDINGS = [*KEYS, *FALLBACKS]  # console.tui.keys: when each applies, and why not
 
     def __init__(self, loop: CellLoop, viewer: Any | None = None, mode: str = "guided",
                  timeout_s: float | None = None, auto_first_step: bool = True, object_name: str | None = None):
@@ -176,7 +176,7 @@ class ConsoleApp(App):
         self.log_line(f"refused: {text}")
         self.bell()
 
-    # -- keys that follow the state (console.app_keys) ---------------------------------------------
+    # -- keys that follow the state (console.tui.keys) ---------------------------------------------
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
         """Textual asks before it runs or shows a binding: True shown, None greyed, False hidden."""
         if action in GATED:

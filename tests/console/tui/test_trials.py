@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import pytest
 
-from console.app import ConsoleApp
-from console.app_screens import ConfirmScreen
 from console.runtime.wiring import build_cell_loop
+from console.tui.app import ConsoleApp
+from console.tui.screens import ConfirmScreen
 from hardware.sim.registry import make_cell
-from tests.console.test_app import ExpertProposer, ready, steps, wait_until
+from tests.console.tui.test_app import ExpertProposer, ready, steps, wait_until
 
 
 @pytest.fixture

@@ -35,8 +35,8 @@ def run_console(task, mode: str, store, *, method=None, seed: int = 0, n_candida
                 host: str = "127.0.0.1", port: int = 8080, object_name: str | None = None) -> int:
     """Start the viewer (its URL printed; 127.0.0.1 unless ``host`` says otherwise) and the Textual app
     on a new session of the simulated cell; needs a terminal."""
-    from console.app import ConsoleApp
     from console.runtime.wiring import build_cell_loop
+    from console.tui.app import ConsoleApp
     from console.viewer import Viewer
 
     require_terminal()

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from textual.command import CommandPalette
 
-from console.app import ConsoleApp
-from console.app_keys import KEYS, availability
-from console.app_screens import ConfirmScreen, KeysScreen, ReviewScreen
 from console.runtime.loop import Choice
 from console.runtime.wiring import build_cell_loop
+from console.tui.app import ConsoleApp
+from console.tui.keys import KEYS, availability
+from console.tui.screens import ConfirmScreen, KeysScreen, ReviewScreen
 from sessions import Decision
-from tests.console.test_app import ExpertProposer, ready, steps, wait_until
+from tests.console.tui.test_app import ExpertProposer, ready, steps, wait_until
 
 
 class ByX:
