@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from rich.console import Console
 from rich.table import Table
 
-from console.choices import TASKS
+from console.choices import MODES, TASKS
 
 if TYPE_CHECKING:
     import numpy as np
@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default=DEFAULT_TASK, choices=sorted(TASKS),
                    help=f"task (default {DEFAULT_TASK}; needs a shipped checkpoint)")
-    p.add_argument("--mode", default="autonomous", choices=["guided", "ranking", "autonomous"],
+    p.add_argument("--mode", default="autonomous", choices=MODES,
                    help="console mode to start in (default autonomous: RAS proposes, you approve or press g)")
     p.add_argument("--headless", action="store_true", help="no TUI or browser: RAS decides every step")
     p.add_argument("--trials", type=int, default=1, help="headless trials (default 1)")
@@ -73,10 +73,14 @@ def run(args: argparse.Namespace) -> int:
             print(line)
         if headless:
             return _headless(args, task, method, store)
+        from console.runtime.config import RunConfig
         from console.tui.run import run_console
 
-        return run_console(task, args.mode, store, method=method, seed=args.seed, n_candidates=args.candidates,
-                           host=args.host, port=args.port)
+        ckpts = shipped_checkpoints(task.name)
+        config = RunConfig(task=task.name, mode=args.mode, policy=ckpts["sl"], dpo=ckpts["dpo"], method=method.name,
+                           seed=args.seed, n_candidates=args.candidates, sessions=store.root, host=args.host,
+                           port=args.port)
+        return run_console(config, store, method=method)
     finally:
         store.close()
 
@@ -120,6 +124,7 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
 
     from console.runtime.headless import run_headless
     from hardware.topdown import save_topdown
+    from sessions import SessionMode
 
     console = Console()
     if args.trials < 1:
@@ -145,7 +150,7 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
         console.print(f"trial {trial} step {out.index}: candidate {rows[-1][2]} (reward {reward}), {verdict}, "
                       f"{task.success_metric} {score}")
 
-    report = run_headless(task.name, "autonomous", store, trials=args.trials, seed=args.seed, method=method,
+    report = run_headless(task.name, SessionMode.AUTONOMOUS, store, trials=args.trials, seed=args.seed, method=method,
                           n_candidates=args.candidates, on_step=on_step, steps=args.steps)
     for pic in step_pictures(store, report.session, task, method.name, pics):
         save_topdown(pic.path, pic.points, task, title=pic.title, metrics=pic.metrics, action=pic.action,

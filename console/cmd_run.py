@@ -5,13 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from console.choices import SESSIONS_ENV, TASKS
+from console.choices import MODES, SESSIONS_ENV, TASKS
 from policy.method_specs import METHODS
+
+if TYPE_CHECKING:
+    from console.runtime.config import RunConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Everything is recorded in the session store."),
     )
     p.add_argument("--task", required=True, choices=sorted(TASKS))
-    p.add_argument("--mode", required=True, choices=["guided", "ranking", "autonomous"])
+    p.add_argument("--mode", required=True, choices=MODES)
     p.add_argument("--headless", action="store_true",
                    help="no TUI or browser: scripted operator decisions (the expert in guided mode, the lookahead oracle in ranking mode, RAS in autonomous mode)")
     p.add_argument("--steps", type=int, default=None, help="max steps per trial (default: the task's)")
@@ -56,39 +60,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def method_from_args(args: argparse.Namespace, task: str):
-    """The ``policy.methods.Method`` the checkpoint flags ask for (None without any checkpoint)."""
-    ckpts = {"sl": args.policy, "dpo": args.dpo, "reward": args.reward, "sl+sl": args.sl_sl}
-    ckpts = {k: v for k, v in ckpts.items() if v is not None}
-    if not ckpts:
-        if args.method is not None:
-            raise ValueError(f"--method {args.method} needs checkpoints (--policy, and --dpo/--reward/--sl-sl as it requires)")
-        return None
-    from policy.methods import build_method, method_spec
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The ``RunConfig`` the flags describe (validated as it is made)."""
+    from console.runtime.config import RunConfig
 
-    name = args.method or ("deformpam" if "dpo" in ckpts else "sl+explicit-ras" if "reward" in ckpts else
-                           "sl+sl" if "sl" not in ckpts else "sl")
-    need = method_spec(name).requires
-    unused = sorted(set(ckpts) - set(need))
-    if unused:
-        raise ValueError(f"method {name!r} uses the checkpoints {list(need)}; also given: {unused} (drop them or pick "
-                         "another --method)")
-    method = build_method(name, ckpts)
-    if method.proposer.task.name != task:
-        raise ValueError(f"the checkpoint is for task {method.proposer.task.name!r}, not {task!r}")
-    return method
+    return RunConfig(task=args.task, mode=args.mode, policy=args.policy, dpo=args.dpo, reward=args.reward,
+                     sl_sl=args.sl_sl, method=args.method, seed=args.seed, n_candidates=args.candidates,
+                     sessions=args.sessions, host=args.host, port=args.port, object_name=args.object)
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.headless:
+        from console.tui.run import require_terminal, run_interactive
+
+        require_terminal()  # without a terminal, that is what is said first
+        return run_interactive(config_from_args(args))
     from console.runtime.headless import run_headless
     from console.runtime.operators import stand_in
     from hardware.tasks import get_task
     from sessions import open_store
 
-    if not args.headless:
-        from console.tui.run import run_interactive
-
-        return run_interactive(args)
     task = get_task(args.task)
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
@@ -96,12 +87,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--states must be >= 1, got {args.states}")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
-    method = method_from_args(args, task.name)
-    if args.mode in ("ranking", "autonomous") and method is None:
-        raise ValueError(f"--mode {args.mode} needs --policy CKPT (a policy that proposes candidates)")
-    choose = stand_in(args.mode, k_aux=args.k_aux)
+    config = config_from_args(args)
+    method = config.build_method()
+    choose = stand_in(config.mode, k_aux=args.k_aux)
     console = Console(stderr=args.json)
-    store = open_store(args.sessions)
+    store = open_store(config.sessions)
     steps = task.max_steps if args.steps is None else args.steps
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console, transient=args.json) as prog:
@@ -113,8 +103,8 @@ def run(args: argparse.Namespace) -> int:
             last = f"trial {trial} step {out.index}: {task.success_metric} {m.get(task.success_metric):.3f}" if m else ""
             prog.update(bar, advance=1, last=last)
 
-        report = run_headless(task.name, args.mode, store, steps=steps, trials=args.trials, seed=args.seed,
-                              method=method, n_candidates=args.candidates, choose=choose,
+        report = run_headless(task.name, config.mode, store, steps=steps, trials=args.trials, seed=config.seed,
+                              method=method, n_candidates=config.n_candidates, choose=choose,
                               stop_on_success=not args.no_stop_on_success, on_step=on_step,
                               states=args.states)
     if args.json:

@@ -27,6 +27,7 @@ from textual.containers import Horizontal
 from textual.coordinate import Coordinate
 from textual.widgets import DataTable, Footer, RichLog, Static
 
+from console.runtime.config import PROPOSING_MODES
 from console.runtime.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
 from console.tui.keys import FALLBACKS, GATED, KEYS, WIDGET_KEYS, availability
 from console.tui.screens import ConfirmScreen, KeysScreen, ReviewScreen
@@ -34,13 +35,14 @@ from console.tui.widgets import GREY, StatusLine, _fmt_params, fmt_timings, metr
 from hardware.annotation import RankingAnnotation
 from hardware.primitives import Action
 from hardware.safety.types import Verdict
-from sessions import Decision, SafetyRecord, Stage1Annotation, TargetInfo, TrialOutcome
+from sessions import Decision, SafetyRecord, SessionMode, Stage1Annotation, TargetInfo, TrialOutcome
 
 if TYPE_CHECKING:
     from console.viewer import PlanSketch, PlanSketcher
 
-MODES = ("guided", "ranking", "autonomous")  # the cycle of ``m``; "review" is a screen, not a session mode
-NEEDS_PROPOSER = ("ranking", "autonomous")
+MODES = (SessionMode.GUIDED, SessionMode.RANKING, SessionMode.AUTONOMOUS)  # the cycle of ``m``; "review" is a
+#                                                                         screen, not a session mode
+NEEDS_PROPOSER = PROPOSING_MODES
 SORT_KEYS = ("index", "reward", "ranked", "safety")  # the cycle of ``c``
 COLUMN_SORT = {"index": "index", "reward": "reward", "rank": "reward", "ranked": "ranked", "safety": "safety"}
 
@@ -81,14 +83,14 @@ class ConsoleApp(App):
     """
     BINDINGS = [*KEYS, *FALLBACKS]  # console.tui.keys: when each applies, and why not
 
-    def __init__(self, loop: CellLoop, viewer: Any | None = None, mode: str = "guided",
+    def __init__(self, loop: CellLoop, viewer: Any | None = None, mode: SessionMode | str = SessionMode.GUIDED,
                  timeout_s: float | None = None, auto_first_step: bool = True, object_name: str | None = None):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
         self.loop = loop
         self.viewer = viewer
-        self.mode = mode
+        self.mode = SessionMode(mode)
         self.timeout_s = timeout_s
         self.auto_first_step = auto_first_step
         self.object_name = object_name or loop.task.name
@@ -150,7 +152,7 @@ class ConsoleApp(App):
             self.sub_title = f"viewer {self.viewer.url}"
             note = self.viewer.port_note
             self.log_line(f"viewer: {self.viewer.url}" + (f" (NOTE {note})" if note else ""))
-        if self.mode == "autonomous":
+        if self.mode == SessionMode.AUTONOMOUS:
             self.log_line("autonomous RAS: press g to start it (asks first); space stops the robot")
         self._update_status()
         self._update_plot()
@@ -285,7 +287,7 @@ class ConsoleApp(App):
         """The persistent status line: mode, trial and step, E-STOP, what runs; viewer and phase timings."""
         loop = self.loop
         mode = f"mode {self.mode}"
-        if self.mode == "autonomous":
+        if self.mode == SessionMode.AUTONOMOUS:
             mode += (", RAS running" if self.auto_running else ", RAS paused (g)" if self.ras_started
                      else ", RAS not started (g)")
         trial = (loop.trial if loop.trial is not None
@@ -336,7 +338,7 @@ class ConsoleApp(App):
             line2 = f"last: {self.last.decision.kind.value}"
         line3 = f"task {loop.task.name}  |  session {loop.session_id}  |  sort {self.sort_key}  |  target " + (
             f"{self.target.object} #{self.target.id} ({self.target.n_points} points)" if self.target else "none captured")
-        if self.mode == "ranking" and self.proposal is not None:
+        if self.mode == SessionMode.RANKING and self.proposal is not None:
             line3 += ("  |  ranking " + (",".join(map(str, self.ranking)) or "-") + "  a0 "
                       + ("set" if self.a0 is not None else "-") + (" (better than all)" if self.a0_better else ""))
         return line2 + "\n" + line3
@@ -448,7 +450,7 @@ class ConsoleApp(App):
         self._push_viewer()
         self._update_status()
         self._update_plot()
-        if self.mode == "autonomous" and self.auto_running:
+        if self.mode == SessionMode.AUTONOMOUS and self.auto_running:
             self._auto_step()
 
     # -- the candidates table ----------------------------------------------------------------------
@@ -520,7 +522,7 @@ class ConsoleApp(App):
             rewards=np.asarray(p.rewards) if p.rewards is not None else None,
             safety_ok=tuple(ok for ok, _ in checks) if known else None,
             safety_reasons=tuple(why for _, why in checks) if known else None,
-            ranking_active=self.mode == "ranking" and len(self.ranking) < n, ranking=tuple(self.ranking),
+            ranking_active=self.mode == SessionMode.RANKING and len(self.ranking) < n, ranking=tuple(self.ranking),
             unrankable=(), a0=None if self.a0 is None else self.a0.points, a0_better=self.a0_better,
             plans=tuple(self.plans.get(i) for i in range(n)) if self.plans else None,
             step=self.loop.step_index, mode=self.mode, metrics_history=tuple(self._metric_series()),
@@ -598,7 +600,7 @@ class ConsoleApp(App):
 
     def _ranking_from_viewer(self, ranking: tuple[int, ...], unrankable: tuple[int, ...]) -> None:
         """Clicks in the viewer rank as the keys do; its 'Rest unrankable' finishes like ``u``."""
-        if self.mode != "ranking" or self.proposal is None or self.busy or self._review is not None:
+        if self.mode != SessionMode.RANKING or self.proposal is None or self.busy or self._review is not None:
             return
         if len(self.screen_stack) > 1:  # a question is open: the viewer shows the app's ranking again
             self._sync_viewer()
@@ -673,7 +675,7 @@ class ConsoleApp(App):
 
     def _stage1(self, a0: Action, exclude: int | None = None) -> Stage1Annotation | None:
         """Guided mode's label of the state: the executed action as a0, the marked ones as auxiliary."""
-        if self.mode != "guided":
+        if self.mode != SessionMode.GUIDED:
             return None
         aux = tuple(self.proposal.candidates[j] for j in self.aux if j != exclude)
         return Stage1Annotation(a0, aux)
@@ -698,7 +700,7 @@ class ConsoleApp(App):
         """Append candidate ``index`` to the ranking (best first); a repeat is refused."""
         if not self._require_ready("rank"):
             return
-        if self.mode != "ranking":
+        if self.mode != SessionMode.RANKING:
             self.refuse("rank: only in ranking mode")
             return
         n = len(self.proposal.candidates)
@@ -734,7 +736,7 @@ class ConsoleApp(App):
         """Set the optimal action a0 of this state (ranking mode); an invalid one is refused."""
         if not self._require_ready("a0"):
             return
-        if self.mode != "ranking":
+        if self.mode != SessionMode.RANKING:
             self.refuse("a0: annotated in ranking mode (in guided mode the executed action is a0)")
             return
         try:
@@ -892,7 +894,7 @@ class ConsoleApp(App):
             return
         self.request_mode(MODES[(MODES.index(self.mode) + 1) % len(MODES)])
 
-    def request_mode(self, mode: str) -> None:
+    def request_mode(self, mode: SessionMode | str) -> None:
         """Switch to ``mode`` (autonomous asks first); refused while busy or without a proposer."""
         if mode not in MODES:
             self.refuse(f"mode: unknown mode {mode!r}; known: {', '.join(MODES)}")
@@ -909,13 +911,13 @@ class ConsoleApp(App):
         if mode in NEEDS_PROPOSER and not self.loop.proposes:
             self.refuse(f"mode: {mode} mode needs a policy that proposes candidates (start with --policy CKPT)")
             return
-        if mode == "autonomous":
+        if mode == SessionMode.AUTONOMOUS:
             if self.loop.halted is not None:
                 self.refuse("mode: the E-STOP is engaged; clear it first (e) before autonomous RAS")
                 return
 
             def enter() -> None:
-                if self.change_mode("autonomous") is not None:
+                if self.change_mode(SessionMode.AUTONOMOUS) is not None:
                     self._start_ras()
 
             self._ask("A new session in autonomous mode starts, and RAS with it. " + self._ras_question(),
@@ -923,7 +925,7 @@ class ConsoleApp(App):
             return
         self.change_mode(mode)
 
-    def change_mode(self, mode: str) -> ModeSwitch | None:
+    def change_mode(self, mode: SessionMode | str) -> ModeSwitch | None:
         """Record a mode switch: end the open trial ("done"), start a session in ``mode`` that
         continues from the same state, and log the switch in both sessions."""
         if self.busy:
@@ -949,7 +951,7 @@ class ConsoleApp(App):
         started = loop.start_trial(seed=loop.trial_seed, initial_metrics=last) if ended is not None else None
         switch = ModeSwitch(old_mode, mode, old_id, new.id, ended, started)
         self.switches.append(switch)
-        self.mode = mode
+        self.mode = SessionMode(mode)
         self.ras_started = False  # a new autonomous session asks again
         self._reset_judgement()
         self.log_line(f"mode {old_mode} → {mode}: new session {new.id}"
@@ -993,10 +995,19 @@ class ConsoleApp(App):
                       "(a real cell's metrics use the latest capture; the simulated cell keeps its own)")
         self._update_status()
 
+    def _live_cloud(self, session_id: str, trial: int) -> Any:
+        """The cell's current cloud when (session_id, trial) is the open trial and it was observed (the
+        review's final frame of that trial), else None."""
+        if (session_id, trial) == (self.loop.session_id, self.loop.trial) and self.observed is not None:
+            return self.observed.cloud
+        return None
+
     def action_review(self) -> None:
         if not self._may("review"):
             return
-        self._review = ReviewScreen(self)
+        self._review = ReviewScreen(self.loop.store, self.viewer, status_line=self.status_line,
+                                    refresh_status=self._update_status, log=self.log_line,
+                                    live_cloud=self._live_cloud)
 
         def closed(_: None) -> None:
             self._review = None

@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 
 from textual.binding import Binding
 
+from sessions import SessionMode
+
 if TYPE_CHECKING:
     from console.tui.app import ConsoleApp
 
@@ -142,7 +144,7 @@ def _estop_clear(app: ConsoleApp) -> Availability:
 def _approve(app: ConsoleApp) -> Availability:
     if (r := _ready(app, "approve", moves=True)) is not None:
         return r
-    if app.mode == "autonomous" and app.auto_running:
+    if app.mode == SessionMode.AUTONOMOUS and app.auto_running:
         return _no("approve: autonomous RAS is running")
     i = app.selected
     if i is None:
@@ -156,7 +158,7 @@ def _approve(app: ConsoleApp) -> Availability:
 def _ranking_mode(app: ConsoleApp, label: str, moves: bool = False) -> Availability | None:
     if (r := _ready(app, label, moves)) is not None:
         return r
-    if app.mode != "ranking":
+    if app.mode != SessionMode.RANKING:
         return _no(f"{label}: only in ranking mode")
     return None
 
@@ -183,7 +185,7 @@ def _undo_rank(app: ConsoleApp) -> Availability:
 def _a0(app: ConsoleApp) -> Availability:
     if (r := _ready(app, "a0")) is not None:
         return r
-    if app.mode != "ranking":
+    if app.mode != SessionMode.RANKING:
         return _no("a0: annotated in ranking mode (in guided mode the executed action is a0)")
     if app.viewer is None:
         return _no("a0: no viewer attached to pick points in")
@@ -205,14 +207,14 @@ def _unrankable(app: ConsoleApp) -> Availability:
 def _aux(app: ConsoleApp) -> Availability:
     if (r := _ready(app, "auxiliary")) is not None:
         return r
-    if app.mode != "guided":
+    if app.mode != SessionMode.GUIDED:
         return _no("auxiliary: only in guided mode")
     return YES if app.selected is not None else _no("auxiliary: no candidate selected")
 
 
 def _ras(app: ConsoleApp, want: str) -> Availability:
     label = {"start": "start RAS", "pause": "pause RAS", "resume": "resume RAS"}[want]
-    if app.mode != "autonomous":
+    if app.mode != SessionMode.AUTONOMOUS:
         return _no("go: only in autonomous mode")
     if app.auto_running:
         return YES if want == "pause" else _no(f"{label}: RAS is running (g pauses)")

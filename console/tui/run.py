@@ -1,27 +1,24 @@
 """``deformpam run`` without ``--headless`` (and ``deformpam demo``): the Textual console and the viewer
-on the simulated cell."""
+on the simulated cell, launched from a ``RunConfig``."""
 
 from __future__ import annotations
 
-import argparse
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from console.runtime.config import RunConfig
 
 
-def run_interactive(args: argparse.Namespace) -> int:
-    """``deformpam run`` in a terminal: the method the checkpoint flags name, then ``run_console``."""
-    from console.cmd_run import method_from_args
-    from hardware.tasks import get_task
+def run_interactive(config: RunConfig) -> int:
+    """``deformpam run`` in a terminal: the method the config's checkpoints make, then ``run_console``."""
     from sessions import open_store
 
     require_terminal()
-    task = get_task(args.task)
-    method = method_from_args(args, task.name)
-    if args.mode in ("ranking", "autonomous") and method is None:
-        raise ValueError(f"--mode {args.mode} needs --policy CKPT (a policy that proposes candidates)")
-    store = open_store(args.sessions)
+    method = config.build_method()
+    store = open_store(config.sessions)
     try:
-        return run_console(task, args.mode, store, method=method, seed=args.seed, n_candidates=args.candidates,
-                           host=args.host, port=args.port, object_name=args.object)
+        return run_console(config, store, method=method)
     finally:
         store.close()
 
@@ -31,26 +28,28 @@ def require_terminal() -> None:
         raise ValueError("the interactive console needs a terminal (stdin and stdout a TTY): add --headless")
 
 
-def run_console(task, mode: str, store, *, method=None, seed: int = 0, n_candidates: int = 8,
-                host: str = "127.0.0.1", port: int = 8080, object_name: str | None = None) -> int:
-    """Start the viewer (its URL printed; 127.0.0.1 unless ``host`` says otherwise) and the Textual app
-    on a new session of the simulated cell; needs a terminal."""
+def run_console(config: RunConfig, store, *, method=None) -> int:
+    """Start the viewer (its URL printed; ``config.host``, 127.0.0.1 by default) and the Textual app on a
+    new session of the simulated cell in ``store``; ``method``: the config's, already built (None: no
+    proposer). Needs a terminal."""
     from console.runtime.wiring import build_cell_loop
     from console.tui.app import ConsoleApp
     from console.viewer import Viewer
+    from hardware.tasks import get_task
 
     require_terminal()
-    setup = build_cell_loop(task, store, mode, seed=seed, method=method, n_candidates=n_candidates,
-                           operator="console")
+    task = get_task(config.task)
+    setup = build_cell_loop(task, store, config.mode, seed=config.seed, method=method,
+                            n_candidates=config.n_candidates, operator="console")
     viewer = None
     try:
-        viewer = Viewer(host=host, port=port)
+        viewer = Viewer(host=config.host, port=config.port)
         what = f", method {method.name}" if method is not None else ""
         print(f"viewer: {viewer.url}  (session {setup.loop.session_id}{what})", flush=True)
         if viewer.port_note:
             print(f"viewer: NOTE {viewer.port_note}; open {viewer.url}", flush=True)
-        setup.loop.start_trial(seed=seed, initial_metrics=setup.sim.metrics())
-        ConsoleApp(setup.loop, viewer=viewer, mode=mode, object_name=object_name).run()
+        setup.loop.start_trial(seed=config.seed, initial_metrics=setup.sim.metrics())
+        ConsoleApp(setup.loop, viewer=viewer, mode=config.mode, object_name=config.object_name).run()
     finally:
         if viewer is not None:
             viewer.close()

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.table import Table
@@ -24,8 +24,8 @@ from console.tui.widgets import GREY, StatusLine, _fmt_params
 from sessions import SessionInfo, StepKey, StoredStep
 
 if TYPE_CHECKING:
-    from console.tui.app import ConsoleApp
     from console.viewer import ViewerState
+    from hardware.cloud import PointCloud
     from hardware.tasks import TaskSpec
 
 
@@ -89,7 +89,10 @@ class ReviewScreen(ModalScreen[None]):
     """Read-only browser of past sessions: sessions → steps → candidates, shown in the viewer too.
 
     Modal so the app's decision keys (approve, rank ...) cannot act while reviewing; the
-    emergency stop is a priority binding and still works."""
+    emergency stop is a priority binding and still works. It is given what it uses, never the app:
+    store (read API only), viewer (None: no viewer), status_line (the status line's text now),
+    refresh_status (re-draws every status line, this screen's included), log (a line for the log pane),
+    live_cloud(session_id, trial) (the cell's current cloud when that trial is the open one, else None)."""
 
     DEFAULT_CSS = """
     ReviewScreen { background: $background; }
@@ -102,17 +105,23 @@ class ReviewScreen(ModalScreen[None]):
     BINDINGS = [Binding("space", "app.estop", "E-STOP"),  # the app's priority binding acts; this one shows it
                 Binding("v,q,escape", "close", "back to the cell")]
 
-    def __init__(self, app_: ConsoleApp):
+    def __init__(self, store: Any, viewer: Any | None = None, *, status_line: Callable[[], str],
+                 refresh_status: Callable[[], None], log: Callable[[str], None],
+                 live_cloud: Callable[[str, int], PointCloud | None]):
         super().__init__()
-        self.cell_app = app_
-        self.store = app_.loop.store
+        self.store = store
+        self.viewer = viewer
+        self._status_line = status_line
+        self._refresh_status = refresh_status
+        self._log = log
+        self._live_cloud = live_cloud
         self.session_id: str | None = None
         self.stored: dict[str, StoredStep] = {}
         self.shown: StoredStep | None = None
         self.timeline: tuple[StepKey, ...] = ()  # the steps of the trial on the viewer's timeline, in order
 
     def compose(self) -> ComposeResult:
-        yield StatusLine(self.cell_app.status_line(), id="review-status")
+        yield StatusLine(self._status_line(), id="review-status")
         yield Static("review (read-only): tab moves between tables · v, q or escape: back to the cell",
                      id="review-head")
         yield DataTable(id="review-sessions", cursor_type="row", zebra_stripes=True)
@@ -122,7 +131,7 @@ class ReviewScreen(ModalScreen[None]):
         yield Footer()
 
     def on_mount(self) -> None:
-        self.cell_app._update_status()  # the status line's colour (E-STOP) from the first frame
+        self._refresh_status()  # the status line's colour (E-STOP) from the first frame
         self.query_one("#review-sessions", DataTable).add_columns("session", "task", "mode", "operator", "created")
         self.query_one("#review-steps", DataTable).add_columns(
             "trial", "step", "decision", "chosen", "cands", "execution", "iou", "coverage", "emd", "labels")
@@ -148,9 +157,9 @@ class ReviewScreen(ModalScreen[None]):
             self.show_session(key)
         elif which == "review-steps":
             self.show_step(key)
-        elif which == "review-cands" and self.cell_app.viewer is not None:
+        elif which == "review-cands" and self.viewer is not None:
             with contextlib.suppress(Exception):
-                self.cell_app.viewer.set_selected(int(key))
+                self.viewer.set_selected(int(key))
 
     @property
     def selected_candidate(self) -> int | None:
@@ -233,7 +242,7 @@ class ReviewScreen(ModalScreen[None]):
 
     def _show_in_viewer(self, st: StoredStep) -> None:
         """Show the step on the viewer's timeline of its trial, built once per trial from the store."""
-        viewer = self.cell_app.viewer
+        viewer = self.viewer
         if viewer is None:
             return
         try:
@@ -245,7 +254,7 @@ class ReviewScreen(ModalScreen[None]):
                 self.timeline = tuple(s.key for s in trial)
             viewer.show_frame(self.timeline.index(st.key))
         except Exception as exc:  # the viewer refuses what it cannot show; the review keeps going
-            self.cell_app.log_line(f"viewer: {exc}")
+            self._log(f"viewer: {exc}")
 
     def trial_frames(self, trial: Sequence[StoredStep]) -> list[ViewerState]:
         """A recorded trial's states for the viewer's timeline: before each step (its cloud, candidates,
@@ -268,10 +277,11 @@ class ReviewScreen(ModalScreen[None]):
             frames.append(self._frame(st, info, task, tuple(history)))
             if st.record.metrics_after is not None:
                 history.append(st.record.metrics_after)
-        last, app = trial[-1], self.cell_app
+        last = trial[-1]
         final = None if last.record.execution is not None else frames[-1].cloud
-        if (info.id, last.key.trial) == (app.loop.session_id, app.loop.trial) and app.observed is not None:
-            final = app.observed.cloud  # the open trial: the cell as it is now
+        live = self._live_cloud(info.id, last.key.trial)
+        if live is not None:
+            final = live  # the open trial: the cell as it is now
         frames.append(frames[-1].replace(
             cloud=final, candidates=np.zeros((0, 2, 3), np.float32), rewards=None,
             safety_ok=None, safety_reasons=None, selected=None, ranking=(), unrankable=(), a0=None, a0_better=False,
@@ -283,7 +293,7 @@ class ReviewScreen(ModalScreen[None]):
 
     def _frame(self, st: StoredStep, info: SessionInfo, task: TaskSpec | None, history: tuple) -> ViewerState:
         """The state before one recorded step, with the operator's display choices kept."""
-        viewer = self.cell_app.viewer
+        viewer = self.viewer
         r = st.record
         try:
             cloud = self.store.load_observation(st).cloud

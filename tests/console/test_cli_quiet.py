@@ -88,13 +88,15 @@ def test_pybullet_loads_without_its_banner():
 def test_the_cli_choices_match_the_packages_tables():
     from console import choices
     from console.experiments.pipeline import ALL_METHODS
+    from console.tui.app import MODES
     from hardware.tasks import TASKS
     from policy.config import PRESETS
     from sessions.store import ENV_VAR
 
     cli = {"tasks": choices.TASKS, "presets": choices.PRESETS, "methods": choices.PIPELINE_METHODS,
-           "env": choices.SESSIONS_ENV}
-    assert cli == {"tasks": tuple(TASKS), "presets": PRESETS, "methods": ALL_METHODS, "env": ENV_VAR}
+           "env": choices.SESSIONS_ENV, "modes": choices.MODES}
+    assert cli == {"tasks": tuple(TASKS), "presets": PRESETS, "methods": ALL_METHODS, "env": ENV_VAR,
+                   "modes": tuple(m.value for m in MODES)}
 
 
 def test_bench_cli_reports_a_median_per_command_and_the_load():
