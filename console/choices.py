@@ -2,7 +2,7 @@
 
 ``deformpam --help`` and ``deformpam COMMAND --help`` build every parser, so the command modules
 take their choices from here and import numpy, the store, torch and PyBullet only in the function
-that runs the command. Each tuple mirrors its package's own table; tests/console/test_cli_quiet.py
+that runs the command. Each tuple mirrors its package's own table; tests/console/cli/test_cli_quiet.py
 checks that they agree.
 """
 

@@ -206,13 +206,13 @@ def test_list_in_a_narrow_terminal_falls_back_to_blocks_and_a_wide_one_gets_the_
 
     from rich.console import Console
 
-    from console import cmd_sessions
+    from console.cli import sessions as sessions_cmd
 
     def render(width: int) -> str:
         buf = io.StringIO()
         console = Console(file=buf, width=width, force_terminal=True, color_system=None)
         rows = [(*e, "2026-01-01 10:00", "1", "1", "1", "1") for e in _expected(long_ids)]
-        cmd_sessions.print_list(rows, long_ids, console)
+        sessions_cmd.print_list(rows, long_ids, console)
         return buf.getvalue()
 
     narrow = render(80)

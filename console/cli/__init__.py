@@ -1,7 +1,9 @@
 """The ``deformpam`` command line: one entry point, one subcommand per job.
 
-Each subcommand lives in its own module and registers itself here; ``--help`` on
-any of them explains what it does and what it writes.
+Each subcommand lives in its own module (``console.cli.<name>``; the programs with their own package
+keep theirs: ``console.experiments.command``, ``console.bench.command``) and registers itself here;
+``--help`` on any of them explains what it does and what it writes. ``python -m console.cli`` runs
+``main`` (``__main__.py``), as the ``deformpam`` script does.
 """
 
 from __future__ import annotations
@@ -9,11 +11,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from console import cmd_demo, cmd_run, cmd_sessions, cmd_sim, cmd_train
 from console.bench import command as bench
+from console.cli import demo, run, sessions, sim, train
 from console.experiments import command as experiment
 
-COMMANDS = (cmd_demo, cmd_run, cmd_sim, experiment, bench, cmd_sessions, cmd_train)
+COMMANDS = (demo, run, sim, experiment, bench, sessions, train)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,7 +49,3 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # bad input: say what is wrong, no traceback
         print(f"deformpam {args.command}: error: {exc}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

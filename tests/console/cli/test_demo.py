@@ -40,7 +40,7 @@ def test_demo_names_the_missing_checkpoint(tmp_path, monkeypatch, capsys):
 def test_each_picture_is_titled_with_the_metrics_of_the_state_it_shows(tmp_path):
     """The picture draws the observation a step decided on; its title must score that state, not the
     one after the step (issue 17: a thin strip at coverage 0.32 was titled 0.65)."""
-    from console.cmd_demo import step_pictures
+    from console.cli.demo import step_pictures
     from console.runtime.headless import run_headless
     from console.runtime.loop import Choice
     from hardware.metrics import evaluate
@@ -71,7 +71,7 @@ def test_each_picture_is_titled_with_the_metrics_of_the_state_it_shows(tmp_path)
 def test_the_demo_says_the_task_its_starting_metrics_checkpoints_and_what_to_do_next(tmp_path):
     from pathlib import Path
 
-    from console.cmd_demo import initial_metrics, preamble
+    from console.cli.demo import initial_metrics, preamble
     from hardware.sim.registry import make_cell
     from hardware.tasks import get_task
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from console.cli import build_parser
 from tests.waiting import deadline
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 # What --help must not import: the four named in issue 13, what they pull in, and numpy (with the
 # store) since nothing in a parser needs an array.
 HEAVY = ("torch", "pybullet", "open3d", "viser", "ompl", "scipy", "ot", "matplotlib", "diffusers", "textual",
