@@ -8,6 +8,7 @@ checks that they agree.
 
 from __future__ import annotations
 
+COMMANDS = ("demo", "run", "sim", "experiment", "bench", "sessions", "train")  # console.cli.COMMANDS, in order
 TASKS = ("granular", "rope", "tshirt")  # hardware.tasks.TASKS
 MODES = ("guided", "ranking", "autonomous")  # sessions.SessionMode's interactive modes (deformpam run --mode)
 PRESETS = ("default", "small", "tiny")  # policy.config.PRESETS

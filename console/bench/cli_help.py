@@ -8,7 +8,6 @@ go below. The load average is read before and after: the target (≤ 0.5 s) is f
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import subprocess
@@ -16,16 +15,16 @@ import sys
 import time
 from pathlib import Path
 
+from console.choices import COMMANDS
+
 ROOT = Path(__file__).resolve().parents[2]
 TARGET_S = 0.5
 
 
 def top_level_commands() -> list[str]:
-    """The names of ``deformpam``'s commands, from its own parser."""
-    from console.cli import build_parser
-
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    return list(sub.choices)
+    """The names of ``deformpam``'s commands (``console.choices.COMMANDS``, checked against the parser by
+    tests/console/cli/test_cli_quiet.py: the bench measures the CLI without importing it)."""
+    return list(COMMANDS)
 
 
 def _time_once(argv: list[str]) -> float:

@@ -93,6 +93,8 @@ def test_the_cli_choices_match_the_packages_tables():
     from policy.config import PRESETS
     from sessions.store import ENV_VAR
 
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert tuple(sub.choices) == choices.COMMANDS  # what ``deformpam bench cli`` times
     cli = {"tasks": choices.TASKS, "presets": choices.PRESETS, "methods": choices.PIPELINE_METHODS,
            "env": choices.SESSIONS_ENV, "modes": choices.MODES}
     assert cli == {"tasks": tuple(TASKS), "presets": PRESETS, "methods": ALL_METHODS, "env": ENV_VAR,
