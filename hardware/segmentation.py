@@ -117,6 +117,9 @@ def _o3d():
     return o3d
 
 
+TABLE_SHARE = 0.2  # the share of the workspace crop's points a plane must hold to be the table
+
+
 class Open3DSegmenter:
     """The default segmenter (see the module docstring).
 
@@ -146,6 +149,7 @@ class Open3DSegmenter:
         self.outlier_neighbors = outlier_neighbors
         self.outlier_std = outlier_std
         self.seed = seed
+        self._planes: dict = {}  # (intrinsics, camera pose) -> the table plane fitted there
 
     # -- the pipeline -----------------------------------------------------------------------
     def segment(self, frame: RGBDFrame) -> Segmentation:
@@ -160,13 +164,17 @@ class Open3DSegmenter:
             t = now
 
         h, w = frame.depth.shape
-        depth = frame.depth.astype(np.float64)
-        valid = np.isfinite(depth) & (depth > 0.05) & (depth < 10.0)
+        # float32 throughout the per-pixel work: half the memory traffic of float64, and still far below a
+        # millimetre at a few metres (issue 16).
+        depth = np.asarray(frame.depth, dtype=np.float32)
+        with np.errstate(invalid="ignore"):
+            valid = np.isfinite(depth) & (depth > 0.05) & (depth < 10.0)
         if not valid.any():
             raise EmptyFrameError("the frame has no valid depth: is the camera covered or disconnected?")
         pix = np.flatnonzero(valid.ravel())
         pose = frame.camera_to_world
-        pts = pose[:3, 3] + self._world_rays(frame)[pix] * depth.ravel()[pix, None]
+        pts = self._world_rays(frame)[pix] * depth.ravel()[pix, None]
+        pts += pose[:3, 3].astype(np.float32)
         color = frame.color.reshape(-1, 3)
         top = self.table.top_z
         hx, hy = self.table.size[0] / 2, self.table.size[1] / 2
@@ -188,9 +196,20 @@ class Open3DSegmenter:
         P, C = pts[ci], color[pix[ci]]
         match = self.prior.matches(C)
 
-        # Table plane (RANSAC), checked against the cell's table; height above it per point.
-        plane = self._table_plane(o3d, P, top)
-        height = P @ np.asarray(plane[:3]) + plane[3]
+        # Table plane, checked against the cell's table; height above it per point. The table does not
+        # move, so the plane is fitted (RANSAC) once per camera pose and reused while it still holds the
+        # share of the crop's points a table needs; otherwise it is fitted again (issue 16: 20-27 ms a frame).
+        key = (frame.intrinsics, frame.camera_to_world.tobytes())
+        plane = self._planes.get(key)
+        if plane is not None:
+            height = P @ np.asarray(plane[:3]) + plane[3]
+            if not np.count_nonzero(np.abs(height) < self.plane_threshold) > TABLE_SHARE * len(P):
+                plane = None
+        if plane is None:
+            plane = self._table_plane(o3d, P, top)
+            height = P @ np.asarray(plane[:3]) + plane[3]
+            if plane != (0.0, 0.0, 1.0, -top):  # only a fitted plane is worth keeping
+                self._planes[key] = plane
         lap("plane")
         cand = (height > self.height_threshold) | (match & (height > -self.plane_threshold))
         if cand.sum() < self.prior.min_points:
@@ -272,7 +291,7 @@ class Open3DSegmenter:
         if c < 0:
             a, b, c, d = -a, -b, -c, -d
         # The table: nearly horizontal, within 1 cm of the known top, holding a good share.
-        if c > 0.995 and abs(-d / c - top) < 0.01 and len(inliers) > 0.2 * len(sub):
+        if c > 0.995 and abs(-d / c - top) < 0.01 and len(inliers) > TABLE_SHARE * len(sub):
             return (a, b, c, d)
         return known
 
@@ -280,7 +299,11 @@ class Open3DSegmenter:
         """DBSCAN labels (-1 = noise) for every point of Q, computed on its voxel centroids."""
         v = self.cluster_voxel
         keys = np.floor(Q / v).astype(np.int64)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        keys -= keys.min(axis=0)
+        span = keys.max(axis=0) + 1
+        # One int64 per voxel: a 1-D unique is ~10x faster than np.unique(axis=0) on rows (issue 16).
+        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
         inverse = inverse.ravel()
         cent = np.zeros((len(counts), 3))
         np.add.at(cent, inverse, Q)
@@ -294,7 +317,7 @@ class Open3DSegmenter:
         key = (frame.intrinsics, frame.camera_to_world.tobytes())
         if getattr(self, "_rays_key", None) != key:
             rays = frame.pixel_rays().reshape(-1, 3)
-            self._rays_cache = np.einsum("ij,kj->ik", rays, frame.camera_to_world[:3, :3])
+            self._rays_cache = np.einsum("ij,kj->ik", rays, frame.camera_to_world[:3, :3]).astype(np.float32)
             self._rays_key = key
         return self._rays_cache
 

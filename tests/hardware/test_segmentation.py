@@ -130,3 +130,46 @@ def test_something_that_is_not_the_object_is_not_returned(segmenters):
 def test_errors_are_value_errors_and_priors_exist_for_every_task():
     assert issubclass(SegmentationError, ValueError)
     assert set(PRIORS) == set(TASKS)
+
+
+def test_the_table_plane_is_fitted_once_per_camera_pose_and_again_when_it_no_longer_holds(monkeypatch):
+    """Issue 16: RANSAC on every frame cost 20-27 ms; the table does not move."""
+    sim = make_cell("rope", 100)
+    frame, truth = capture(lambda: sim.obj)
+    seg = Open3DSegmenter("rope")
+    fits = []
+    real = seg._table_plane
+    monkeypatch.setattr(seg, "_table_plane", lambda *a: (fits.append(1), real(*a))[1])
+    first = seg.segment(frame)
+    second = seg.segment(frame)
+    assert len(fits) == 1 and second.plane == first.plane and np.array_equal(second.mask, first.mask)
+    (key,) = seg._planes
+    a, b, c, d = seg._planes[key]
+    seg._planes[key] = (a, b, c, d - 0.05)  # a plane 5 cm off the table holds none of its points
+    third = seg.segment(frame)
+    assert len(fits) == 2 and third.plane == first.plane and np.array_equal(third.mask, first.mask)
+    assert (third.mask & truth).sum() / (third.mask | truth).sum() >= 0.95
+
+
+def test_voxel_grouping_matches_the_row_wise_unique_it_replaced():
+    rng = np.random.default_rng(0)
+    q = rng.uniform([-0.3, -0.2, 0.7], [0.3, 0.2, 0.9], (5000, 3))
+    keys = np.floor(q / 0.01).astype(np.int64)
+    _, inverse_rows = np.unique(keys, axis=0, return_inverse=True)
+    seg = Open3DSegmenter("rope")
+    calls = {}
+
+    class FakeO3d:  # capture the centroids handed to DBSCAN, label each by its index
+        class geometry:
+            class PointCloud:
+                def __init__(self, pts):
+                    calls["centroids"] = np.asarray(pts)
+
+                def cluster_dbscan(self, eps, min_points):
+                    return np.arange(len(calls["centroids"]))
+
+        class utility:
+            Vector3dVector = staticmethod(np.asarray)
+
+    labels = seg._cluster(FakeO3d, q)
+    assert np.array_equal(labels, inverse_rows.ravel())  # the same voxel numbering, point for point
