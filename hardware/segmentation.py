@@ -64,14 +64,17 @@ class ObjectPrior:
         mx, mn = c.max(axis=1), c.min(axis=1)
         delta = mx - mn
         sat = np.where(mx > 0, delta / np.maximum(mx, 1e-6), 0.0)
-        r, g, b = c[:, 0], c[:, 1], c[:, 2]
-        safe = np.maximum(delta, 1e-6)
-        h = np.where(mx == r, ((g - b) / safe) % 6.0, np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
+        ok = ((sat >= self.saturation[0]) & (sat <= self.saturation[1]) & (mx >= self.value[0])
+              & (mx <= self.value[1]) & (delta > 1e-3))
+        # The hue only where value and saturation already match: most of a frame (the table, grey
+        # clutter) fails those, and the hue's three branches are most of the cost (issue 16).
+        idx = np.flatnonzero(ok)
+        r, g, b, top, safe = c[idx, 0], c[idx, 1], c[idx, 2], mx[idx], np.maximum(delta[idx], 1e-6)
+        h = np.where(top == r, ((g - b) / safe) % 6.0, np.where(top == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
         hue = (h * 60.0) % 360.0
         lo, hi = self.hue
-        in_hue = (hue >= lo) & (hue <= hi) if lo <= hi else (hue >= lo) | (hue <= hi)
-        return (in_hue & (sat >= self.saturation[0]) & (sat <= self.saturation[1])
-                & (mx >= self.value[0]) & (mx <= self.value[1]) & (delta > 1e-3))
+        ok[idx] = (hue >= lo) & (hue <= hi) if lo <= hi else (hue >= lo) | (hue <= hi)
+        return ok
 
 
 # Priors of the simulated objects (and of the paper's: brown nuts, a red rope, a blue shirt).
@@ -172,20 +175,23 @@ class Open3DSegmenter:
         if not valid.any():
             raise EmptyFrameError("the frame has no valid depth: is the camera covered or disconnected?")
         pix = np.flatnonzero(valid.ravel())
-        pose = frame.camera_to_world
-        pts = self._world_rays(frame)[pix] * depth.ravel()[pix, None]
-        pts += pose[:3, 3].astype(np.float32)
+        d = depth.ravel()[pix]
         color = frame.color.reshape(-1, 3)
         top = self.table.top_z
         hx, hy = self.table.size[0] / 2, self.table.size[1] / 2
-        ws = self.task.workspace
-        m = self.crop_margin
-        crop = ((pts[:, 0] >= ws.lo[0] - m) & (pts[:, 0] <= ws.hi[0] + m) & (pts[:, 1] >= ws.lo[1] - m)
-                & (pts[:, 1] <= ws.hi[1] + m) & (pts[:, 2] >= top - 0.02)
-                & (pts[:, 2] <= top + max(ws.hi[2], self.prior.max_height) + 0.05))
+        # The crop box is convex, so a pixel's return lies in it exactly when its depth lies between where
+        # its ray enters and leaves the box: two comparisons a pixel on the depth image, the entry and exit
+        # depths computed once per camera pose; only the crop and the outside sample are projected.
+        enter, leave = self._crop_depths(frame)
+        crop = (d >= enter[pix]) & (d <= leave[pix])
+        rays, origin = self._world_rays(frame), frame.camera_to_world[:3, 3].astype(np.float32)
+
+        def world(sel: np.ndarray) -> np.ndarray:
+            return rays[pix[sel]] * d[sel, None] + origin
+
         # Outside the crop only every 4th point is looked at (counts for the off-table checks).
         outside = np.flatnonzero(~crop)[::4]
-        po, mo = pts[outside], self.prior.matches(color[pix[outside]])
+        po, mo = world(outside), self.prior.matches(color[pix[outside]])
         over_o = (np.abs(po[:, 0]) <= hx) & (np.abs(po[:, 1]) <= hy) & (po[:, 2] > top - 0.03)
         self._outside = (po, mo, over_o)
         lap("crop")
@@ -193,7 +199,7 @@ class Open3DSegmenter:
             self._raise_if_off()
             raise EmptyFrameError(f"no depth returns inside the workspace of task '{self.task.name}'")
         ci = np.flatnonzero(crop)
-        P, C = pts[ci], color[pix[ci]]
+        P, C = world(ci), color[pix[ci]]
         match = self.prior.matches(C)
 
         # Table plane, checked against the cell's table; height above it per point. The table does not
@@ -311,6 +317,34 @@ class Open3DSegmenter:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cent))
         vox_labels = np.asarray(pc.cluster_dbscan(eps=self.cluster_eps, min_points=self.cluster_min_points))
         return vox_labels[inverse]
+
+    def crop_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The world box (lo, hi) whose returns are segmented: the workspace plus the margin in xy, from
+        2 cm below the table top to 5 cm above the highest of the workspace and the object."""
+        ws, m, top = self.task.workspace, self.crop_margin, self.table.top_z
+        lo = np.array([ws.lo[0] - m, ws.lo[1] - m, top - 0.02])
+        hi = np.array([ws.hi[0] + m, ws.hi[1] + m, top + max(ws.hi[2], self.prior.max_height) + 0.05])
+        return lo, hi
+
+    def _crop_depths(self, frame: RGBDFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Per pixel (H*W,), the depths at which its ray enters and leaves the crop box (slab method;
+        enter > leave where it misses), cached per camera pose."""
+        key = (frame.intrinsics, frame.camera_to_world.tobytes(), self.task.name, self.crop_margin)
+        if getattr(self, "_crop_key", None) != key:
+            rays = self._world_rays(frame).astype(np.float64)
+            origin = frame.camera_to_world[:3, 3]
+            lo, hi = self.crop_box()
+            with np.errstate(divide="ignore", invalid="ignore"):
+                a, b = (lo - origin) / rays, (hi - origin) / rays
+            near, far = np.minimum(a, b), np.maximum(a, b)
+            # A ray parallel to a slab: inside it for every depth, or for none.
+            parallel = rays == 0
+            inside = (origin >= lo) & (origin <= hi)
+            near = np.where(parallel, np.where(inside, -np.inf, np.inf), near)
+            far = np.where(parallel, np.where(inside, np.inf, -np.inf), far)
+            self._crop_cache = (near.max(axis=1).astype(np.float32), far.min(axis=1).astype(np.float32))
+            self._crop_key = key
+        return self._crop_cache
 
     def _world_rays(self, frame: RGBDFrame) -> np.ndarray:
         """Unit-depth pixel rays (H*W, 3) rotated into the world frame, cached per camera."""

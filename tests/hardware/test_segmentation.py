@@ -173,3 +173,46 @@ def test_voxel_grouping_matches_the_row_wise_unique_it_replaced():
 
     labels = seg._cluster(FakeO3d, q)
     assert np.array_equal(labels, inverse_rows.ravel())  # the same voxel numbering, point for point
+
+
+def reference_matches(prior, colors):
+    """The prior's HSV box, computed the plain way on every colour (what ``matches`` did before it
+    skipped the hue where value and saturation already fail)."""
+    c = np.asarray(colors, dtype=np.float32) / 255.0
+    mx, mn = c.max(axis=1), c.min(axis=1)
+    delta = mx - mn
+    sat = np.where(mx > 0, delta / np.maximum(mx, 1e-6), 0.0)
+    r, g, b = c[:, 0], c[:, 1], c[:, 2]
+    safe = np.maximum(delta, 1e-6)
+    h = np.where(mx == r, ((g - b) / safe) % 6.0, np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0))
+    hue = (h * 60.0) % 360.0
+    lo, hi = prior.hue
+    in_hue = (hue >= lo) & (hue <= hi) if lo <= hi else (hue >= lo) | (hue <= hi)
+    return (in_hue & (sat >= prior.saturation[0]) & (sat <= prior.saturation[1])
+            & (mx >= prior.value[0]) & (mx <= prior.value[1]) & (delta > 1e-3))
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_colour_test_is_the_hsv_box_on_every_colour(task):
+    rng = np.random.default_rng(1)
+    colors = rng.integers(0, 256, (200_000, 3), dtype=np.uint8)
+    colors[:50] = [[0, 0, 0], [255, 255, 255], [128, 128, 128], [255, 0, 0], [0, 0, 255]] * 10  # edge cases
+    got = PRIORS[task].matches(colors)
+    assert got.dtype == bool and np.array_equal(got, reference_matches(PRIORS[task], colors))
+    assert got.any() and not got.all()
+
+
+def test_the_crop_by_depth_is_the_world_box_test(segmenters):
+    """The crop is two depth comparisons a pixel (the ray's entry and exit depths of the crop box);
+    it must select the pixels whose world point lies in the box, as projecting every pixel did."""
+    sim = make_cell("tshirt", 100)
+    frame, _ = capture(lambda: sim.obj)
+    seg = segmenters["tshirt"]
+    enter, leave = seg._crop_depths(frame)
+    depth = frame.depth.ravel().astype(np.float64)
+    pts = frame.camera_to_world[:3, 3] + seg._world_rays(frame).astype(np.float64) * depth[:, None]
+    lo, hi = seg.crop_box()
+    inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+    by_depth = (depth >= enter) & (depth <= leave)
+    assert inside.sum() > 1000 and (~inside).sum() > 1000
+    assert (by_depth != inside).sum() <= 1e-4 * len(depth)  # float32 rounding at the box's faces only
