@@ -301,12 +301,10 @@ class ConsoleApp(App):
         if self.viewer is not None:
             note = self.viewer.port_note
             viewer = f"viewer {self.viewer.url}" + (f" ({note.split(':')[0]})" if note else "")
-        timings = ("timings: none yet" if self.timings is None
-                   else f"step {self.timings[0]}: {fmt_timings(self.timings[1]) or 'no phases timed'}")
-        if self.proposal is not None and self.last is not None:  # the last decision's own phases too
-            after = {k: v for k, v in self.last.timings.items() if k in ("check", "execute")}
-            if after:
-                timings += f"  |  last step {self.last.index}: {fmt_timings(after)}"
+        notes = dict(self._timing_notes())
+        timings = notes.get("Timings", "timings: none yet")
+        if self.proposal is not None and "Last step" in notes:  # the last decision's own phases too
+            timings += f"  |  last step {notes['Last step']}"
         return "  |  ".join(parts) + "\n" + viewer + "  |  " + timings
 
     def phase(self) -> str:
@@ -527,8 +525,21 @@ class ConsoleApp(App):
             plans=tuple(self.plans.get(i) for i in range(n)) if self.plans else None,
             step=self.loop.step_index, mode=self.mode, metrics_history=tuple(self._metric_series()),
             notes=(("Session", self.loop.session_id),
-                   ("Trial", str(self.loop.trial) if self.loop.trial is not None else "-")),
+                   ("Trial", str(self.loop.trial) if self.loop.trial is not None else "-"),
+                   *self._timing_notes()),
         )
+
+    def _timing_notes(self) -> tuple[tuple[str, str], ...]:
+        """The latest step's phase timings for the viewer's panel, as the status line shows them
+        (issue 16: a slow phase on a real cell is seen at once, in the browser too)."""
+        if self.timings is None:
+            return ()
+        rows = [("Timings", f"step {self.timings[0]}: {fmt_timings(self.timings[1]) or 'no phases timed'}")]
+        if self.last is not None:
+            after = {k: v for k, v in self.last.timings.items() if k in ("check", "execute")}
+            if after:
+                rows.append(("Last step", f"{self.last.index}: {fmt_timings(after)}"))
+        return tuple(rows)
 
     def _push_viewer(self) -> None:
         """A new step: the whole scene (cloud, candidates) plus the app's fields."""

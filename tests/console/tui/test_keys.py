@@ -269,6 +269,9 @@ async def test_the_status_line_shows_mode_trial_step_estop_viewer_and_phase_timi
             line = app.status_line()
             assert "trial 0  step 1/20" in line and "step 1: capture" in line
             assert "last step 0: check" in line and "execute" in line
+            await wait_until(pilot, lambda: any(k == "Last step" for k, _ in viewer.state.notes))
+            notes = dict(viewer.state.notes)  # the viewer's panel shows the same timings
+            assert notes["Timings"].startswith("step 1: capture") and notes["Last step"].startswith("0: check")
             assert line in status(app)  # the main screen shows it first
             await pilot.press("v")  # and a screen that covers the main one shows it too
             shown = str(app.screen.query_one("#review-status").render())
