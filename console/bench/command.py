@@ -100,6 +100,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     perf.add_argument("-n", "--candidates", type=int, default=8, help="candidates per decision (default 8)")
     perf.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
+    perf.add_argument("--no-paper", action="store_true",
+                      help="skip propose + score at the paper's settings (100 DDIM steps, 100 draws) and its ratio")
     experiment.add_parser(bsub, "pipeline", experiment.HELP + " (the same as 'deformpam experiment')")
     learning.register(bsub, _bench)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
@@ -185,7 +187,7 @@ def bench_perf(args: argparse.Namespace) -> int:
 
     _threads(args.threads)
     cfg = PerfConfig(task=args.task, steps=args.steps, repeats=args.repeats, n=args.candidates, size=args.size,
-                     policy=args.policy, dpo=args.dpo, seed=args.seed)
+                     policy=args.policy, dpo=args.dpo, seed=args.seed, paper=not args.no_paper)
     console = Console(stderr=True)
     if args.json:
         result = gather(cfg, status=lambda msg: console.print(f"[dim]measuring {msg}…[/]"))
@@ -203,7 +205,14 @@ def bench_perf(args: argparse.Namespace) -> int:
         t.add_row(name, f"{f['median']:.2f}", f["unit"], str(f["n"]), f["what"])
     for name, f in result["decision_phases"].items():
         t.add_row(f"  decision: {name}", f"{f['median']:.2f}", f["unit"], str(f["n"]), f["what"])
+    for name in ("default_settings", "paper_settings"):
+        if name in result:
+            f = result[name]
+            t.add_row(name, f"{f['median']:.2f}", f["unit"], str(f["n"]),
+                      f"{f['what']} ({f['ddim_steps']} DDIM steps, {f['draws']} draws)")
     Console().print(t)
+    if "paper_settings_ratio" in result:
+        Console().print(f"the paper's settings take {result['paper_settings_ratio']:.1f}x the defaults' propose + score")
     c = result["decision_counts"]
     Console().print(f"decisions: {c['steps']} timed, {c['plans']} with a checked plan, {c['no_plan']} without "
                     f"(no candidate passed), {c['resets']} cell resets; {result['wall_s']} s in all")

@@ -47,6 +47,8 @@ class PerfConfig:
         ("default" = the task's real network; "tiny" = a smoke-test network, not representative).
     policy / dpo: SL and DPO checkpoint folders (optional; without --dpo a perturbed copy of the SL model
         stands in for it, which times the same computation but ranks nothing).
+    paper: also time propose + score at the paper code's settings (100 DDIM steps, 100 reward draws),
+        interleaved with the defaults in the same repeats, and report their ratio (issue 16).
     """
 
     task: str = "rope"
@@ -58,6 +60,7 @@ class PerfConfig:
     dpo: Path | None = None
     seed: int = 0
     device: str = "auto"
+    paper: bool = True
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.repeats < 1 or self.n < 1:
@@ -191,7 +194,8 @@ def gather(cfg: PerfConfig, status: Callable[[str], None] | None = None) -> dict
                                  "hardware.sim.rollout.time_primitives")
 
     say("policy: propose and score")
-    sc = bench_score(sl, dpo, n=cfg.n, repeats=cfg.repeats, warmup=1, unbatched_repeats=0, paper=False, seed=cfg.seed)
+    sc = bench_score(sl, dpo, n=cfg.n, repeats=cfg.repeats, warmup=1, unbatched_repeats=0, paper=cfg.paper,
+                     seed=cfg.seed)
     src = "policy.bench_score.bench_score"
     figures["propose"] = Figure(sc["propose_ms"], "ms", cfg.repeats, f"propose N = {cfg.n} ({sc['ddim_steps']} DDIM "
                                 f"steps, {sc['n_points']}-point cloud)", src)
@@ -234,10 +238,23 @@ def gather(cfg: PerfConfig, status: Callable[[str], None] | None = None) -> dict
                                              "the same until a connected client received it",
                                              "console.viewer.bench.bench_update")
 
+    settings: dict[str, Any] = {}
+    if cfg.paper:  # the same repeats timed both, interleaved: a ratio the machine's noise cannot fake
+        settings = {
+            "default_settings": {"median": sc["decision_ms"], "unit": "ms", "n": cfg.repeats,
+                                 "ddim_steps": sc["ddim_steps"], "draws": sc["draws"],
+                                 "what": "propose + score + argmax at the product's defaults"},
+            "paper_settings": {"median": sc["paper_decision_ms"], "unit": "ms", "n": cfg.repeats,
+                               "ddim_steps": sc["paper_ddim_steps"], "draws": sc["paper_draws"],
+                               "what": "the same at the paper code's settings"},
+            "paper_settings_ratio": sc["paper_decision_ms"] / sc["decision_ms"],
+        }
+
     say(f"decision latency over {cfg.steps} steps on the simulated cell")
     fig, parts, counts = decision_latency(cfg, _method(sl, dpo, cfg))
     figures["decision_latency"] = fig
     return {
+        **settings,
         "benchmark": "perf",
         "task": cfg.task,
         "figures": {k: v.to_json() for k, v in figures.items()},

@@ -72,6 +72,11 @@ def test_perf_json_structure_and_positive_medians(perf_run):
     assert figures["decision_latency"]["median"] >= max(f["median"] for f in data["decision_phases"].values())
     assert data["models"]["source"] == "untrained" and "untrained" in data["models"]["note"]
     assert data["models"]["sl"] != data["models"]["dpo"]
+    # The paper's settings beside the defaults, timed in the same repeats (issue 16).
+    paper, default = data["paper_settings"], data["default_settings"]
+    assert (paper["ddim_steps"], paper["draws"]) == (100, 100) and default["ddim_steps"] < 100
+    assert positive(paper["median"]) and positive(default["median"])
+    assert data["paper_settings_ratio"] == pytest.approx(paper["median"] / default["median"])
 
 
 def test_perf_table_says_the_models_are_untrained(perf_run, capsys, monkeypatch):
