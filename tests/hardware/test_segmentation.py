@@ -147,7 +147,11 @@ def test_the_table_plane_is_fitted_once_per_camera_pose_and_again_when_it_no_lon
     a, b, c, d = seg._planes[key]
     seg._planes[key] = (a, b, c, d - 0.05)  # a plane 5 cm off the table holds none of its points
     third = seg.segment(frame)
-    assert len(fits) == 2 and third.plane == first.plane and np.array_equal(third.mask, first.mask)
+    # Re-fitted: the table again (open3d's RANSAC is not bit-reproducible with several OpenMP threads,
+    # so the same frame can give a plane that differs in the last digits).
+    assert len(fits) == 2 and seg._planes[key] == third.plane
+    assert np.allclose(third.plane, first.plane, atol=1e-3)
+    assert (third.mask & first.mask).sum() / (third.mask | first.mask).sum() >= 0.99
     assert (third.mask & truth).sum() / (third.mask | truth).sum() >= 0.95
 
 
