@@ -131,7 +131,8 @@ class Open3DSegmenter:
     plane_threshold: RANSAC inlier distance (m); height_threshold: m above the plane that
     counts as "on top of the table" without the object's colour. cluster_voxel / cluster_eps
     / cluster_min_points: DBSCAN on the downsampled cloud. outlier_std: statistical outlier
-    ratio (3 sigma). seed: fixes RANSAC so a frame always gives the same answer.
+    ratio (3 sigma). seed: fixes RANSAC's samples (bit-reproducible with one OpenMP thread; with several,
+    a re-fit can differ in the last digits). The plane is fitted once per camera pose and reused.
     """
 
     def __init__(self, task: TaskSpec | str, table: TableConfig | CellConfig | None = None,
