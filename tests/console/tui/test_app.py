@@ -25,14 +25,6 @@ class ExpertProposer:
         return [ann.a0, *ann.auxiliary][: self.n]
 
 
-@pytest.fixture
-def setup(store):
-    st = build_cell_loop("rope", store, "guided", seed=1)
-    st.loop.proposer = ExpertProposer(st.sim)
-    yield st
-    st.close()
-
-
 async def wait_until(pilot, cond, timeout: float | None = None):
     """Let the app run until ``cond()`` holds; the deadline (default 120 s, scaled) only catches a hang."""
     end = time.monotonic() + (deadline(120) if timeout is None else timeout)

@@ -5,19 +5,10 @@ from __future__ import annotations
 
 import pytest
 
-from console.runtime.wiring import build_cell_loop
 from console.tui.app import ConsoleApp
 from console.tui.screens import ConfirmScreen
 from hardware.sim.registry import make_cell
-from tests.console.tui.test_app import ExpertProposer, ready, steps, wait_until
-
-
-@pytest.fixture
-def setup(store):
-    st = build_cell_loop("rope", store, "guided", seed=1)
-    st.loop.proposer = ExpertProposer(st.sim)
-    yield st
-    st.close()
+from tests.console.tui.test_app import ready, steps, wait_until
 
 
 def trials(store, app):
