@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.text import Text
-from textual.app import App, ComposeResult
+from textual.app import App, ComposeResult, ScreenStackError, UnknownModeError
 from textual.containers import Horizontal
 from textual.coordinate import Coordinate
 from textual.widgets import DataTable, Footer, RichLog, Static
@@ -349,7 +349,12 @@ class ConsoleApp(App):
             for widget in screen.query(StatusLine):
                 widget.update(line + ("\n" + self._status_details() if widget is self.status_bar else ""))
                 widget.set_class(engaged, "estop")
-        self.refresh_bindings()
+        self._refresh_keys()
+
+    def _refresh_keys(self) -> None:
+        """Re-check which footer keys apply; a no-op once the app is closing (no screen left)."""
+        with contextlib.suppress(ScreenStackError, UnknownModeError):
+            self.refresh_bindings()
 
     def _update_plot(self) -> None:
         task = self.loop.task
@@ -625,7 +630,7 @@ class ConsoleApp(App):
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
         if event.data_table is self.table:
-            self.refresh_bindings()  # approve / rank depend on the selected candidate
+            self._refresh_keys()  # approve / rank depend on the selected candidate
         if event.data_table is not self.table or self.viewer is None or self.proposal is None:
             return
         if self._review is not None or event.row_key.value is None:

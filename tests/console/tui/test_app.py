@@ -298,3 +298,18 @@ def test_run_says_when_the_viewer_port_moved(tmp_path, monkeypatch):
         assert main(["run", "--task", "rope", "--mode", "guided", "--sessions", str(tmp_path / "s"),
                      "--port", str(port)]) == 0
     assert f"viewer: NOTE port {port} was taken: the viewer is on port " in out.getvalue()
+
+
+@pytest.mark.asyncio
+async def test_a_row_highlight_after_the_app_closed_is_ignored(setup):
+    """CI saw a row highlight dispatched while the app was closing, with no screen left: the footer
+    refresh must then do nothing, not raise ScreenStackError out of the app."""
+    from textual.widgets import DataTable
+
+    app = ConsoleApp(setup.loop)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        table = app.table
+    assert not app.screen_stack  # closed: every screen popped
+    row_key = next(iter(table.rows))
+    app.on_data_table_row_highlighted(DataTable.RowHighlighted(table, 0, row_key))
