@@ -30,6 +30,11 @@ class RobotNotConnectedError(DeviceNotConnectedError):
     """A motion was asked of a robot that is not connected."""
 
 
+class CameraTimeoutError(RuntimeError):
+    """A connected camera delivered no complete frame (colour and depth) within its timeout: it is
+    there but not streaming (a USB link too slow, another program holding it, a stalled sensor)."""
+
+
 class MissingDriverError(ImportError):
     """A real driver's optional extra (``flexivrdk``, ``pyrealsense2``) is not installed."""
 

@@ -55,6 +55,9 @@ cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
 VENV=.venv
 STAMP="$VENV/.stamp"
+# The extras installed with the package: the tests' tools, and pyrealsense2, whose software device the
+# RealSense driver's tests drive (scripts/lock.sh pins the same set).
+EXTRAS=test,realsense
 want=$(cat pyproject.toml requirements.lock | sha256sum | cut -d' ' -f1)
 
 # open3d's binary needs libusb-1.0 from the system (ImportError: libusb-1.0.so.0 otherwise).
@@ -92,7 +95,7 @@ echo "bootstrap: installing deformpam and its dependencies into $VENV (first tim
 echo "bootstrap: 3 min 58 s measured on a 2-core machine)"
 log="$VENV/pip-install.log"
 # Unbuffered: pip's lines come as they happen, not in 8 KiB blocks at the end.
-if ! pip_condensed "$log" env PYTHONUNBUFFERED=1 "$VENV/bin/pip" install --disable-pip-version-check -c requirements.lock -e '.[test]'; then
+if ! pip_condensed "$log" env PYTHONUNBUFFERED=1 "$VENV/bin/pip" install --disable-pip-version-check -c requirements.lock -e ".[$EXTRAS]"; then
   grep -v 'is ignored: it is neither a file nor a directory' "$log" | tail -30 >&2
   echo "bootstrap: pip install failed; full log in $log" >&2
   exit 1

@@ -58,14 +58,12 @@ def test_the_factory_builds_the_fake_robot_and_camera_from_one_cell_file(tmp_pat
 
 @pytest.mark.parametrize(("maker", "driver", "package"), [(make_robot, "flexiv", "flexivrdk"),
                                                          (make_camera, "realsense", "pyrealsense2")])
-def test_real_drivers_say_which_extra_is_missing(maker, driver, package):
-    try:
-        __import__(package)
-    except ImportError:
-        with pytest.raises(MissingDriverError, match=rf"{package}.*deformpam\[{driver}\]"):
-            maker(load_cell(), driver=driver)
-    else:  # pragma: no cover - only where the extra is installed
-        pytest.skip(f"{package} is installed")
+def test_real_drivers_say_which_extra_is_missing(monkeypatch, maker, driver, package):
+    import sys
+
+    monkeypatch.setitem(sys.modules, package, None)  # `import package` raises ImportError, installed or not
+    with pytest.raises(MissingDriverError, match=rf"{package}.*deformpam\[{driver}\]"):
+        maker(load_cell(), driver=driver)
 
 
 def test_a_robot_must_be_connected(checker):
