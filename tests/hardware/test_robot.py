@@ -202,41 +202,6 @@ def test_a_robot_reporting_an_invalid_joint_executes_nothing(rope_rig, checker, 
     assert robot.home().ok
 
 
-class _FakeRDK:
-    """Just enough of flexivrdk 1.x for the adapter to connect and read joints."""
-
-    class Mode:
-        NRT_JOINT_POSITION = "nrt_joint_position"
-
-    def __init__(self, readings):
-        self.readings = readings
-        rdk = self
-
-        class Robot:
-            def __init__(self, serial):
-                self.serial = serial
-
-            def fault(self):
-                return False
-
-            def Enable(self):
-                pass
-
-            def operational(self):
-                return True
-
-            def SwitchMode(self, mode):
-                pass
-
-            def Stop(self):
-                pass
-
-            def states(self):
-                return type("States", (), {"q": rdk.readings[self.serial]})()
-
-        self.Robot = Robot
-
-
 @pytest.mark.parametrize(("bad", "words"), [([0.0, np.nan, 0.0, -2.0, 0.0, 2.0, 0.7], "not a finite angle"),
                                             ([0.0, 0.3, 0.0, -2.0, 0.0, 2.0], "has 13 values")])
 def test_the_flexiv_driver_validates_every_reading(monkeypatch, checker, bad, words):
@@ -250,7 +215,9 @@ def test_the_flexiv_driver_validates_every_reading(monkeypatch, checker, bad, wo
         a["serial"] = f"arm-{i}"
     cell = cell_from_dict(d)
     good = [float(v) for v in cell.arms[1].home]
-    monkeypatch.setitem(sys.modules, "flexivrdk", _FakeRDK({"arm-0": bad, "arm-1": good}))
+    from tests.hardware.drivers.flexivrdk_2_1 import Arm, fake_module
+
+    monkeypatch.setitem(sys.modules, "flexivrdk", fake_module({"arm-0": Arm(q=bad), "arm-1": Arm(q=good)}, []))
     robot = make_robot(cell, driver="flexiv", checker=checker)
     with robot:
         with pytest.raises(InvalidJointStateError, match=words):
