@@ -162,7 +162,8 @@ def test_no_frame_within_the_timeout_is_a_clear_error_in_that_time():
 def test_a_silent_depth_sensor_is_named():
     dev = device()
     _, rgb = dev.render(SCENE, POSE)
-    with (Feeder(dev, None, rgb) as feeder, camera(dev.device, timeout_s=TIMEOUT_S) as cam,
+    # 2 s: long enough that colour frames surely came (the feeder sends 30 a second), whatever the load.
+    with (Feeder(dev, None, rgb) as feeder, camera(dev.device, timeout_s=2.0) as cam,
           pytest.raises(CameraTimeoutError, match=r"only colour frames \(no depth\) within")):
         cam.capture()
     assert feeder.sent > 0
