@@ -17,6 +17,7 @@ import contextlib
 import dataclasses
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +28,7 @@ from textual.containers import Horizontal
 from textual.coordinate import Coordinate
 from textual.widgets import DataTable, Footer, RichLog, Static
 
+from console.judgement import Judgement, Refusal
 from console.runtime.config import PROPOSING_MODES
 from console.runtime.loop import CellLoop, Choice, Observed, Proposal, StepOutcome, ranked_choice, ras_choice
 from console.tui.keys import FALLBACKS, GATED, KEYS, WIDGET_KEYS, availability
@@ -96,11 +98,7 @@ class ConsoleApp(App):
         self.object_name = object_name or loop.task.name
         self.observed: Observed | None = None
         self.proposal: Proposal | None = None
-        self.ranking: list[int] = []
-        self.aux: list[int] = []  # guided mode: candidates marked as auxiliary good actions
-        self.a0: Action | None = None  # ranking mode: the operator's optimal action
-        self.a0_better = False  # ranking mode: a0 judged better than every candidate
-        self.safety: dict[int, SafetyRecord] = {}  # this proposal's checks, by candidate
+        self._judgement = Judgement()  # the operator's judgement of this proposal's candidates (read: judgement)
         self.checked_all: tuple[SafetyRecord, ...] = ()  # h's checks at this state, stored with its step
         self.plans: dict[int, PlanSketch] = {}  # this proposal's ok verdicts' plans, drawn in the viewer
         self._sketcher: PlanSketcher | None = None  # built on the first plan to draw, then reused
@@ -167,6 +165,52 @@ class ConsoleApp(App):
             if self._sketcher is not None:
                 self._sketcher.close()
                 self._sketcher = None
+
+    # -- the judgement of this proposal (console.judgement: the rules; here: apply and show) -----------
+    @property
+    def judgement(self) -> Judgement:
+        """The operator's judgement of the current proposal's candidates (cleared with each proposal)."""
+        return self._judgement
+
+    @property
+    def ranking(self) -> tuple[int, ...]:
+        """Ranking mode: the candidates ranked so far, best first."""
+        return self._judgement.ranking
+
+    @property
+    def aux(self) -> tuple[int, ...]:
+        """Guided mode: the candidates marked as auxiliary good actions."""
+        return self._judgement.aux
+
+    @property
+    def a0(self) -> Action | None:
+        """Ranking mode: the operator's optimal action."""
+        return self._judgement.a0
+
+    @property
+    def a0_better(self) -> bool:
+        """Ranking mode: a0 judged better than every candidate."""
+        return self._judgement.a0_better
+
+    @property
+    def safety(self) -> Mapping[int, SafetyRecord]:
+        """This proposal's latest safety check of each candidate checked, by candidate."""
+        return self._judgement.checks
+
+    def _apply(self, label: str, transition: Callable[[Judgement], Judgement],
+               said: Callable[[Judgement], str] | None = None) -> Judgement | None:
+        """Apply ``transition`` to the judgement and show it (table, status, viewer); a refusal is logged
+        as ``label: reason`` and changes nothing. Returns the new judgement, or None when refused."""
+        try:
+            new = transition(self._judgement)
+        except Refusal as r:
+            self.refuse(f"{label}: {r.reason}")
+            return None
+        self._judgement = new
+        if said is not None:
+            self.log_line(said(new))
+        self._refresh()
+        return new
 
     # -- helpers -------------------------------------------------------------------------------
     def log_line(self, text: str) -> None:
@@ -265,7 +309,7 @@ class ConsoleApp(App):
             self.loop.task.validate_action(self.proposal.candidates[i])
         except ValueError as exc:
             return False, f"invalid: {exc}"
-        rec = self.safety.get(i)
+        rec = self._judgement.check_of(i)
         if rec is None:
             return None, ""
         return rec.ok, "" if rec.ok else "; ".join(rec.reasons) or "failed the safety check"
@@ -419,7 +463,9 @@ class ConsoleApp(App):
         self.call_from_thread(self.log_line, f"trial {loop.trial} (seed {seed}): {how}")
 
     def _reset_judgement(self) -> None:
-        self.ranking, self.aux, self.a0, self.a0_better, self.safety = [], [], None, False, {}
+        """Nothing judged of the current proposal (a new step, proposal, mode, or an ended trial)."""
+        n = len(self.proposal.candidates) if self.proposal is not None else 0
+        self._judgement = Judgement.cleared(n, ranking=self.mode == SessionMode.RANKING)
         self.checked_all = ()
         self.plans = {}
 
@@ -464,8 +510,8 @@ class ConsoleApp(App):
         if self.sort_key == "reward" and p.rewards is not None:
             return sorted(idx, key=lambda i: (-p.rewards[i], i))
         if self.sort_key == "ranked":
-            return sorted(idx, key=lambda i: (self.ranking.index(i) if i in self.ranking
-                                              else n + (0 if i in self.aux else 1), i))
+            j = self._judgement
+            return sorted(idx, key=lambda i: (j.rank_of(i) or n + (1 if j.is_aux(i) else 2), i))
         if self.sort_key == "safety":
             return sorted(idx, key=lambda i: ({True: 0, None: 1, False: 2}[self._safety_of(i)[0]], i))
         return idx
@@ -481,7 +527,8 @@ class ConsoleApp(App):
         for i in self._row_order():
             ok, why = self._safety_of(i)
             safety = "-" if ok is None else "ok" if ok else ("✗ " + why)[:60]
-            ranked = str(self.ranking.index(i) + 1) if i in self.ranking else ("aux" if i in self.aux else "")
+            r = self._judgement.rank_of(i)
+            ranked = str(r) if r is not None else ("aux" if self._judgement.is_aux(i) else "")
             cells = [str(i), f"{p.rewards[i]:.3f}" if p.rewards is not None else "-", str(rank.get(i, "-")),
                      safety, ranked, _fmt_params(p.candidates[i])]
             style = GREY if ok is False else ""
@@ -518,15 +565,15 @@ class ConsoleApp(App):
     # -- the viewer ------------------------------------------------------------------------------
     def _viewer_fields(self) -> dict[str, Any]:
         """The part of the viewer's state the app owns (display choices stay the operator's)."""
-        p, n = self.proposal, len(self.proposal.candidates)
+        p, n, j = self.proposal, len(self.proposal.candidates), self._judgement
         checks = [self._safety_of(i) for i in range(n)]
         known = any(ok is not None for ok, _ in checks)
         return dict(
             rewards=np.asarray(p.rewards) if p.rewards is not None else None,
             safety_ok=tuple(ok for ok, _ in checks) if known else None,
             safety_reasons=tuple(why for _, why in checks) if known else None,
-            ranking_active=self.mode == SessionMode.RANKING and len(self.ranking) < n, ranking=tuple(self.ranking),
-            unrankable=(), a0=None if self.a0 is None else self.a0.points, a0_better=self.a0_better,
+            ranking_active=j.open, ranking=j.ranking, unrankable=j.unrankable,
+            a0=None if j.a0 is None else j.a0.points, a0_better=j.a0_better,
             plans=tuple(self.plans.get(i) for i in range(n)) if self.plans else None,
             step=self.loop.step_index, mode=self.mode, metrics_history=tuple(self._metric_series()),
             notes=(("Session", self.loop.session_id),
@@ -621,12 +668,11 @@ class ConsoleApp(App):
         if len(self.screen_stack) > 1:  # a question is open: the viewer shows the app's ranking again
             self._sync_viewer()
             return
-        self.ranking = list(ranking)
-        self.log_line(f"viewer ranking {list(ranking)}")
-        if unrankable:
+        if self._apply("viewer ranking", lambda j: j.with_ranking(ranking),
+                       lambda j: f"viewer ranking {list(j.ranking)}") is None:
+            self._sync_viewer()  # the viewer shows the app's ranking again
+        elif unrankable:
             self.action_unrankable()
-        else:
-            self._refresh()
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
         if event.data_table is self.table:
@@ -700,13 +746,8 @@ class ConsoleApp(App):
         if not self._may("toggle_aux"):
             return
         i = self.selected
-        if i in self.aux:
-            self.aux.remove(i)
-            self.log_line(f"candidate {i} no longer auxiliary")
-        else:
-            self.aux.append(i)
-            self.log_line(f"candidate {i} marked auxiliary")
-        self._refresh()
+        self._apply("auxiliary", lambda j: j.toggle_aux(i),
+                    lambda j: f"candidate {i} marked auxiliary" if j.is_aux(i) else f"candidate {i} no longer auxiliary")
 
     def action_rank(self) -> None:
         if self._may("rank"):
@@ -719,23 +760,13 @@ class ConsoleApp(App):
         if self.mode != SessionMode.RANKING:
             self.refuse("rank: only in ranking mode")
             return
-        n = len(self.proposal.candidates)
-        if not 0 <= index < n:
-            self.refuse(f"rank: no candidate {index}")
-            return
-        if index in self.ranking:
-            self.refuse(f"rank: candidate {index} is already ranked {self.ranking.index(index) + 1}")
-            return
-        self.ranking.append(index)
-        self.log_line(f"ranked {index} as {len(self.ranking)}")
-        self._refresh()
+        self._apply("rank", lambda j: j.rank(index), lambda j: f"ranked {index} as {j.rank_of(index)}")
 
     def action_undo_rank(self) -> None:
         if not self._may("undo_rank"):
             return
-        i = self.ranking.pop()
-        self.log_line(f"unranked {i}")
-        self._refresh()
+        last = self.ranking[-1:]  # the app never keeps an unrankable set: undo takes back the last rank
+        self._apply("undo", lambda j: j.undo_rank(), lambda j: f"unranked {last[0]}")
 
     def action_annotate_a0(self) -> None:
         """Ranking mode: pick a0's two points in the viewer (like an override)."""
@@ -760,26 +791,23 @@ class ConsoleApp(App):
         except ValueError as exc:
             self.refuse(f"a0: {exc}")
             return
-        self.a0 = action
-        self.log_line(f"a0 annotated: {_fmt_params(action)}" + ("; press b if it beats every candidate"
-                                                              if not self.a0_better else ""))
-        self._refresh()
+        self._apply("a0", lambda j: j.set_a0(action),
+                    lambda j: f"a0 annotated: {_fmt_params(action)}"
+                    + ("; press b if it beats every candidate" if not j.a0_better else ""))
 
     def action_toggle_a0_better(self) -> None:
         if not self._may("toggle_a0_better"):
             return
-        self.a0_better = not self.a0_better
-        self.log_line("a0 judged better than every candidate" if self.a0_better else "a0 no longer judged better")
-        self._refresh()
+        self._apply("a0 better", lambda j: j.toggle_a0_better(),
+                    lambda j: "a0 judged better than every candidate" if j.a0_better else "a0 no longer judged better")
 
     def action_unrankable(self) -> None:
         """Finish the ranking: say what will be recorded and what will run, then ask once."""
         if not self._may("unrankable"):
             return
-        n = len(self.proposal.candidates)
-        rest = tuple(i for i in range(n) if i not in self.ranking)
+        done = self._judgement.finished()  # the rest set aside; the judgement itself stays open until yes
         try:
-            ann = RankingAnnotation(n, tuple(self.ranking), rest, a0=self.a0, a0_better=self.a0_better)
+            ann = RankingAnnotation(done.n, done.ranking, done.unrankable, a0=done.a0, a0_better=done.a0_better)
         except ValueError as exc:
             self.refuse(f"ranking: {exc}")
             self._sync_viewer()
@@ -848,7 +876,6 @@ class ConsoleApp(App):
         if proposal is not self.proposal:
             return
         for rec in records:
-            self.safety[rec.candidate] = rec
             self.plans.pop(rec.candidate, None)  # the latest check's plan, or none when it failed
         self.plans.update(plans or {})
         self.checked_all = tuple(records)  # the latest check of every candidate is what the step keeps
@@ -856,7 +883,13 @@ class ConsoleApp(App):
         self.log_line(f"safety check: {len(records) - len(bad)} passed, {len(bad)} failed")
         for r in bad:
             self.log_line(f"  candidate {r.candidate}: {'; '.join(r.reasons)}")
-        self._refresh()
+
+        def checked(j: Judgement) -> Judgement:
+            for rec in records:
+                j = j.with_check(rec.candidate, rec)
+            return j
+
+        self._apply("check", checked)
 
     def action_ras_start(self) -> None:
         """g in autonomous mode, the first time: what RAS will do, asked once."""
@@ -1127,7 +1160,8 @@ class ConsoleApp(App):
             checked = {v.candidate: v for v in (*self.checked_all, *out.verdicts) if v.candidate is not None}
             plans = {i: p for i, p in self.plans.items() if i in checked and checked[i].ok}
             self._reset_judgement()
-            self.safety = checked  # every failure known at this state stays grey (all recorded already)
+            for i, rec in checked.items():  # every failure known at this state stays grey (all recorded already)
+                self._judgement = self._judgement.with_check(i, rec)
             self.plans = plans  # and every plan that passed stays drawn
             self.log_line("the state is unchanged: choose another candidate, override (o), or observe again (n)")
             self._fill_table(keep=out.decision.candidate)  # stay on the refused one: its reason shows

@@ -4,16 +4,21 @@ Textual asks ``App.check_action`` before it runs or shows a binding; the app ans
 ``availability`` here, so the footer shows only what applies now (True), greys what applies in this
 mode but not to this candidate (None) and hides the rest (False). Every gated key has a second,
 hidden binding (``explain``) that Textual falls through to when the first is not allowed: the press
-then says why instead of doing nothing. See docs/ARCHITECTURE.md, "Console: keys that follow the state".
+then says why instead of doing nothing. Where a key depends on what the operator has judged (ranked, a0)
+the rule reads the app's ``console.judgement.Judgement`` and, for a candidate, the refusal of the
+transition itself, so the footer and the action refuse alike. See docs/ARCHITECTURE.md, "Console: keys
+that follow the state".
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from textual.binding import Binding
 
+from console.judgement import Refusal
 from sessions import SessionMode
 
 if TYPE_CHECKING:
@@ -111,6 +116,16 @@ def _no(why: str) -> Availability:
     return Availability(False, why)
 
 
+def _judged(label: str, probe: Callable[[], object]) -> Availability:
+    """Whether the judgement takes ``probe`` (a transition, tried and thrown away): its refusal, labelled,
+    greyed when it is about one candidate (another may do), hidden when the state refuses it."""
+    try:
+        probe()
+    except Refusal as r:
+        return Availability(None if r.candidate is not None else False, f"{label}: {r.reason}")
+    return YES
+
+
 def _busy(app: ConsoleApp, label: str) -> Availability | None:
     if app.busy:
         return _no(f"{label}: busy ({app.busy})")
@@ -166,20 +181,18 @@ def _ranking_mode(app: ConsoleApp, label: str, moves: bool = False) -> Availabil
 def _rank(app: ConsoleApp) -> Availability:
     if (r := _ranking_mode(app, "rank")) is not None:
         return r
-    i = app.selected
+    i, j = app.selected, app.judgement
     if i is None:
         return _no("rank: no candidate selected")
-    if len(app.ranking) == len(app.proposal.candidates):
+    if j.ranking_done:
         return _no("rank: every candidate is ranked; u finishes")
-    if i in app.ranking:
-        return Availability(None, f"rank: candidate {i} is already ranked {app.ranking.index(i) + 1}")
-    return YES
+    return _judged("rank", lambda: j.rank(i))
 
 
 def _undo_rank(app: ConsoleApp) -> Availability:
     if (r := _busy(app, "undo")) is not None:
         return r
-    return YES if app.ranking else _no("undo: nothing ranked")
+    return YES if app.judgement.can_undo else _no("undo: nothing ranked")
 
 
 def _a0(app: ConsoleApp) -> Availability:
@@ -197,7 +210,7 @@ def _a0(app: ConsoleApp) -> Availability:
 def _a0_better(app: ConsoleApp) -> Availability:
     if (r := _ranking_mode(app, "a0 better")) is not None:
         return r
-    return YES if app.a0 is not None else _no("a0 better: annotate a0 first (z)")
+    return YES if app.judgement.a0 is not None else _no("a0 better: annotate a0 first (z)")
 
 
 def _unrankable(app: ConsoleApp) -> Availability:

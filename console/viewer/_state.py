@@ -3,8 +3,9 @@
 Everything the viewer draws is derived from a ``ViewerState``; every operator action in
 the browser produces a new ``ViewerState`` through the pure transitions below (``select``,
 ``rank``, ``undo_rank``, ``rest_unrankable``, ``add_pick`` ...). Keeping the transitions
-pure lets tests check the ranking and picking rules without a server or a browser, and lets
-the Textual app apply the same rules to its own key presses.
+pure lets tests check the ranking and picking rules without a server or a browser. The
+ranking rules are not the viewer's own: its ranking fields form a ``console.judgement.Judgement``
+(``ViewerState.judgement``), whose transitions the Textual app applies to its key presses too.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from console.judgement import Judgement, Refusal
 from console.viewer._plan import PlanSketch
 from hardware.cloud import PointCloud
 from hardware.primitives import PrimitiveKind
@@ -26,10 +28,10 @@ PickPurpose = Literal["override", "a0"]
 METRIC_NAMES = ("iou", "coverage", "emd")
 
 
-class ViewerInputError(ValueError):
-    """An operator action the viewer refuses (a repeated ranking click, a third pick point).
-
-    The message is meant for the operator; the state is left unchanged."""
+ViewerInputError = Refusal
+"""An operator action the viewer refuses (a repeated ranking click, a third pick point): the viewer's
+name for ``console.judgement.Refusal``, the one refusal the app and the viewer share. The message is
+meant for the operator; the state is left unchanged."""
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -86,6 +88,9 @@ class ViewerState:
         with iou / coverage / emd); index 0 is the initial state.
     notes: extra (label, text) lines for the side panel (session, trial, checkpoint ...).
     message: one line for the operator (refusals, hints); "" for none.
+    judgement: derived, not given: the ranking fields (ranking, unrankable, ranking_active, a0,
+        a0_better) as a ``Judgement`` of the ``n`` candidates, validated by it; the ranking
+        transitions below are its transitions.
     """
 
     cloud: PointCloud | None = None
@@ -115,6 +120,7 @@ class ViewerState:
     metrics_history: tuple[Mapping[str, float], ...] = ()
     notes: tuple[tuple[str, str], ...] = ()
     message: str = ""
+    judgement: Judgement = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -183,17 +189,6 @@ class ViewerState:
                 raise ValueError(f"selected={sel} is outside 0..{n - 1}")
             set_("selected", sel)
 
-        set_("ranking", tuple(int(i) for i in self.ranking))
-        set_("unrankable", tuple(int(i) for i in self.unrankable))
-        seen: dict[int, str] = {}
-        for where, idx in (("ranking", self.ranking), ("unrankable", self.unrankable)):
-            for i in idx:
-                if not 0 <= i < n:
-                    raise ValueError(f"{where} has candidate index {i}, outside 0..{n - 1}")
-                if i in seen:
-                    raise ValueError(f"candidate {i} appears twice (in {seen[i]} and {where})")
-                seen[i] = where
-
         if self.picking not in (None, "override", "a0"):
             raise ValueError(f"picking must be None, 'override' or 'a0', got {self.picking!r}")
         picked = np.array(self.picked, dtype=np.float32).reshape(-1, 3)
@@ -207,9 +202,14 @@ class ViewerState:
             if a0.shape != (2, 3) or not np.isfinite(a0).all():
                 raise ValueError(f"a0 must be finite with shape (2, 3), got {a0.shape}")
             set_("a0", _readonly(a0))
-        set_("a0_better", bool(self.a0_better))
-        if self.a0_better and self.a0 is None:
-            raise ValueError("a0_better is set but there is no a0")
+        # The ranking rules are the Judgement's: it validates the indices (in range, none twice) and a0_better.
+        j = Judgement(n=n, ranking=self.ranking, unrankable=self.unrankable, open=self.ranking_active,
+                      a0=self.a0, a0_better=self.a0_better)
+        set_("judgement", j)
+        set_("ranking", j.ranking)
+        set_("unrankable", j.unrankable)
+        set_("ranking_active", j.open)
+        set_("a0_better", j.a0_better)
 
         if int(self.step) < 0:
             raise ValueError(f"step must be >= 0, got {self.step}")
@@ -263,7 +263,7 @@ class ViewerState:
     @property
     def ranking_done(self) -> bool:
         """Every candidate is either ranked or set aside."""
-        return self.n > 0 and len(self.ranking) + len(self.unrankable) == self.n
+        return self.judgement.ranking_done
 
     @property
     def target_points(self) -> np.ndarray | None:
@@ -287,7 +287,7 @@ class ViewerState:
             return int(self.max_steps)
         return self.task.max_steps if self.task is not None else None
 
-    # ----- transitions (pure: each returns a new state or raises ViewerInputError) ----------
+    # ----- transitions (pure: each returns a new state or raises Refusal, alias ViewerInputError) ----------
     def replace(self, **changes: Any) -> ViewerState:
         """A copy with ``changes`` applied (validated again)."""
         return dataclasses.replace(self, **changes)
@@ -295,62 +295,46 @@ class ViewerState:
     def select(self, i: int | None) -> ViewerState:
         """Highlight candidate ``i`` (None clears the selection)."""
         if i is not None and not 0 <= int(i) < self.n:
-            raise ViewerInputError(f"there is no candidate {i}: candidates are 0..{self.n - 1}")
+            raise Refusal(f"there is no candidate {i}: candidates are 0..{self.n - 1}", candidate=int(i))
         return self.replace(selected=i, message="")
+
+    def with_judgement(self, j: Judgement, message: str | None = None) -> ViewerState:
+        """A copy showing judgement ``j``'s ranking and a0 (of the same candidates); ``message`` replaces
+        the message line when given."""
+        if j.n != self.n:
+            raise ValueError(f"the judgement is of {j.n} candidates, the state shows {self.n}")
+        changes: dict[str, Any] = dict(ranking=j.ranking, unrankable=j.unrankable, ranking_active=j.open,
+                                       a0=j.a0, a0_better=j.a0_better)
+        if message is not None:
+            changes["message"] = message
+        return self.replace(**changes)
 
     def start_ranking(self) -> ViewerState:
         """Begin a fresh ranking: clicks on candidates now rank them, best first."""
-        if self.n == 0:
-            raise ViewerInputError("there are no candidates to rank")
-        return self.replace(
-            ranking_active=True, ranking=(), unrankable=(), message="click the candidates best first"
-        )
+        return self.with_judgement(self.judgement.start_ranking(), "click the candidates best first")
 
     def rank(self, i: int) -> ViewerState:
         """Append candidate ``i`` to the ranking; a repeat or an unknown index is refused."""
-        if not self.ranking_active:
-            raise ViewerInputError("not ranking now: start a ranking first")
-        if not 0 <= int(i) < self.n:
-            raise ViewerInputError(f"there is no candidate {i}: candidates are 0..{self.n - 1}")
-        i = int(i)
-        if i in self.ranking:
-            raise ViewerInputError(f"candidate {i} is already ranked #{self.ranking.index(i) + 1}")
-        if i in self.unrankable:
-            raise ViewerInputError(f"candidate {i} is set aside as unrankable; undo first")
-        ranking = (*self.ranking, i)
-        done = len(ranking) + len(self.unrankable) == self.n
-        return self.replace(
-            ranking=ranking,
-            ranking_active=not done,
-            message="ranking complete" if done else f"candidate {i} ranked #{len(ranking)}",
-        )
+        j = self.judgement.rank(i)
+        done = not j.open
+        return self.with_judgement(j, "ranking complete" if done else f"candidate {int(i)} ranked #{len(j.ranking)}")
 
     def rest_unrankable(self) -> ViewerState:
         """Set every candidate not ranked yet aside as unrankable; this ends the ranking."""
-        if not self.ranking_active:
-            raise ViewerInputError("not ranking now: start a ranking first")
-        rest = tuple(i for i in range(self.n) if i not in self.ranking and i not in self.unrankable)
-        return self.replace(
-            unrankable=(*self.unrankable, *rest),
-            ranking_active=False,
-            message=f"ranking complete: {len(self.ranking)} ranked, {len(self.unrankable) + len(rest)} unrankable",
-        )
+        j = self.judgement.rest_unrankable()
+        return self.with_judgement(j, f"ranking complete: {len(j.ranking)} ranked, {len(j.unrankable)} unrankable")
 
     def undo_rank(self) -> ViewerState:
         """Undo the last ranking action: the 'rest unrankable' step, else the last click."""
-        if self.unrankable and not self.ranking_active:
-            return self.replace(unrankable=(), ranking_active=True, message="unrankable set cleared")
-        if not self.ranking:
-            raise ViewerInputError("nothing to undo: no candidate is ranked yet")
-        last = self.ranking[-1]
-        return self.replace(
-            ranking=self.ranking[:-1], ranking_active=True, message=f"candidate {last} unranked"
-        )
+        j = self.judgement.undo_rank()
+        if j.ranking == self.ranking:
+            return self.with_judgement(j, "unrankable set cleared")
+        return self.with_judgement(j, f"candidate {self.ranking[-1]} unranked")
 
     def start_pick(self, purpose: PickPurpose = "override") -> ViewerState:
         """Begin picking two points (an override action or the a0 annotation), each on its surface."""
         if self.cloud is None or len(self.cloud) == 0:
-            raise ViewerInputError("there is no cloud to pick points on")
+            raise Refusal("there is no cloud to pick points on")
         return self.replace(
             picking=purpose,
             picked=np.zeros((0, 3), np.float32),
@@ -364,9 +348,9 @@ class ViewerState:
     def add_pick(self, point: Sequence[float] | np.ndarray) -> ViewerState:
         """Add one picked point; a third is refused (confirm, undo or cancel first)."""
         if self.picking is None:
-            raise ViewerInputError("not picking points now")
+            raise Refusal("not picking points now")
         if len(self.picked) >= 2:
-            raise ViewerInputError("two points are picked already: confirm, undo the last or cancel")
+            raise Refusal("two points are picked already: confirm, undo the last or cancel")
         picked = np.concatenate([self.picked, np.asarray(point, np.float32).reshape(1, 3)])
         msg = (
             f"click the {self.role(1)} point {SURFACE_WORDS[pick_surface(self.kind, 1)]}"
@@ -377,7 +361,7 @@ class ViewerState:
 
     def undo_pick(self) -> ViewerState:
         if self.picking is None or len(self.picked) == 0:
-            raise ViewerInputError("no picked point to undo")
+            raise Refusal("no picked point to undo")
         return self.replace(picked=self.picked[:-1], message="last point removed")
 
     def end_pick(self, message: str = "") -> ViewerState:

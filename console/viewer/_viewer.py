@@ -23,6 +23,7 @@ from typing import Any, TypeVar
 import numpy as np
 import viser
 
+from console.judgement import Refusal
 from console.viewer import _glyphs as g
 from console.viewer._events import (
     CandidateSelected,
@@ -38,7 +39,6 @@ from console.viewer._state import (
     METRIC_NAMES,
     SURFACE_WORDS,
     PickPurpose,
-    ViewerInputError,
     ViewerState,
     nearest_point_to_ray,
     pick_surface,
@@ -389,7 +389,7 @@ class Viewer:
         """Show timeline position ``i``: the state before step ``i + 1`` with the state after it."""
         with self._lock:
             if not self._frames:
-                raise ViewerInputError("no recorded trial to review")
+                raise Refusal("no recorded trial to review")
             i = int(min(max(i, 0), len(self._frames) - 1))
             self._frame = i
             nxt = self._frames[i + 1] if i + 1 < len(self._frames) else None
@@ -406,7 +406,7 @@ class Viewer:
             old = self._state
             try:
                 new, events = fn(old)
-            except ViewerInputError as exc:
+            except Refusal as exc:
                 new = old.replace(message=str(exc))
                 events = [Refused(str(exc), new)]
             self._state = new
@@ -437,7 +437,7 @@ class Viewer:
             if s.picking is None:
                 return s, []
             if s.cloud is None:
-                raise ViewerInputError("there is no cloud to pick points on")
+                raise Refusal("there is no cloud to pick points on")
             k = min(len(s.picked), 1)
             surface = pick_surface(s.kind, k)
             point = None
@@ -448,7 +448,7 @@ class Viewer:
                 point = ray_table_point(origin, direction)
             if point is None:
                 where = "cloud: click on a point of the object" if surface == "object" else "table: click on its top"
-                raise ViewerInputError(f"the click missed the {where} for the {s.role(k)}")
+                raise Refusal(f"the click missed the {where} for the {s.role(k)}")
             return s.add_pick(point), []
 
         return self._operate(act)
@@ -479,15 +479,15 @@ class Viewer:
 
         def act(s: ViewerState) -> tuple[ViewerState, list[ViewerEvent]]:
             if s.picking is None:
-                raise ViewerInputError("not picking points now")
+                raise Refusal("not picking points now")
             if len(s.picked) != 2:
-                raise ViewerInputError(f"pick two points first ({len(s.picked)} picked)")
+                raise Refusal(f"pick two points first ({len(s.picked)} picked)")
             action = None
             if s.task is not None:
                 try:
                     action = s.task.make_action(s.picked)
                 except ValueError as exc:
-                    raise ViewerInputError(f"{s.picking} refused: {exc}") from None
+                    raise Refusal(f"{s.picking} refused: {exc}") from None
             points = s.picked.copy()
             new = s.end_pick(f"{s.picking} points confirmed")
             return new, [PointsPicked(s.picking, points, action, new)]

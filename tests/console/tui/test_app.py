@@ -102,9 +102,9 @@ async def test_ranking_keys_are_stored_and_a_repeat_is_refused(setup, store):
         await pilot.press("down", "down", "r")  # 2
         await pilot.press("up", "r")  # 1
         await pilot.press("r")  # 1 again: refused
-        assert app.ranking == [2, 1] and any("already ranked" in m for m in app.messages)
+        assert app.ranking == (2, 1) and any("already ranked" in m for m in app.messages)
         await pilot.press("down", "down", "r", "backspace")  # 3, undone
-        assert app.ranking == [2, 1]
+        assert app.ranking == (2, 1)
         await pilot.press("up", "up", "up", "r")  # 0
         await pilot.press("u", "y")  # finishing a ranking executes: it asks first
         await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())

@@ -80,7 +80,7 @@ async def test_the_footer_shows_what_applies_now_and_the_key_list_shows_every_ke
         await pilot.pause()
         assert sum(k.region.width for k in app.screen.query("FooterKey")) <= 120  # nothing cut off
         await pilot.press("r")  # a greyed key says why instead of doing nothing
-        assert app.messages[-1] == "refused: rank: candidate 0 is already ranked 1"
+        assert app.messages[-1] == "refused: rank: candidate 0 is already ranked #1"
         await pilot.press("down")
         assert footer(app)["rank"]  # the next candidate can be ranked
 
@@ -209,7 +209,7 @@ async def test_u_and_t_say_what_they_will_do_and_do_nothing_on_cancel(setup, sto
         assert "executes candidate 2" in q.question and "refuses it, candidate 1." in q.question
         await pilot.press("escape")
         await pilot.press("u", "n")  # n cancels too
-        assert app.ranking == [2, 1] and steps(store, app) == [] and setup.loop.robot.executed == []
+        assert app.ranking == (2, 1) and steps(store, app) == [] and setup.loop.robot.executed == []
 
         await pilot.press("t")
         assert isinstance(app.screen, ConfirmScreen) and "There is no target yet" in app.screen.question

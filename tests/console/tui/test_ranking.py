@@ -42,7 +42,7 @@ async def test_ranking_with_a0_better_stores_exactly_the_pairs_of_the_judgement(
     async with app.run_test() as pilot:
         await wait_until(pilot, ready(app))
         await pilot.press("down", "down", "r", "up", "r", "up", "r")  # 2, 1, 0; 3 is left over
-        assert app.ranking == [2, 1, 0]
+        assert app.ranking == (2, 1, 0)
         app.annotate_a0(a0)
         await pilot.press("b")
         assert app.a0 is a0 and app.a0_better
@@ -132,12 +132,12 @@ async def test_ranking_clicks_in_the_viewer_rank_in_the_app(ranking, store):
         async with app.run_test() as pilot:
             await wait_until(pilot, ready(app))
             await asyncio.to_thread(viewer.click_candidate, 3)  # viser's thread in real use
-            await wait_until(pilot, lambda: app.ranking == [3])
+            await wait_until(pilot, lambda: app.ranking == (3,))
             await pilot.press("r")  # the key ranks the selected one (0) after it
-            assert app.ranking == [3, 0] and viewer.state.ranking == (3, 0)
+            assert app.ranking == (3, 0) and viewer.state.ranking == (3, 0)
             await asyncio.to_thread(viewer.click_candidate, 3)  # a repeat: the viewer refuses it
             await pilot.pause(0.1)
-            assert app.ranking == [3, 0] and "already ranked" in viewer.state.message
+            assert app.ranking == (3, 0) and "already ranked" in viewer.state.message
             await asyncio.to_thread(viewer.rest_unrankable)  # the panel button finishes like u: it asks
             await wait_until(pilot, lambda: isinstance(app.screen, ConfirmScreen))
             await pilot.press("y")
@@ -163,11 +163,11 @@ async def test_bad_ranking_input_is_refused_and_changes_nothing(ranking, store):
         await pilot.press("z")  # no viewer to pick in
         assert "refused: a0: no viewer attached to pick points in" in app.messages
         app.rank(7)
-        assert "refused: rank: no candidate 7" in app.messages
+        assert "refused: rank: there is no candidate 7: candidates are 0..3" in app.messages
         await pilot.press("r", "r")
-        assert app.ranking == [0] and "refused: rank: candidate 0 is already ranked 1" in app.messages
+        assert app.ranking == (0,) and "refused: rank: candidate 0 is already ranked #1" in app.messages
         await pilot.press("x", "x")
-        assert app.ranking == [] and "refused: undo: nothing ranked" in app.messages
+        assert app.ranking == () and "refused: undo: nothing ranked" in app.messages
         await pilot.press("k")
         assert "refused: auxiliary: only in guided mode" in app.messages
         assert app.busy is None and steps(store, app) == [] and ranking.loop.robot.executed == []
