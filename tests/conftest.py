@@ -14,6 +14,7 @@ FULL_ENV = "DEFORMPAM_TEST_FULL"
 # is up to 10x slower then (docs/ARCHITECTURE.md). A plain `pytest` keeps torch's own choice.
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
+    os.environ.setdefault("DEFORMPAM_THREADS", "1")  # and a CLI main() run in-process keeps it (console.runtime.threads)
 
 
 def pytest_addoption(parser):

@@ -76,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pol.add_argument("--no-paper", action="store_true", help="skip the paper-settings figures")
     pol.add_argument("--skip-score", action="store_true", help="skip the scoring and decision figures")
     pol.add_argument("--skip-train", action="store_true", help="skip the training-throughput figures")
-    pol.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    pol.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
     saf = _bench(bsub, "safety", bench_safety, "safety check, planned check and segmentation latency",
                  "Median ms to check one action whose straight move is safe (check_ms), one that needs OMPL "
                  "planning (check_planned_ms), and to segment one FakeCamera frame (segment_ms).")
@@ -98,10 +98,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     perf.add_argument("--size", default="default", choices=["default", "tiny"],
                       help="untrained models' size: the task's real network (default) or a tiny smoke-test one")
     perf.add_argument("-n", "--candidates", type=int, default=8, help="candidates per decision (default 8)")
-    perf.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    perf.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
     perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
     perf.add_argument("--no-paper", action="store_true",
                       help="skip propose + score at the paper's settings (100 DDIM steps, 100 draws) and its ratio")
+    busy = _bench(bsub, "busy", bench_busy_cmd, "decision latency with cores kept busy by another process",
+                  "Whole decisions on the simulated cell (capture to checked plan) with the viewer serving a "
+                  "connected client, under torch's own thread count and OpenMP wait policy and under the "
+                  "product's (console.runtime.threads: one thread per free core, idle threads sleep), each quiet "
+                  "and with --busy-cores spinning processes beside it. Each run is a fresh interpreter; the rounds "
+                  "interleave the conditions. Read busy_over_quiet: about x2 is a fair share of 2 cores, far more "
+                  "is a collapse.")
+    busy.add_argument("--task", default="rope", choices=sorted(TASKS), help="task of the cell and models (default rope)")
+    busy.add_argument("--policy", type=Path, default=None, metavar="CKPT", help="SL checkpoint (default: untrained)")
+    busy.add_argument("--dpo", type=Path, default=None, metavar="CKPT", help="DPO checkpoint of that SL model")
+    busy.add_argument("--steps", type=int, default=10, help="decisions timed per run (default 10)")
+    busy.add_argument("--rounds", type=int, default=2, help="runs of each condition, interleaved (default 2)")
+    busy.add_argument("--busy-cores", type=int, default=1, help="spinning processes in the busy runs (default 1)")
+    busy.add_argument("--no-viewer", action="store_true", help="no viewer server and client beside the decisions")
+    busy.add_argument("--size", default="default", choices=["default", "tiny"],
+                      help="untrained models' size (default: the task's real network)")
     experiment.add_parser(bsub, "pipeline", experiment.HELP + " (the same as 'deformpam experiment')")
     learning.register(bsub, _bench)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
@@ -143,14 +159,6 @@ def _print_figures(title: str, figures: dict, as_json: bool) -> None:
     Console().print(t)
 
 
-def _threads(n: int | None) -> None:
-    """Pin torch's threads for this run: on a shared 2-core machine one thread can beat two (docs)."""
-    if n:
-        import torch
-
-        torch.set_num_threads(n)
-
-
 #: Keys of ``bench_score`` that ``bench policy`` adds (its propose figures come from ``bench_propose``).
 SCORE_KEYS = ("score_ms", "score_unbatched_ms", "score_speedup", "decision_ms", "decision_shared_encoder_ms", "draws",
               "paper_propose_ms", "paper_score_ms", "paper_decision_ms", "paper_ddim_steps", "paper_draws")
@@ -161,7 +169,6 @@ def bench_policy(args: argparse.Namespace) -> int:
     from policy.bench import bench_propose, bench_train
     from policy.config import ModelConfig
 
-    _threads(args.threads)
     model = ModelConfig.tiny() if args.size == "tiny" else None
     policy = DiffusionPolicy.load(args.checkpoint) if args.checkpoint else None
     if args.dpo and policy is None:
@@ -182,10 +189,33 @@ def bench_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def bench_busy_cmd(args: argparse.Namespace) -> int:
+    from console.bench.busy import BusyConfig, bench_busy
+    from console.bench.perf import PerfConfig
+
+    cfg = BusyConfig(PerfConfig(task=args.task, steps=args.steps, policy=args.policy, dpo=args.dpo, size=args.size,
+                                paper=False), busy=args.busy_cores, rounds=args.rounds, viewer=not args.no_viewer)
+    console = Console(stderr=True)
+    result = bench_busy(cfg, status=lambda msg: console.print(f"[dim]{msg}…[/]"))
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    t = Table(title=f"decision latency, {args.busy_cores} busy core(s) against quiet (load {result['load_average']['start']}"
+                    f" at the start; medians of {args.rounds} runs x {args.steps} steps)")
+    for c in ("condition", "median ms", "threads", "OpenMP wait policy"):
+        t.add_column(c, justify="left" if c in ("condition", "OpenMP wait policy") else "right")
+    for key, c in result["conditions"].items():
+        t.add_row(key, f"{c['decision_latency_ms']:.0f}", ",".join(map(str, c["threads"])), c["omp_wait_policy"])
+    console = Console()
+    console.print(t)
+    for name, r in result["busy_over_quiet"].items():
+        console.print(f"{name}: busy / quiet = x{r:.2f}")
+    return 0
+
+
 def bench_perf(args: argparse.Namespace) -> int:
     from console.bench.perf import PerfConfig, gather
 
-    _threads(args.threads)
     cfg = PerfConfig(task=args.task, steps=args.steps, repeats=args.repeats, n=args.candidates, size=args.size,
                      policy=args.policy, dpo=args.dpo, seed=args.seed, paper=not args.no_paper)
     console = Console(stderr=True)

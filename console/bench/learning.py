@@ -119,14 +119,10 @@ FIT_EPOCHS = {"default": 800, "small": 1500, "tiny": 400}
 
 
 def bench_fit_cmd(args: argparse.Namespace) -> int:
-    import torch
-
     from policy.bench_fit import bench_fit
 
     if args.states < 1:
         raise ValueError("--states must be at least 1")
-    if args.threads:
-        torch.set_num_threads(args.threads)
     epochs = args.epochs or FIT_EPOCHS[args.model]
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)

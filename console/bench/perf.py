@@ -106,11 +106,14 @@ def _ms(values: list[float]) -> float:
     return statistics.median(values) * 1e3
 
 
-def decision_latency(cfg: PerfConfig, method) -> tuple[Figure, dict[str, Figure], dict[str, int]]:
+def decision_latency(cfg: PerfConfig, method, after_step: Callable[[Any, Any], None] | None = None,
+                     ) -> tuple[Figure, dict[str, Figure], dict[str, int]]:
     """Whole steps on the simulated cell: capture, segment, propose + score, check (RAS with fallback).
 
     Each chosen plan is executed (untimed) so the next step sees a new state; a step where no candidate
-    passes the check still counts (the decision ended, without a plan) and is counted in ``no_plan``."""
+    passes the check still counts (the decision ended, without a plan) and is counted in ``no_plan``.
+    ``after_step(cloud, decision)`` runs untimed after each decision (e.g. a viewer update, whose
+    sending then competes with the next decision as in the console)."""
     from console.runtime.wiring import build_cell_loop
     from hardware.errors import SegmentationError
     from sessions import SQLiteSessionStore
@@ -153,6 +156,8 @@ def decision_latency(cfg: PerfConfig, method) -> tuple[Figure, dict[str, Figure]
                                  ("score", dec.timings_ms["score"] / 1e3), ("check", dec.timings_ms["select"] / 1e3)):
                         phases[k].append(v)
                     counts["plans" if dec.selection.ok else "no_plan"] += 1
+                if after_step is not None:
+                    after_step(cloud, dec)
                 if dec.selection.ok:
                     loop.robot.execute(dec.selection.check_result.plan)
         finally:

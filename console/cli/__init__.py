@@ -14,8 +14,11 @@ import sys
 from console.bench import command as bench
 from console.cli import demo, run, sessions, sim, train
 from console.experiments import command as experiment
+from console.runtime.threads import apply_threads, choose_threads, prepare_openmp
 
 COMMANDS = (demo, run, sim, experiment, bench, sessions, train)
+#: Commands that run torch: they get the thread policy (console.runtime.threads) before any work.
+TORCH_COMMANDS = frozenset({"demo", "run", "experiment", "bench", "train"})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,12 +39,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    prepare_openmp()  # before anything imports torch: idle OpenMP threads sleep instead of spinning
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
+        if args.command in TORCH_COMMANDS:
+            args.thread_choice = apply_threads(choose_threads(getattr(args, "threads", None)))
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -56,6 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object", default=None, metavar="NAME",
                    help="the object whose target the console's capture key (t) records (default: the task's name)")
     p.add_argument("--no-stop-on-success", action="store_true", help="run every trial to its max steps")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
     p.add_argument("--json", action="store_true", help="print the run as JSON (session id and every step)")
     p.set_defaults(func=run)
 

@@ -54,6 +54,7 @@ def _add_schedule(p: argparse.ArgumentParser, epochs_help: str) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="states per optimiser step")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random in training")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1, …")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
     p.add_argument("--json", action="store_true", help="print the training summary as JSON (progress goes to stderr)")
 
 
