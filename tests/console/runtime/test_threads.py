@@ -6,7 +6,13 @@ import sys
 
 import pytest
 
-from console.runtime.threads import THREADS_ENV, choose_threads, others_busy_cores, prepare_openmp, usable_cores
+from console.runtime.threads import (
+    THREADS_ENV,
+    choose_threads,
+    others_busy_cores,
+    prepare_openmp,
+    usable_cores,
+)
 
 
 def test_an_asked_count_wins_and_needs_no_sampling(monkeypatch):
