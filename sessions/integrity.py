@@ -1,7 +1,7 @@
 """What ``deformpam sessions check`` finds, and what ``--repair`` may remove.
 
 A crash leaves three kinds of debris (issue 13): an orphan blob (a writer killed between renaming a
-step's blob and committing its row), temporary files (killed while writing one), and a trial left
+step's blob, or a trial's final observation, and committing its row), temporary files (killed while writing one), and a trial left
 open. The full check reads every blob against its recorded sha256 and runs SQLite's
 ``integrity_check``; the store's open does only the cheap part (trials whose writer is gone). Files
 are only ever removed after a transaction that excludes writers has shown that no row refers to them.
@@ -28,7 +28,7 @@ class BlobProblem:
     """A committed row whose file is missing or does not hash to its recorded sha256."""
 
     path: str  # relative to the store's root
-    owner: str  # "session S trial T step I" or "target N (task/object)"
+    owner: str  # "session S trial T step I", "session S trial T final observation" or "target N (task/object)"
     problem: str  # "missing" or "sha256 mismatch"
 
     def to_json(self) -> dict:
@@ -127,9 +127,15 @@ def list_files(root: Path) -> tuple[list[str], list[str]]:
     return sorted(blobs), sorted(temps)
 
 
+def final_blob_rel(session_id: str, trial: int) -> str:
+    """Where a trial's final observation is written, relative to the store's root (schema version 3)."""
+    return f"blobs/{session_id}/t{trial:04d}-final.npz"
+
+
 def referenced(conn: sqlite3.Connection) -> set[str]:
-    """Every blob path a committed row refers to."""
-    return {r[0] for r in conn.execute("SELECT blob FROM steps UNION SELECT blob FROM targets")}
+    """Every blob path a committed row refers to (steps, targets, trials' final observations)."""
+    return {r[0] for r in conn.execute("SELECT blob FROM steps UNION SELECT blob FROM targets "
+                                       "UNION SELECT blob FROM trial_finals")}
 
 
 def sqlite_findings(conn: sqlite3.Connection) -> tuple[str, ...]:
@@ -152,7 +158,9 @@ def check_blobs(conn: sqlite3.Connection, root: Path) -> tuple[int, list[BlobPro
     """Read every committed row's blob and hash it: (how many, missing, corrupt)."""
     rows: Iterable = conn.execute(
         "SELECT 'session ' || session_id || ' trial ' || trial || ' step ' || idx, blob, blob_sha256 FROM steps "
-        "UNION ALL SELECT 'target ' || id || ' (' || task || '/' || object || ')', blob, blob_sha256 FROM targets"
+        "UNION ALL SELECT 'target ' || id || ' (' || task || '/' || object || ')', blob, blob_sha256 FROM targets "
+        "UNION ALL SELECT 'session ' || session_id || ' trial ' || trial || ' final observation', blob, blob_sha256 "
+        "FROM trial_finals"
     ).fetchall()
     missing, corrupt, n = [], [], 0
     for owner, rel, digest in rows:
@@ -185,12 +193,14 @@ def open_trials(conn: sqlite3.Connection, root: Path) -> list[OpenTrial]:
 
 
 def in_flight(trials: Iterable[OpenTrial]) -> tuple[set[str], set[tuple[str, int]]]:
-    """What a live writer may be writing right now: the blob of each live trial's next step, and
-    (session folder, pid) of its temporary files. The check does not call these debris."""
+    """What a live writer may be writing right now: the blob of each live trial's next step and its final
+    observation (the trial ending), and (session folder, pid) of its temporary files. The check does not
+    call these debris."""
     blobs, temps = set(), set()
     for t in trials:
         if t.writer == LIVE:
             blobs.add(f"blobs/{t.session_id}/t{t.trial:04d}-s{t.steps:04d}.npz")
+            blobs.add(final_blob_rel(t.session_id, t.trial))
             if t.holder is not None and t.holder.pid is not None:
                 temps.add((f"blobs/{t.session_id}", int(t.holder.pid)))
     return blobs, temps

@@ -12,6 +12,7 @@ Layout (LeRobot v3.0; one data file unless it would pass ``max_file_mb``)::
     meta/tasks.parquet                          task string (the pandas index) -> task_index
     meta/episodes/chunk-000/file-000.parquet    one row per episode: length, data file, frame range
     data/chunk-000/file-000.parquet             one row per frame
+    deformpam/final_observations.parquet        each episode's final cloud (after its last step), not a frame
     README.md                                   what every feature means
 
 pyarrow is imported inside the functions that write or read parquet, so importing this module (and
@@ -43,7 +44,7 @@ from sessions.store import SessionStore
 
 CODEBASE_VERSION = "v3.0"
 FORMAT = "deformpam-lerobot-export"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: + deformpam/final_observations.parquet and the episodes' deformpam/final_n_points
 DEFAULT_N_POINTS = ModelConfig.n_points  # the policy's fixed input size (3000)
 DEFAULT_N_CANDIDATES = 8  # the paper's N: candidates are padded to at least this many
 DEFAULT_N_AUXILIARY = 9  # the paper's K: auxiliary actions are padded to at least this many
@@ -54,8 +55,17 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
+FINALS_PATH = "deformpam/final_observations.parquet"  # outside meta/ and data/: LeRobot never reads it
 DECISION_KINDS = tuple(k.value for k in DecisionKind)  # decision.kind's codes, in this order
 
+FINAL_OBSERVATIONS = (
+    "A frame is a state before a step, so the state after an episode's last step is no frame. Where the "
+    "trial recorded it (the cell observed once more when the trial ended after a step that ran the robot; "
+    "session schema 3), it is in " + FINALS_PATH + ": one row per such episode, episode_index, "
+    "observation.point_cloud (the same fixed-count resample as the frames' (P, 6), seeded by session, trial "
+    "and 'final') and observation.n_points. The episodes' deformpam/final_n_points is its recorded point "
+    "count, 0 where the episode has none. LeRobot does not read this file; it is not in stats.json."
+)
 NO_VIDEO = (
     "No video is exported. The colour frame is optional per step (sessions usually keep only the segmented "
     "cloud), the steps of a trial are primitives several seconds apart (a 'video' of a few stills per "
@@ -210,7 +220,7 @@ def _features(p: int, n: int, k: int) -> list[_Feature]:
 
 # --- frames ---------------------------------------------------------------------------------------
 
-def _frame_seed(session_id: str, trial: int, index: int) -> int:
+def _frame_seed(session_id: str, trial: int, index: int | str) -> int:
     return int.from_bytes(hashlib.sha256(f"{session_id}:{trial}:{index}".encode()).digest()[:8], "little")
 
 
@@ -504,6 +514,7 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
     with atomic_folder(out, replace=shutil.rmtree) as tmp:
         moments = {f.name: _Moments() for f in feats if f.stats is not None}
         ep_rows: list[dict] = []
+        finals: list[tuple[int, np.ndarray, int]] = []  # (episode, (P, 6) cloud, recorded points)
         chunk = file = 0
         buffer: list[dict[str, np.ndarray]] = []
         index = 0
@@ -536,6 +547,12 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
                            "task_index": np.int64(task_strings.index(ep.task))})
                 buffer.append(fr)
                 index += 1
+            final = store.load_final(ep.trial)
+            if final is not None:
+                cloud = final.cloud
+                finals.append((ep_index, point_cloud_frame(cloud.points, cloud.colors, cfg.n_points,
+                                                           _frame_seed(ep.info.id, ep.trial.index, "final")),
+                               len(cloud)))
             ep_rows.append({"episode_index": ep_index, "tasks": [ep.task], "length": len(steps),
                             "data/chunk_index": chunk, "data/file_index": file,
                             "dataset_from_index": start, "dataset_to_index": index,
@@ -543,8 +560,10 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
                             "deformpam/session_id": ep.info.id, "deformpam/trial": ep.trial.index,
                             "deformpam/seed": ep.trial.seed,
                             "deformpam/outcome": None if ep.trial.outcome is None else ep.trial.outcome.value,
-                            "deformpam/task": ep.info.task})
+                            "deformpam/task": ep.info.task,
+                            "deformpam/final_n_points": finals[-1][2] if final is not None else 0})
         flush()
+        _write_finals(pa, pq, tmp / FINALS_PATH, finals, cfg.n_points)
 
         _write_parquet(pa, pq, tmp / EPISODES_PATH.format(chunk_index=0, file_index=0), _episodes_columns(pa, ep_rows))
         cols, meta = _tasks_table(pa, task_strings)
@@ -556,6 +575,17 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
         (tmp / "README.md").write_text(_readme(info, feats), encoding="utf-8")
     return LeRobotExportReport(out, tuple(dict.fromkeys(e.info.id for e in episodes)), len(episodes), index,
                                tuple(task_strings), n_files, cfg.n_points, n, k, tuple(skipped))
+
+
+def _write_finals(pa, pq, path: Path, finals: list[tuple[int, np.ndarray, int]], p: int) -> None:
+    """deformpam/final_observations.parquet: one row per episode with a final cloud (written even when empty)."""
+    cloud = _Feature("observation.point_cloud", "float32", (p, 6), None, "")
+    points = np.stack([f[1] for f in finals]) if finals else np.zeros((0, p, 6), np.float32)
+    _write_parquet(pa, pq, path, {
+        "episode_index": pa.array([f[0] for f in finals], pa.int64()),
+        "observation.point_cloud": _column(pa, cloud, points),
+        "observation.n_points": pa.array([f[2] for f in finals], pa.int64()),
+    })
 
 
 def _iter_steps(store: SessionStore, ep: _Episode) -> Iterable[StoredStep]:
@@ -602,6 +632,7 @@ def _info(feats: list[_Feature], cfg: LeRobotExportConfig, n_episodes: int, n_fr
             "format": FORMAT, "format_version": FORMAT_VERSION, "exported": time.time(),
             "exported_by": str(code_version()),
             "video": NO_VIDEO,
+            "final_observations": FINAL_OBSERVATIONS, "final_observations_path": FINALS_PATH,
             "n_points": cfg.n_points, "n_candidates": n, "n_auxiliary": k,
             "padding": ("Sets that vary per step are padded to a fixed size: candidates.* to n_candidates, "
                         "annotation.auxiliary to n_auxiliary (zeros, with a mask: *_mask False), "
@@ -638,13 +669,15 @@ def _readme(info: dict, feats: list[_Feature]) -> str:
         "- `meta/episodes/chunk-000/file-000.parquet`: one row per episode: `episode_index`, `tasks`, `length`, "
         "`data/chunk_index`, `data/file_index`, `dataset_from_index`, `dataset_to_index` (frame range, end "
         "exclusive), and `deformpam/session_id`, `deformpam/trial`, `deformpam/seed`, `deformpam/outcome`, "
-        "`deformpam/task`.",
-        f"- `{info['data_path']}`: one row per frame.", "",
+        "`deformpam/task`, `deformpam/final_n_points`.",
+        f"- `{info['data_path']}`: one row per frame.",
+        f"- `{d['final_observations_path']}`: each episode's final cloud, after its last step (below).", "",
         "## Features", "",
         "| feature | dtype | shape | meaning |", "| --- | --- | --- | --- |",
     ]
     lines += [f"| `{f.name}` | {f.dtype} | {tuple(f.shape)} | {f.description} |" for f in feats]
     lines += ["", "## Padding", "", d["padding"], "", "## Statistics", "", d["stats"], "", "## Video", "", d["video"], "",
+              "## Final observations", "", d["final_observations"], "",
               "## Reading it with pyarrow", "", "```python", "import pyarrow.parquet as pq",
               "t = pq.read_table('data/chunk-000/file-000.parquet')",
               "import numpy as np",

@@ -21,11 +21,11 @@ from hardware.files import atomic_folder
 from hardware.version import code_version
 from sessions import codec
 from sessions.errors import DuplicateError, ExportFormatError, InvalidRecordError, UnknownSessionError
-from sessions.records import AnnotationKind, StepKey, StepRecord, StoredStep
+from sessions.records import AnnotationKind, Observation, StepKey, StepRecord, StoredStep
 from sessions.store import SCHEMA_VERSION, SessionStore, check_session_id
 
 FORMAT = "deformpam-session-export"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 1: trials, steps, annotations, events; 2: + each trial's final observation (schema 3)
 MANIFEST = "manifest.jsonl"
 
 
@@ -39,6 +39,7 @@ class ExportReport:
     steps: int
     annotations: int
     events: int
+    finals: int = 0  # trials exported with their final observation
 
 
 @dataclass(frozen=True)
@@ -51,11 +52,12 @@ class ImportReport:
     steps_added: int
     annotations_added: int
     events_added: int
+    finals_added: int = 0
 
     @property
     def unchanged(self) -> bool:
         return not (self.created_session or self.trials_added or self.steps_added or self.annotations_added
-                    or self.events_added)
+                    or self.events_added or self.finals_added)
 
 
 def _session_json(info) -> dict:
@@ -102,11 +104,19 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
         lines: list[dict] = []
         annotations: list[dict] = []
         trials = store.trials(session_id)
-        n_steps = 0
+        n_steps = n_finals = 0
         for tr in trials:
+            final = None
+            if tr.final is not None:
+                name = f"states/t{tr.index:04d}-final.npz"
+                data = codec.npz_bytes(codec.observation_arrays(store.load_final(tr)))
+                (tmp / name).write_bytes(data)
+                n_finals += 1
+                final = {"file": name, "sha256": codec.sha256(data), "n_points": tr.final.n_points,
+                         "has_frame": tr.final.has_frame, "created": tr.final.created}
             lines.append({"type": "trial", "trial": tr.index, "seed": tr.seed, "started": tr.started,
                           "ended": tr.ended, "outcome": None if tr.outcome is None else tr.outcome.value,
-                          "initial_metrics": codec.metrics_to_json(tr.initial_metrics)})
+                          "initial_metrics": codec.metrics_to_json(tr.initial_metrics), "final": final})
             for st in store.steps(session_id, trial=tr.index, load_observation=True):
                 name = f"states/t{st.key.trial:04d}-s{st.key.index:04d}.npz"
                 data = codec.npz_bytes(_state_arrays(st))
@@ -130,12 +140,13 @@ def export_session(store: SessionStore, session_id: str, directory: str | os.Pat
                    "payload": e.payload} for e in store.events(session_id)]
         header = {"type": "header", "format": FORMAT, "format_version": FORMAT_VERSION, "schema_version": SCHEMA_VERSION,
                   "exported": time.time(), "exported_by": str(code_version()), "session": _session_json(info),
-                  "counts": {"trials": len(trials), "steps": n_steps, "annotations": len(annotations), "events": len(events)}}
+                  "counts": {"trials": len(trials), "steps": n_steps, "annotations": len(annotations), "events": len(events),
+                             "finals": n_finals}}
         with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
             for rec in [header, *lines, *annotations, *events]:
                 fh.write(codec.dumps(rec) + "\n")
         (tmp / "README.md").write_text(_README.format(session=info.id, task=info.task, steps=n_steps), encoding="utf-8")
-    return ExportReport(info.id, out, len(trials), n_steps, len(annotations), len(events))
+    return ExportReport(info.id, out, len(trials), n_steps, len(annotations), len(events), n_finals)
 
 
 # --- import ---------------------------------------------------------------------------------------
@@ -181,6 +192,21 @@ class _Plan:
     steps: dict[tuple[int, int], tuple[dict, StepRecord]]
     annotations: list[tuple[dict, object]]
     events: list[dict]
+    finals: dict[int, Observation]  # by trial
+
+
+def _read_state(folder: Path, name, digest, where: str) -> Observation:
+    """A state file's observation, checked against its sha256 and kept inside the export."""
+    file = folder / name
+    if not file.resolve().is_relative_to(folder.resolve()):
+        raise ExportFormatError(f"{where}: state file {name!r} lies outside the export")
+    try:
+        data = file.read_bytes()
+    except FileNotFoundError:
+        raise ExportFormatError(f"{where}: state file {name} is missing") from None
+    if codec.sha256(data) != digest:
+        raise ExportFormatError(f"{where}: state file {name} does not match its sha256 (damaged?)")
+    return codec.observation_from_arrays(codec.npz_load(data))
 
 
 def _decode(folder: Path, header: dict, records: list[dict]) -> _Plan:
@@ -189,25 +215,21 @@ def _decode(folder: Path, header: dict, records: list[dict]) -> _Plan:
     s = header["session"]
     params = codec.params_from_json(s["params"])
     PrimitiveKind(s["primitive"])
-    plan = _Plan([], {}, [], [])
+    plan = _Plan([], {}, [], [], {})
     for rec in records:
         where = f"{folder / MANIFEST} line {rec['_line']}"
         try:
             t = rec["type"]
             if t == "trial":
                 codec.metrics_from_json(rec["initial_metrics"])
+                final = rec.get("final")  # format 1 has none
+                if final is not None:
+                    if rec["ended"] is None:
+                        raise ExportFormatError(f"{where}: trial {rec['trial']} is open but has a final observation")
+                    plan.finals[rec["trial"]] = _read_state(folder, final["file"], final["sha256"], where)
                 plan.trials.append(rec)
             elif t == "step":
-                file = folder / rec["file"]
-                if not file.resolve().is_relative_to(folder.resolve()):
-                    raise ExportFormatError(f"{where}: state file {rec['file']!r} lies outside the export")
-                try:
-                    data = file.read_bytes()
-                except FileNotFoundError:
-                    raise ExportFormatError(f"{where}: state file {rec['file']} is missing") from None
-                if codec.sha256(data) != rec["sha256"]:
-                    raise ExportFormatError(f"{where}: state file {rec['file']} does not match its sha256 (damaged?)")
-                obs = codec.observation_from_arrays(codec.npz_load(data))
+                obs = _read_state(folder, rec["file"], rec["sha256"], where)
                 step = StepRecord(
                     trial=rec["trial"], index=rec["index"], observation=obs,
                     decision=codec.decision_from_json(rec["decision"], params),
@@ -239,6 +261,11 @@ def _decode(folder: Path, header: dict, records: list[dict]) -> _Plan:
 def _same_session(info, s: dict) -> list[str]:
     mine = _session_json(info)
     return [k for k in mine if json.dumps(mine[k], sort_keys=True) != json.dumps(s.get(k), sort_keys=True)]
+
+
+def _obs_sha256(obs: Observation) -> str:
+    """The sha256 the store records for an observation's blob (the npz writer is deterministic)."""
+    return codec.sha256(codec.npz_bytes(codec.observation_arrays(obs)))
 
 
 def _ann_json(kind: AnnotationKind, value) -> dict | None:
@@ -278,6 +305,10 @@ def import_session(store: SessionStore, directory: str | os.PathLike) -> ImportR
             raise DuplicateError(f"session {sid} trial {i} differs between the store and the export (seed/start)")
         if lt.ended is not None and tr["ended"] is not None and (lt.ended != tr["ended"] or lt.outcome.value != tr["outcome"]):
             raise DuplicateError(f"session {sid} trial {i} ended differently in the store and the export")
+        final = plan.finals.get(i)
+        if lt.final is not None and final is not None and _obs_sha256(final) != lt.final.blob_sha256:
+            raise DuplicateError(f"session {sid} trial {i}: its final observation differs between the store and "
+                                 "the export")
     new_steps: list[StepRecord] = []
     for (t, i), (rec, step) in sorted(plan.steps.items()):
         if t >= len(trials):
@@ -332,7 +363,7 @@ def import_session(store: SessionStore, directory: str | os.PathLike) -> ImportR
             code_version=s["code_version"], notes=s["notes"], session_id=sid, created=s["created"],
             primitive=s["primitive"], params=codec.params_from_json(s["params"]),
         )
-    trials_added = 0
+    trials_added = finals_added = 0
     for tr in trials:
         i = tr["trial"]
         if i not in local_trials:
@@ -342,8 +373,13 @@ def import_session(store: SessionStore, directory: str | os.PathLike) -> ImportR
         for step in (st for st in new_steps if st.trial == i):
             store.record_step(sid, step)
         lt = local_trials.get(i)
+        final = plan.finals.get(i)
         if tr["ended"] is not None and (lt is None or lt.ended is None):
-            store.end_trial(sid, i, tr["outcome"], ended=tr["ended"])
+            store.end_trial(sid, i, tr["outcome"], ended=tr["ended"], final=final)
+            finals_added += final is not None
+        elif final is not None and lt.final is None:  # ended in the store without it (an older export)
+            store.record_final(sid, i, final, created=tr["final"]["created"])
+            finals_added += 1
     for key, kind, rec, value in new_anns:
         rev = store.annotate(key, kind, value, author=rec["author"], created=rec["created"])
         if rev.revision != rec["revision"]:
@@ -356,7 +392,7 @@ def import_session(store: SessionStore, directory: str | os.PathLike) -> ImportR
             store.log_event(sid, ev["kind"], ev["payload"], trial=ev["trial"], step=ev["step"], time=ev["time"])
             have.add(k)
             events_added += 1
-    report = ImportReport(sid, created, trials_added, len(new_steps), len(new_anns), events_added)
+    report = ImportReport(sid, created, trials_added, len(new_steps), len(new_anns), events_added, finals_added)
     if not report.unchanged:
         store.log_event(sid, "imported", {"from": str(folder), "steps": len(new_steps), "annotations": len(new_anns)})
     return report
@@ -376,7 +412,10 @@ store with `deformpam sessions import DIR`, or read it directly with numpy and a
     file), policy (checkpoint identities by role), code_version, created, notes) and `counts`.
   - `trial`: `trial` (index from 0), `seed`, `started`, `ended` (Unix seconds or null), `outcome`
     (success, max_steps, cut_short, done, stopped, failed, interrupted, rerecorded, discarded or null;
-    rerecorded and discarded trials are kept but were not meant as data), `initial_metrics`.
+    rerecorded and discarded trials are kept but were not meant as data), `initial_metrics`, `final`
+    (the trial's final observation: {{file, sha256, n_points, has_frame, created}}, or null when none was
+    recorded: the cell observed once more when the trial ended after a step that ran the robot, since each
+    step's state is the one *before* it).
   - `step`: `trial`, `index` (from 0 within the trial), `file` (its npz, relative to this folder),
     `sha256` (of that file), `n_points`, `has_frame`, `created`, `candidates` ({{primitive, points:
     N x 2 x 3}}), `rewards` (N numbers or null) and `scorer` (who computed them), `decision` ({{kind:
@@ -388,6 +427,8 @@ store with `deformpam sessions import DIR`, or read it directly with numpy and a
   - `annotation`: every revision of every annotation (`kind` stage1 or ranking, `revision` from 1,
     `created`, `author`, `value`; a null value retracts the annotation). Revisions are never overwritten.
   - `event`: the session's event log (`time`, `kind`, `trial`, `step`, `payload`).
+- `states/tTTTT-final.npz`: a trial's final observation (`points`, `colors`, and the `frame_*` arrays
+  when the frame was kept), for the trials whose `final` is not null.
 - `states/tTTTT-sSSSS.npz`: one per step, arrays under these names:
   - `points` float32 (P, 3): the object's point cloud, metres, world frame (origin at the table-top
     centre, z up); `colors` uint8 (P, 3) when recorded.

@@ -158,9 +158,27 @@ class SessionInfo:
     notes: str = ""
 
 
+@dataclass(frozen=True)
+class FinalInfo:
+    """Where a trial's final observation lives (schema version 3): the cell observed once more when the
+    trial ended after a step that ran the robot, since each step's blob holds the state *before* it.
+
+    blob: the .npz path relative to the store's root (``blobs/<session>/tTTTT-final.npz``), checked
+    against ``blob_sha256`` on read; n_points: the cloud's size; has_frame: the RGB-D frame is kept too;
+    created: Unix seconds (the trial's end)."""
+
+    blob: str
+    blob_sha256: str
+    n_points: int
+    has_frame: bool
+    created: float
+
+
 @dataclass(frozen=True, eq=False)
 class TrialInfo:
-    """One attempt at the task from an initial state. initial_metrics: the state before step 0."""
+    """One attempt at the task from an initial state. initial_metrics: the state before step 0.
+    final: where the observation after its last step is (``SessionStore.load_final`` reads it); None while
+    the trial is open, when no step ran the robot, or for trials ended before schema version 3."""
 
     session_id: str
     index: int
@@ -169,6 +187,7 @@ class TrialInfo:
     ended: float | None = None
     outcome: TrialOutcome | None = None
     initial_metrics: Metrics | None = None
+    final: FinalInfo | None = None
 
     @property
     def is_open(self) -> bool:

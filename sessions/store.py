@@ -4,6 +4,7 @@ Layout under the root (default ``./data/sessions``, or ``$DEFORMPAM_SESSIONS``):
 
     sessions.db                         SQLite, WAL, foreign keys on: every record but the observations
     blobs/<session>/tTTTT-sSSSS.npz     one observation per step (cloud, optionally the RGB-D frame)
+    blobs/<session>/tTTTT-final.npz     a trial's final observation (after its last step; schema 3)
     targets/<task>/<object>/<stamp>.npz one captured target cloud per row of the ``targets`` table
     locks/<session>.lock                held (flock) by the session's writer while it records
 
@@ -50,11 +51,20 @@ from sessions.errors import (
     StoreReadOnlyError,
     UnknownSessionError,
 )
-from sessions.integrity import IntegrityReport, Interruption, RepairReport, full_check, list_files, referenced
+from sessions.integrity import (
+    IntegrityReport,
+    Interruption,
+    RepairReport,
+    final_blob_rel,
+    full_check,
+    list_files,
+    referenced,
+)
 from sessions.records import (
     AnnotationKind,
     AnnotationRevision,
     Event,
+    FinalInfo,
     Observation,
     ResumePoint,
     SessionInfo,
@@ -71,7 +81,7 @@ from sessions.records import (
     is_metrics,
 )
 
-SCHEMA_VERSION = 2  # 1: sessions, trials, steps, annotations, events; 2: + targets
+SCHEMA_VERSION = 3  # 1: sessions, trials, steps, annotations, events; 2: + targets; 3: + trial_finals
 DB_NAME = "sessions.db"
 ENV_VAR = "DEFORMPAM_SESSIONS"
 DEFAULT_ROOT = Path("data/sessions")
@@ -155,7 +165,28 @@ CREATE TABLE targets (
 );
 CREATE INDEX targets_by_object ON targets(task, object, id);
 """
-_TABLES = {"meta", "sessions", "trials", "steps", "annotations", "events", "targets"}
+# Version 3: a trial's final observation (the cell observed once more as the trial ended), one blob per trial.
+# A table of its own, not columns of ``trials``: the upgrade only adds, and a trial without one has no row.
+_SCHEMA_V3 = """
+CREATE TABLE trial_finals (
+    session_id TEXT NOT NULL,
+    trial INTEGER NOT NULL,
+    created REAL NOT NULL,
+    blob TEXT NOT NULL UNIQUE,
+    blob_sha256 TEXT NOT NULL,
+    n_points INTEGER NOT NULL CHECK (n_points > 0),
+    has_frame INTEGER NOT NULL,
+    PRIMARY KEY (session_id, trial),
+    FOREIGN KEY (session_id, trial) REFERENCES trials(session_id, idx)
+);
+"""
+_TABLES = {"meta", "sessions", "trials", "steps", "annotations", "events", "targets", "trial_finals"}
+# A trial's row with its final observation's (NULLs without one); the first six columns are the trial's.
+_TRIAL_SELECT = (
+    "SELECT t.idx, t.seed, t.started, t.ended, t.outcome, t.initial_metrics_json, "
+    "f.blob, f.blob_sha256, f.n_points, f.has_frame, f.created FROM trials t "
+    "LEFT JOIN trial_finals f ON f.session_id = t.session_id AND f.trial = t.idx"
+)
 
 
 def default_root(explicit: str | os.PathLike | None = None) -> Path:
@@ -206,7 +237,10 @@ class SessionStore(Protocol):
     def start_trial(self, session_id: str, *, seed: int | None = None, initial_metrics=None,
                     started: float | None = None) -> TrialInfo: ...
     def end_trial(self, session_id: str, trial: int, outcome: TrialOutcome | str,
-                  ended: float | None = None) -> TrialInfo: ...
+                  ended: float | None = None, final: Observation | None = None) -> TrialInfo: ...
+    def record_final(self, session_id: str, trial: int, final: Observation,
+                     created: float | None = None) -> TrialInfo: ...
+    def load_final(self, trial: TrialInfo) -> Observation | None: ...
     def trials(self, session_id: str) -> list[TrialInfo]: ...
     def record_step(self, session_id: str, step: StepRecord) -> StepKey: ...
     def resume(self, session_id: str) -> ResumePoint: ...
@@ -356,12 +390,22 @@ class SQLiteSessionStore:
         if version < 1:
             conn.close()
             raise SchemaVersionError(f"{self.db_path} has unknown session schema version {version}")
-        if version < SCHEMA_VERSION and self.read_only:
+        if version == 2 and self.read_only and "trial_finals" not in tables:
+            # Version 3 only adds the trials' final observations: a reader sees a version-2 store as one
+            # without any, through an empty table in the connection's own temporary (in-memory) database.
+            # Nothing is written; the first writable open upgrades the file.
+            try:
+                conn.execute(_SCHEMA_V3.replace("CREATE TABLE", "CREATE TEMP TABLE"))
+            except sqlite3.DatabaseError as exc:
+                conn.close()
+                raise self._corrupt(str(exc)) from None
+            tables = tables | {"trial_finals"}
+        elif version < SCHEMA_VERSION and self.read_only:
             conn.close()
             raise SchemaVersionError(f"{self.db_path} uses session schema version {version}; reading it needs the "
                                      f"upgrade to {SCHEMA_VERSION}, which writes: open it once where it is writable "
                                      "(any recording command upgrades it)")
-        if version < SCHEMA_VERSION:
+        if version < SCHEMA_VERSION and not self.read_only:
             try:
                 tables = self._migrate(conn)
             except BaseException:
@@ -381,7 +425,7 @@ class SQLiteSessionStore:
             if tables:
                 conn.execute("ROLLBACK")
                 return tables
-            for stmt in (_SCHEMA + _SCHEMA_V2).split(";"):
+            for stmt in (_SCHEMA + _SCHEMA_V2 + _SCHEMA_V3).split(";"):
                 if stmt.strip():
                     conn.execute(stmt)
             conn.executemany(
@@ -402,10 +446,11 @@ class SQLiteSessionStore:
         conn.execute("BEGIN IMMEDIATE")
         try:
             version = int(conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
-            if version < 2:
-                for stmt in _SCHEMA_V2.split(";"):
-                    if stmt.strip():
-                        conn.execute(stmt)
+            for since, schema in ((2, _SCHEMA_V2), (3, _SCHEMA_V3)):
+                if version < since:
+                    for stmt in schema.split(";"):
+                        if stmt.strip():
+                            conn.execute(stmt)
             conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
             conn.execute("COMMIT")
         except BaseException:
@@ -592,18 +637,16 @@ class SQLiteSessionStore:
     # --- trials -------------------------------------------------------------------------------
 
     def _trial_from_row(self, sid: str, row: tuple) -> TrialInfo:
-        idx, seed, started, ended, outcome, m = row
+        idx, seed, started, ended, outcome, m, blob, digest, n_points, has_frame, created = row
         try:
+            final = None if blob is None else FinalInfo(blob, digest, int(n_points), bool(has_frame), float(created))
             return TrialInfo(sid, int(idx), seed, float(started), ended, TrialOutcome(outcome) if outcome else None,
-                             codec.metrics_from_json(json.loads(m)) if m else None)
+                             codec.metrics_from_json(json.loads(m)) if m else None, final)
         except (ValueError, TypeError, KeyError) as exc:
             raise CorruptRecordError(f"session {sid} trial {idx}: its record does not decode ({exc})") from None
 
     def _trial_row(self, c, sid: str, trial: int):
-        return c.execute(
-            "SELECT idx, seed, started, ended, outcome, initial_metrics_json FROM trials WHERE session_id = ? AND idx = ?",
-            (sid, trial),
-        ).fetchone()
+        return c.execute(f"{_TRIAL_SELECT} WHERE t.session_id = ? AND t.idx = ?", (sid, trial)).fetchone()
 
     def start_trial(self, session_id, *, seed=None, initial_metrics=None, started=None) -> TrialInfo:
         """Open the next trial; the previous one must be ended first."""
@@ -628,13 +671,18 @@ class SQLiteSessionStore:
             self._event(c, session_id, started, "trial_started", {"seed": seed}, trial=idx)
         return TrialInfo(session_id, idx, seed, started, initial_metrics=initial_metrics)
 
-    def end_trial(self, session_id, trial, outcome, ended=None) -> TrialInfo:
+    def end_trial(self, session_id, trial, outcome, ended=None, final=None) -> TrialInfo:
+        """End an open trial with its outcome. ``final``: the observation of the cell after the trial's last
+        step (an ``Observation``), stored as the trial's final observation blob: written (temporary name,
+        fsync, rename) inside the transaction that ends the trial, so the end and its final commit together
+        and a crash leaves at most an unreferenced file (removed when the trial is recovered)."""
         try:
             outcome = TrialOutcome(outcome)
         except ValueError:
             raise InvalidRecordError(f"outcome must be one of {[o.value for o in TrialOutcome]}, got {outcome!r}") from None
         ended = time.time() if ended is None else float(ended)
         self.get_session(session_id)
+        data = None if final is None else self._final_bytes(final)
         self._claim(session_id)
         with self._tx() as c:
             row = self._trial_row(c, session_id, trial)
@@ -642,6 +690,8 @@ class SQLiteSessionStore:
                 raise UnknownSessionError(f"session {session_id!r} has no trial {trial}")
             if row[3] is not None:
                 raise DuplicateError(f"trial {trial} of session {session_id} already ended ({row[4]})")
+            if final is not None:
+                self._write_final(c, session_id, trial, final, data, ended)
             c.execute("UPDATE trials SET ended = ?, outcome = ? WHERE session_id = ? AND idx = ?",
                       (ended, outcome.value, session_id, trial))
             self._event(c, session_id, ended, "trial_ended", {"outcome": outcome.value}, trial=trial)
@@ -649,12 +699,57 @@ class SQLiteSessionStore:
         self._release(session_id)  # no open trial left to protect; the next start_trial claims again
         return self._trial_from_row(session_id, row)
 
+    def record_final(self, session_id, trial, final, created=None) -> TrialInfo:
+        """Add the final observation of an ended trial that has none (an import of a trial whose end is
+        already in the store); a trial still open takes it from ``end_trial``, and one that has a final
+        keeps it (``DuplicateError``)."""
+        info = self.get_session(session_id)
+        data = self._final_bytes(final)
+        with self._tx() as c:
+            row = self._trial_row(c, session_id, trial)
+            if row is None:
+                raise UnknownSessionError(f"session {session_id!r} has no trial {trial}")
+            if row[3] is None:
+                raise InvalidRecordError(f"trial {trial} of session {session_id} is open: its final observation "
+                                         "is recorded when it ends (end_trial(..., final=...))")
+            if row[6] is not None:
+                raise DuplicateError(f"trial {trial} of session {session_id} already has a final observation")
+            self._write_final(c, info.id, trial, final, data, float(row[3]) if created is None else float(created))
+            row = self._trial_row(c, session_id, trial)
+        return self._trial_from_row(session_id, row)
+
+    @staticmethod
+    def _final_bytes(final) -> bytes:
+        if not isinstance(final, Observation):
+            raise InvalidRecordError(f"a trial's final observation is an Observation, got {type(final).__name__}")
+        return codec.npz_bytes(codec.observation_arrays(final))
+
+    def _write_final(self, c, sid: str, trial: int, final: Observation, data: bytes, created: float) -> None:
+        """Inside the caller's transaction: the blob written durably, then its row (committed with the caller's)."""
+        rel = self._final_rel(sid, trial)
+        path = self.root / rel
+        ensure_dir(path.parent)
+        atomic_write(path, data)
+        c.execute("INSERT INTO trial_finals (session_id, trial, created, blob, blob_sha256, n_points, has_frame) "
+                  "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                  (sid, trial, created, rel, codec.sha256(data), len(final.cloud), int(final.frame is not None)))
+
+    def load_final(self, trial: TrialInfo) -> Observation | None:
+        """A trial's final observation (None when it has none); a missing or damaged blob raises an error
+        naming the trial."""
+        if trial.final is None:
+            return None
+        where = f"session {trial.session_id} trial {trial.index} final observation"
+        path = self.root / trial.final.blob
+        arrays = read_blob(path, trial.final.blob_sha256, where)
+        try:
+            return codec.observation_from_arrays(arrays)
+        except (ValueError, KeyError) as exc:
+            raise CorruptBlobError(f"{where}: blob holds invalid arrays ({exc}): {path}", where, path) from None
+
     def trials(self, session_id) -> list[TrialInfo]:
         self.get_session(session_id)
-        rows = self._query(
-            "SELECT idx, seed, started, ended, outcome, initial_metrics_json FROM trials WHERE session_id = ? ORDER BY idx",
-            (session_id,),
-        )
+        rows = self._query(f"{_TRIAL_SELECT} WHERE t.session_id = ? ORDER BY t.idx", (session_id,))
         return [self._trial_from_row(session_id, r) for r in rows]
 
     # --- steps --------------------------------------------------------------------------------
@@ -665,6 +760,10 @@ class SQLiteSessionStore:
     @staticmethod
     def _blob_rel(sid: str, trial: int, index: int) -> str:
         return f"blobs/{sid}/t{trial:04d}-s{index:04d}.npz"
+
+    @staticmethod
+    def _final_rel(sid: str, trial: int) -> str:
+        return final_blob_rel(sid, trial)
 
     def _check_primitive(self, info: SessionInfo, prim: PrimitiveKind | None, what: str) -> None:
         if prim is not None and prim is not info.primitive:
@@ -880,8 +979,9 @@ class SQLiteSessionStore:
         return tuple(out)
 
     def _interrupt(self, sid: str, trial: int, writer) -> Interruption | None:
-        """End a dead writer's trial as ``interrupted`` (with events), removing its temporary files and
-        the blob of the step it did not commit, once this transaction has shown no row refers to them."""
+        """End a dead writer's trial as ``interrupted`` (with events), removing its temporary files, the
+        blob of the step it did not commit and the final observation of an end it did not commit, once this
+        transaction has shown no row refers to them."""
         t = _now()
         removed: list[str] = []
         with self._tx() as c:
@@ -891,12 +991,13 @@ class SQLiteSessionStore:
             n = c.execute("SELECT COUNT(*) FROM steps WHERE session_id = ? AND trial = ?", (sid, trial)).fetchone()[0]
             folder = self._blob_dir(sid)
             candidates = [p for p in folder.iterdir() if is_temp_name(p.name)] if folder.is_dir() else []
-            candidates.append(self.root / self._blob_rel(sid, trial, n))
+            candidates += [self.root / self._blob_rel(sid, trial, n), self.root / self._final_rel(sid, trial)]
             for p in candidates:
                 rel = p.relative_to(self.root).as_posix()
                 try:
-                    if c.execute("SELECT 1 FROM steps WHERE session_id = ? AND blob = ?", (sid, rel)).fetchone() or (
-                            is_temp_name(p.name) and not stale_temp(p)):
+                    if c.execute("SELECT 1 FROM steps WHERE session_id = ? AND blob = ? UNION ALL "
+                                 "SELECT 1 FROM trial_finals WHERE session_id = ? AND blob = ?",
+                                 (sid, rel, sid, rel)).fetchone() or (is_temp_name(p.name) and not stale_temp(p)):
                         continue
                     p.unlink()
                 except FileNotFoundError:

@@ -37,7 +37,8 @@ class Coverage:
 
 @dataclass(frozen=True)
 class TrialSummary:
-    """One trial: steps, outcome, metrics before the first and after the last step (dicts or None)."""
+    """One trial: steps, outcome, metrics before the first and after the last step (dicts or None), and the
+    point count of its final observation (None: none recorded)."""
 
     index: int
     seed: int | None
@@ -45,10 +46,12 @@ class TrialSummary:
     outcome: str | None
     initial: dict | None
     final: dict | None
+    final_points: int | None = None
 
     def to_json(self) -> dict:
         return {"trial": self.index, "seed": self.seed, "steps": self.steps, "outcome": self.outcome,
-                "initial_metrics": self.initial, "final_metrics": self.final}
+                "initial_metrics": self.initial, "final_metrics": self.final,
+                "final_observation_points": self.final_points}
 
 
 @dataclass(frozen=True)
@@ -89,7 +92,8 @@ def summarize(store: SessionStore, session_id: str, check_blobs: bool = False) -
         recs = per_trial.get(tr.index, [])
         final = next((r.metrics_after for r in reversed(recs) if r.metrics_after is not None), None)
         trials.append(TrialSummary(tr.index, tr.seed, len(recs), None if tr.outcome is None else tr.outcome.value,
-                                   metrics_to_json(tr.initial_metrics), metrics_to_json(final)))
+                                   metrics_to_json(tr.initial_metrics), metrics_to_json(final),
+                                   None if tr.final is None else tr.final.n_points))
     return SessionSummary(info, sum(decisions.values()), dict(decisions), cov, tuple(trials), tuple(problems))
 
 

@@ -144,7 +144,7 @@ def test_a_damaged_export_is_refused_with_its_line(store, recorded, tmp_path):
 
 @pytest.mark.parametrize("mutate, match", [
     (lambda lines: lines.insert(1, "{not json"), "line 2 is not JSON"),
-    (lambda lines: lines.__setitem__(0, lines[0].replace('"format_version":1', '"format_version":7')), "format version 7"),
+    (lambda lines: lines.__setitem__(0, lines[0].replace('"format_version":2', '"format_version":7')), "format version 7"),
     (lambda lines: lines.pop(0), "does not start with a header"),
     (lambda lines: lines.append('{"type": "step", "trial": 0}'), "malformed step record"),
 ])

@@ -202,7 +202,7 @@ def test_a_missing_store_is_not_created_for_reading(tmp_path):
 def test_the_database_uses_wal_and_foreign_keys(store):
     assert store._query_one("PRAGMA journal_mode")[0] == "wal"
     assert store._query_one("PRAGMA foreign_keys")[0] == 1
-    assert store.schema_version == SCHEMA_VERSION == 2
+    assert store.schema_version == SCHEMA_VERSION == 3
 
 
 # --- bad files ----------------------------------------------------------------------------------
@@ -241,7 +241,7 @@ def test_a_store_from_a_newer_schema_is_refused(tmp_path):
     conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
-    with pytest.raises(SchemaVersionError, match="schema version 99; this deformpam .* reads up to version 2. Upgrade"):
+    with pytest.raises(SchemaVersionError, match="schema version 99; this deformpam .* reads up to version 3. Upgrade"):
         SQLiteSessionStore(tmp_path)
 
 

@@ -109,13 +109,14 @@ def test_a_version_1_store_is_upgraded_in_place_and_keeps_its_sessions(tmp_path)
     root = tmp_path / "old"
     with SQLiteSessionStore(root) as s:
         sid = s.create_session("rope", "guided", "alice").id
-    conn = sqlite3.connect(root / "sessions.db")  # what version 1 wrote: no targets table
+    conn = sqlite3.connect(root / "sessions.db")  # what version 1 wrote: no targets table (nor trial_finals)
     conn.execute("DROP TABLE targets")
+    conn.execute("DROP TABLE trial_finals")
     conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
     with SQLiteSessionStore(root) as s:
-        assert s.schema_version == SCHEMA_VERSION == 2
+        assert s.schema_version == SCHEMA_VERSION == 3
         assert [i.id for i in s.list_sessions()] == [sid]
         s.save_target("rope", "rope", cloud(8), session_id=sid)
         assert s.latest_target("rope", "rope").n_points == 300
