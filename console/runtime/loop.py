@@ -160,6 +160,11 @@ class CellLoop:
     their run on it, since going on after an emergency stop is a person's decision.
     reset_cell: the reset phase between trials: re-draws the cell's seeded initial state and returns
     its metrics (the simulated cell); None where a person resets the object (a real cell).
+
+    A trial that ends after a step ran the robot gets a final observation (``end_trial``): each step's
+    record holds the cloud before it, so the state after the last one would otherwise be lost. It is the
+    newest observation since the robot last moved when there is one (``metrics_fn``'s, or the next step's
+    on a trial that the operator then ends), else one more capture.
     """
 
     task: TaskSpec
@@ -182,6 +187,8 @@ class CellLoop:
     step_index: int = 0
     history: list[StepOutcome] = field(default_factory=list)
     halted: str | None = None
+    moved: bool = False  # a step of the open trial ran the robot: its end needs a final observation
+    latest: Observed | None = None  # the newest observation since the robot last moved (None: none yet)
 
     @property
     def proposes(self) -> bool:
@@ -192,6 +199,7 @@ class CellLoop:
     def start_trial(self, seed: int | None = None, initial_metrics: Metrics | None = None) -> int:
         info = self.store.start_trial(self.session_id, seed=seed, initial_metrics=initial_metrics)
         self.trial, self.trial_seed, self.step_index, self.history = info.index, seed, 0, []
+        self.moved, self.latest = False, None
         return info.index
 
     def next_trial_seed(self) -> int:
@@ -204,8 +212,29 @@ class CellLoop:
         return self.start_trial(seed=seed, initial_metrics=metrics)
 
     def end_trial(self, outcome: TrialOutcome | str) -> None:
-        if self.trial is not None:
-            self.store.end_trial(self.session_id, self.trial, outcome)
+        """End the open trial with ``outcome``, stored with its final observation when a step ran the robot
+        (``final_observation``): one capture at most, none when the newest observation is still current."""
+        if self.trial is None:
+            return
+        final = self.final_observation()
+        self.store.end_trial(self.session_id, self.trial, outcome, final=final)
+        self.moved, self.latest = False, None
+
+    def final_observation(self) -> Observation | None:
+        """The cell after the open trial's last step: None when no step of it ran the robot (its last
+        step's record already holds the state); the newest observation since the robot moved, else a new
+        one. A capture or segmentation failure is logged as a ``final_observation_failed`` event and the
+        trial ends without one: ending it must not depend on the camera."""
+        if not self.moved:
+            return None
+        try:
+            observed = self.latest if self.latest is not None else self.observe()
+            return Observation(observed.cloud, observed.frame if self.record_frames else None)
+        except Exception as exc:
+            log.warning("trial %s: no final observation: %s", self.trial, exc)
+            self.store.log_event(self.session_id, "final_observation_failed",
+                                 {"error": f"{type(exc).__name__}: {exc}"}, trial=self.trial)
+            return None
 
     # -- phases --------------------------------------------------------------------------------
     def observe(self) -> Observed:
@@ -215,7 +244,8 @@ class CellLoop:
         t1 = time.perf_counter()
         seg = self.segmenter.segment(frame)
         t2 = time.perf_counter()
-        return Observed(frame, seg.cloud, {"capture": t1 - t0, "segment": t2 - t1})
+        self.latest = Observed(frame, seg.cloud, {"capture": t1 - t0, "segment": t2 - t1})
+        return self.latest
 
     def propose(self, cloud: PointCloud, seed: int | None = None) -> Proposal:
         """N candidates from the method (or the proposer, scored when a scorer is set), with the order in
@@ -361,6 +391,7 @@ class CellLoop:
                                                 f"emergency stop engaged ({self.halted}): not executed")
                 else:
                     t1 = time.perf_counter()
+                    self.moved, self.latest = True, None  # whatever the result, the object may have moved
                     execution = self.execute(verdict, timeout_s=timeout_s)
                     timings["execute"] = time.perf_counter() - t1
                     metrics = self._metrics_after(execution)

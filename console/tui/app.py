@@ -1060,7 +1060,27 @@ class ConsoleApp(App):
         except Exception as exc:
             self.call_from_thread(self._work_failed, "step", exc)
             return
-        self.call_from_thread(self._after_step, observed, proposal, out)
+        ended = self._step_ends_trial(out)
+        if ended is not None:  # here, in the worker: the trial's final observation may need a capture
+            try:
+                self.loop.end_trial(ended)
+            except Exception as exc:
+                self.call_from_thread(self.log_line, f"trial {self.loop.trial} could not be ended as {ended}: "
+                                                     f"{type(exc).__name__}: {exc}; it stays open")
+                ended = None
+        self.call_from_thread(self._after_step, observed, proposal, out, ended)
+
+    def _step_ends_trial(self, out: StepOutcome) -> TrialOutcome | None:
+        """How a recorded step ends its trial: an emergency stop, the operator's done, success, the step limit."""
+        if out.stopped:
+            return TrialOutcome.STOPPED
+        if out.decision.kind.value == "done":
+            return TrialOutcome.DONE
+        if self.loop.is_success(out.metrics):
+            return TrialOutcome.SUCCESS
+        if self.loop.step_index >= self.loop.task.max_steps:
+            return TrialOutcome.MAX_STEPS
+        return None
 
     def _safe_to_run(self, proposal: Proposal, index: int | None, verdict: Verdict) -> None:
         """The worker's check passed: sketch the plan about to run (a candidate's; an override or a0 is
@@ -1078,7 +1098,9 @@ class ConsoleApp(App):
         if self.selected != index:
             self.select(index)
 
-    def _after_step(self, observed: Observed, proposal: Proposal, out: StepOutcome) -> None:
+    def _after_step(self, observed: Observed, proposal: Proposal, out: StepOutcome,
+                    ended: TrialOutcome | None = None) -> None:
+        """The recorded step on screen; ``ended``: the outcome the worker ended its trial with."""
         self.busy = None
         self.last = out
         self.timings = (out.index, dict(out.timings))
@@ -1100,21 +1122,12 @@ class ConsoleApp(App):
         if out.metrics is not None:
             self.log_line(f"  IoU {out.metrics.iou:.3f}  coverage {out.metrics.coverage:.3f}  "
                           f"EMD {out.metrics.emd * 100:.2f} cm")
-        ended = None
         if out.stopped:
-            ended = TrialOutcome.STOPPED
             self.log_line("EMERGENCY STOP: the step is recorded as stopped and the trial ended; clear the "
                           "E-STOP (e) before anything executes again, n starts the next trial")
-        elif kind == "done":
-            ended = TrialOutcome.DONE
-        elif self.loop.is_success(out.metrics):
-            ended = TrialOutcome.SUCCESS
-        elif self.loop.step_index >= self.loop.task.max_steps:
-            ended = TrialOutcome.MAX_STEPS
         if (out.execution is not None and not out.execution.ok and not out.stopped) or nothing_safe:
             self.auto_running = False
         if ended is not None:
-            self.loop.end_trial(ended)
             self.log_line(f"trial {self.loop.trial} ended: {ended}")
             self.ended = (self.loop.trial, str(ended))
             self.loop.trial = None

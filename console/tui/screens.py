@@ -258,9 +258,11 @@ class ReviewScreen(ModalScreen[None]):
 
     def trial_frames(self, trial: Sequence[StoredStep]) -> list[ViewerState]:
         """A recorded trial's states for the viewer's timeline: before each step (its cloud, candidates,
-        checks, ranking and what ran), then the final state. The store keeps the cloud before each step
-        only, so the final cloud is known when the last step moved nothing (done, skip, nothing safe) or
-        when the trial is the open one (the console's current observation)."""
+        checks, ranking and what ran), then the final state. Each step's blob holds the cloud before it; the
+        final cloud is the trial's recorded final observation (schema 3: taken when the trial ended after a
+        step that ran the robot), the console's current observation while the trial is the open one, or the
+        last step's cloud when that step moved nothing (done, skip, nothing safe). Otherwise (a trial ended
+        before final observations were recorded, or whose final capture failed) the final frame has no cloud."""
         if not trial:
             return []
         from hardware.tasks import get_task
@@ -278,18 +280,29 @@ class ReviewScreen(ModalScreen[None]):
             if st.record.metrics_after is not None:
                 history.append(st.record.metrics_after)
         last = trial[-1]
-        final = None if last.record.execution is not None else frames[-1].cloud
+        final, said = self._final_cloud(opened, last, frames[-1].cloud)
         live = self._live_cloud(info.id, last.key.trial)
-        if live is not None:
-            final = live  # the open trial: the cell as it is now
+        if live is not None and (opened is None or opened.is_open):
+            final, said = live, "final state (the cell now: the trial is open)"
         frames.append(frames[-1].replace(
             cloud=final, candidates=np.zeros((0, 2, 3), np.float32), rewards=None,
             safety_ok=None, safety_reasons=None, selected=None, ranking=(), unrankable=(), a0=None, a0_better=False,
             step=last.key.index + 1, metrics_history=tuple(history),
-            message=("final state: its cloud is not recorded (the store keeps the cloud before each step)"
-                     if final is None else "final state"),
+            message=said,
         ))  # fmt: skip
         return frames
+
+    def _final_cloud(self, opened: Any, last: StoredStep, before_last: PointCloud | None
+                     ) -> tuple[PointCloud | None, str]:
+        """The trial's final cloud from the store, and what the final frame says about it."""
+        if opened is not None and opened.final is not None:
+            try:
+                return self.store.load_final(opened).cloud, "final state (recorded when the trial ended)"
+            except ValueError as exc:  # a missing or damaged blob: said, the review goes on
+                return None, f"final state: {exc}"
+        if last.record.execution is None:
+            return before_last, "final state (the last step moved nothing)"
+        return None, "final state: no final cloud was recorded for this trial"
 
     def _frame(self, st: StoredStep, info: SessionInfo, task: TaskSpec | None, history: tuple) -> ViewerState:
         """The state before one recorded step, with the operator's display choices kept."""

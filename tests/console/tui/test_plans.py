@@ -116,3 +116,47 @@ async def test_review_puts_the_trial_on_the_viewers_timeline_and_leaving_clears_
         assert app.screen is not review and calls == [3, 0]
         assert not viewer.panel.review_folder.visible and viewer.state.after is None
         assert viewer.state.mode == "guided" and viewer.state.n == 4
+
+
+
+@pytest.mark.asyncio
+async def test_an_ended_trials_review_ends_on_its_recorded_final_cloud(setup, store, viewer):  # noqa: F811
+    """Issue 17: a trial ended after a step that moved the object keeps the cloud after that step."""
+    app = ConsoleApp(setup.loop, viewer=viewer)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        await pilot.press("a")  # step 0 moves the rope
+        await wait_until(pilot, lambda: len(setup.loop.history) == 1 and ready(app)())
+        after = app.observed.cloud  # the cell after step 0, observed for step 1
+        sid = app.loop.session_id
+        await pilot.press("j", "y")  # discard trial 0 before deciding step 1
+        await wait_until(pilot, lambda: app.loop.trial == 1 and ready(app)())
+        trial = store.trials(sid)[0]
+        assert trial.outcome.value == "discarded" and trial.final is not None
+        np.testing.assert_array_equal(store.load_final(trial).cloud.points, after.points)  # no new capture
+        await pilot.press("v")
+        assert isinstance(app.screen, ReviewScreen)
+        viewer.show_frame(1)  # trial 0's final state: it is not the open trial, its final is recorded
+        assert viewer.state.cloud is not None and "Final state" in viewer.panel.review.content
+        np.testing.assert_array_equal(viewer.state.cloud.points, after.points)
+        assert viewer.state.message == "final state (recorded when the trial ended)"
+        viewer.show_frame(0)  # step 0 shows the recorded final over it, in orange
+        np.testing.assert_array_equal(viewer.state.after.points, after.points)
+
+
+@pytest.mark.asyncio
+async def test_a_trial_ended_by_its_step_limit_gets_its_final_in_the_worker(setup, store, viewer):  # noqa: F811
+    import dataclasses
+
+    setup.loop.task = dataclasses.replace(setup.loop.task, max_steps=1)
+    app = ConsoleApp(setup.loop, viewer=viewer)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        sid = app.loop.session_id
+        await pilot.press("a")  # the one step: the trial ends at its step limit, then the next one starts
+        await wait_until(pilot, lambda: app.loop.trial == 1 and ready(app)())
+        trial = store.trials(sid)[0]
+        assert trial.outcome.value == "max_steps" and trial.final is not None
+        assert "trial 0 ended: max_steps" in app.messages
+        before = store.load_observation(next(store.steps(sid))).cloud.points
+        assert not np.array_equal(store.load_final(trial).cloud.points, before)  # after the step, not before
