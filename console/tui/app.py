@@ -144,7 +144,8 @@ class ConsoleApp(App):
         if self.viewer is not None:
             self._viewer_listeners = [self.viewer.on_select(self._viewer_selected),
                                       self.viewer.on_pick(self._viewer_picked),
-                                      self.viewer.on_ranking(self._viewer_ranked)]
+                                      self.viewer.on_ranking(self._viewer_ranked),
+                                      self.viewer.on_frame(self._viewer_frame)]
         with contextlib.suppress(ValueError):
             self.target = self.loop.store.latest_target(self.loop.task, self.object_name, load=False)
         self.log_line(f"session {self.loop.session_id}: {self.loop.task.name}, mode {self.mode}")
@@ -601,6 +602,14 @@ class ConsoleApp(App):
             self._review.select_candidate(index)
         else:
             self.select(index)
+
+    def _viewer_frame(self, event: Any) -> None:
+        self._from_viewer(self._frame_from_viewer, event.frame)
+
+    def _frame_from_viewer(self, frame: int) -> None:
+        """The review timeline's Step slider moved: the review's steps table follows it."""
+        if self._review is not None:
+            self._review.follow_frame(frame)
 
     def _viewer_picked(self, event: Any) -> None:
         self._from_viewer(self._update_status)  # picking ended: escape has nothing to cancel

@@ -119,6 +119,8 @@ class ReviewScreen(ModalScreen[None]):
         self.stored: dict[str, StoredStep] = {}
         self.shown: StoredStep | None = None
         self.timeline: tuple[StepKey, ...] = ()  # the steps of the trial on the viewer's timeline, in order
+        self._following: list[str] = []  # steps-table rows the cursor was moved to because the slider moved
+        self._detail = ""  # the shown step's detail text
 
     def compose(self) -> ComposeResult:
         yield StatusLine(self._status_line(), id="review-status")
@@ -174,10 +176,39 @@ class ReviewScreen(ModalScreen[None]):
         with contextlib.suppress(Exception):
             table.move_cursor(row=table.get_row_index(str(index)))
 
+    def follow_frame(self, frame: int) -> None:
+        """The viewer's Step slider moved to timeline position ``frame``: select that step in the steps
+        table (the final state: the trial's last step). The viewer already shows the frame, so the
+        highlight this causes does not show the step's frame again (which would undo the final state, or
+        jump back when the slider moved on before the table caught up)."""
+        if not self.timeline or frame < 0:
+            return
+        key = self.timeline[min(frame, len(self.timeline) - 1)]
+        row = f"{key.trial}:{key.index}"
+        table = self.query_one("#review-steps", DataTable)
+        try:
+            index = table.get_row_index(row)
+        except Exception:  # the steps table shows another session now
+            return
+        if table.cursor_row != index:
+            self._following.append(row)
+            table.move_cursor(row=index)
+        else:
+            self._note_frame()
+
+    def _note_frame(self) -> None:
+        """The step's detail, plus a line when the viewer shows the final state after it."""
+        text = self._detail
+        with contextlib.suppress(Exception):
+            if self.viewer is not None and self.timeline and self.viewer.frame == len(self.timeline):
+                text += "\nviewer: the final state, after this step"
+        self.query_one("#review-detail", Static).update(text)
+
     def show_session(self, session_id: str) -> None:
         if session_id == self.session_id:
             return
         self.session_id = session_id
+        self._following.clear()  # highlights still on their way belong to the old table
         table = self.query_one("#review-steps", DataTable)
         table.clear()
         problems: list = []
@@ -237,13 +268,19 @@ class ReviewScreen(ModalScreen[None]):
             lines.append(f"ranking {list(ann.ranking)} unrankable {list(ann.unrankable)}"
                          f" a0 {'annotated' if ann.a0 is not None else 'none'}"
                          + (" (better than all)" if ann.a0_better else ""))
-        self.query_one("#review-detail", Static).update("\n".join(lines))
+        self._detail = "\n".join(lines)
+        self.query_one("#review-detail", Static).update(self._detail)
         self._show_in_viewer(st)
 
     def _show_in_viewer(self, st: StoredStep) -> None:
         """Show the step on the viewer's timeline of its trial, built once per trial from the store."""
         viewer = self.viewer
         if viewer is None:
+            return
+        row = f"{st.key.trial}:{st.key.index}"
+        if row in self._following:  # the slider put the cursor here: the viewer shows that frame already
+            self._following.remove(row)
+            self._note_frame()
             return
         try:
             if st.key not in self.timeline:

@@ -10,6 +10,7 @@ See docs/ARCHITECTURE.md ("Viewer") for the decisions.
 
 from console.viewer._events import (
     CandidateSelected,
+    FrameChosen,
     PickCancelled,
     PointsPicked,
     RankingChanged,
@@ -28,6 +29,7 @@ from console.viewer._viewer import PanelHandles, SceneHandles, Viewer
 
 __all__ = [
     "CandidateSelected",
+    "FrameChosen",
     "PickCancelled",
     "PointsPicked",
     "RankingChanged",

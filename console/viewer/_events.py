@@ -66,4 +66,18 @@ class Refused:
     state: ViewerState
 
 
-ViewerEvent = CandidateSelected | RankingChanged | PointsPicked | PickCancelled | Refused
+@dataclass(frozen=True, eq=False)
+class FrameChosen:
+    """The operator moved the review timeline's Step slider to ``frame`` (0 = before the first step;
+    ``last`` = the final state, after the trial's last step)."""
+
+    frame: int
+    last: int
+    state: ViewerState
+
+    @property
+    def final(self) -> bool:
+        return self.frame == self.last
+
+
+ViewerEvent = CandidateSelected | RankingChanged | PointsPicked | PickCancelled | Refused | FrameChosen

@@ -26,6 +26,7 @@ import viser
 from console.viewer import _glyphs as g
 from console.viewer._events import (
     CandidateSelected,
+    FrameChosen,
     PickCancelled,
     PointsPicked,
     RankingChanged,
@@ -295,6 +296,10 @@ class Viewer:
         """Call ``callback(event)`` when the operator confirms two picked points."""
         return self._on_type(PointsPicked, callback)
 
+    def on_frame(self, callback: Callable[[FrameChosen], None]) -> Callable[[FrameChosen], None]:
+        """Call ``callback(event)`` when the operator moves the review timeline's Step slider."""
+        return self._on_type(FrameChosen, callback)
+
     def _on_type(self, cls: type, callback: F) -> F:
         def relay(e: ViewerEvent) -> None:
             if isinstance(e, cls):
@@ -401,6 +406,18 @@ class Viewer:
             self._p.review.content = text
 
     # ----- operator actions (what browser clicks and buttons do; these emit events) ---------
+    def scrub(self, i: int) -> int:
+        """What dragging the Step slider to ``i`` does: show that timeline position (``show_frame``) and
+        tell the listeners (``FrameChosen``), so a review screen can select the same step. Returns the
+        position shown (clamped); without a timeline nothing happens (-1)."""
+        with self._lock:
+            if not self._frames:
+                return -1
+            self.show_frame(i)
+            event = FrameChosen(self._frame, len(self._frames) - 1, self._state)
+        self._emit([event])
+        return event.frame
+
     def _operate(self, fn: Callable[[ViewerState], tuple[ViewerState, list[ViewerEvent]]]) -> ViewerState:
         with self._lock:
             old = self._state
@@ -533,8 +550,8 @@ class Viewer:
 
     def _on_timeline(self, event: Any) -> None:
         if getattr(event, "client", None) is None or not self._frames:
-            return
-        self.show_frame(int(round(self._p.timeline.value)))
+            return  # a programmatic value change (show_frame sets the slider): no event
+        self.scrub(int(round(self._p.timeline.value)))
 
     def _on_display(self, _event: Any) -> None:
         if getattr(_event, "client", None) is None:

@@ -118,6 +118,14 @@ async def test_review_puts_the_trial_on_the_viewers_timeline_and_leaving_clears_
         assert viewer.state.mode == "guided" and viewer.state.n == 4
 
 
+class Dragged:  # what viser passes when the operator drags the Step slider (a client, not the program)
+    client = object()
+
+
+def drag(viewer, position: int) -> None:
+    viewer.panel.timeline.value = position
+    viewer._on_timeline(Dragged())
+
 
 @pytest.mark.asyncio
 async def test_an_ended_trials_review_ends_on_its_recorded_final_cloud(setup, store, viewer):  # noqa: F811
@@ -160,3 +168,38 @@ async def test_a_trial_ended_by_its_step_limit_gets_its_final_in_the_worker(setu
         assert "trial 0 ended: max_steps" in app.messages
         before = store.load_observation(next(store.steps(sid))).cloud.points
         assert not np.array_equal(store.load_final(trial).cloud.points, before)  # after the step, not before
+
+
+@pytest.mark.asyncio
+async def test_dragging_the_step_slider_selects_that_step_in_the_review(setup, store, viewer):  # noqa: F811
+    app = ConsoleApp(setup.loop, viewer=viewer)
+    async with app.run_test() as pilot:
+        await wait_until(pilot, ready(app))
+        for n, key in ((1, "a"), (2, "s"), (3, "s")):
+            await pilot.press(key)
+            await wait_until(pilot, lambda n=n: len(setup.loop.history) == n and ready(app)())
+        await pilot.press("v")
+        review = app.screen
+        assert isinstance(review, ReviewScreen)
+        table = review.query_one("#review-steps")
+
+        def shown() -> tuple[int, int]:
+            return table.cursor_row, review.shown.key.index
+
+        assert shown() == (0, 0) and viewer.frame == 0
+        drag(viewer, 2)  # the operator drags the slider to step 3's state
+        await wait_until(pilot, lambda: shown() == (2, 2))
+        assert viewer.frame == 2  # the table followed; the viewer stays where it was dragged
+        assert "trial 0 step 2" in str(review.query_one("#review-detail").render())
+        drag(viewer, 3)  # the final state: the last step stays selected, the viewer stays on the final state
+        await pilot.pause()
+        await wait_until(pilot, lambda: "the final state" in str(review.query_one("#review-detail").render()))
+        assert shown() == (2, 2) and viewer.frame == 3 and "Final state" in viewer.panel.review.content
+        drag(viewer, 1)
+        drag(viewer, 0)  # dragged on before the table caught up: it ends where the slider ended
+        await wait_until(pilot, lambda: shown() == (0, 0))
+        await pilot.pause()
+        assert viewer.frame == 0 and shown() == (0, 0)
+        await pilot.press("tab", "down")  # the table still leads the viewer too
+        await wait_until(pilot, lambda: viewer.frame == 1)
+        assert shown() == (1, 1)

@@ -49,3 +49,38 @@ def test_the_slider_scrubs_and_an_empty_timeline_leaves_review(viewer, rope_stat
         viewer.set_timeline(["state"])
     with pytest.raises(ValueError, match="after must be"):
         rope_state.replace(after="cloud")
+
+
+def test_dragging_the_slider_tells_the_listeners_and_the_program_does_not(viewer, rope_state):
+    from console.viewer import FrameChosen
+
+    chosen: list[FrameChosen] = []
+    everything: list = []
+
+    def on_frame(event: FrameChosen) -> None:
+        chosen.append(event)
+
+    viewer.on_frame(on_frame)
+    viewer.on_event(everything.append)
+
+    class Dragged:  # what viser passes when the operator drags the slider
+        client = object()
+
+    class Programmatic:  # a value set by the program (show_frame moves the slider too)
+        client = None
+
+    assert viewer.scrub(1) == -1 and chosen == []  # no timeline: nothing to scrub
+    viewer.set_timeline(frames_of(rope_state))
+    viewer.show_frame(1)
+    viewer._on_timeline(Programmatic())
+    assert chosen == [] and everything == []  # programmatic changes emit nothing
+    viewer.panel.timeline.value = 2
+    viewer._on_timeline(Dragged())
+    [e] = chosen
+    assert (e.frame, e.last, e.final) == (2, 2, True) and viewer.frame == 2 and e.state is viewer.state
+    viewer.panel.timeline.value = 0
+    viewer._on_timeline(Dragged())
+    assert [(c.frame, c.final) for c in chosen] == [(2, True), (0, False)] and everything == chosen
+    viewer.remove_listener(on_frame)
+    viewer.scrub(1)
+    assert len(chosen) == 2 and len(everything) == 3
