@@ -119,6 +119,8 @@ class ReviewScreen(ModalScreen[None]):
         self.stored: dict[str, StoredStep] = {}
         self.shown: StoredStep | None = None
         self.timeline: tuple[StepKey, ...] = ()  # the steps of the trial on the viewer's timeline, in order
+        self._following: list[str] = []  # steps-table rows the cursor was moved to because the slider moved
+        self._detail = ""  # the shown step's detail text
 
     def compose(self) -> ComposeResult:
         yield StatusLine(self._status_line(), id="review-status")
@@ -174,10 +176,39 @@ class ReviewScreen(ModalScreen[None]):
         with contextlib.suppress(Exception):
             table.move_cursor(row=table.get_row_index(str(index)))
 
+    def follow_frame(self, frame: int) -> None:
+        """The viewer's Step slider moved to timeline position ``frame``: select that step in the steps
+        table (the final state: the trial's last step). The viewer already shows the frame, so the
+        highlight this causes does not show the step's frame again (which would undo the final state, or
+        jump back when the slider moved on before the table caught up)."""
+        if not self.timeline or frame < 0:
+            return
+        key = self.timeline[min(frame, len(self.timeline) - 1)]
+        row = f"{key.trial}:{key.index}"
+        table = self.query_one("#review-steps", DataTable)
+        try:
+            index = table.get_row_index(row)
+        except Exception:  # the steps table shows another session now
+            return
+        if table.cursor_row != index:
+            self._following.append(row)
+            table.move_cursor(row=index)
+        else:
+            self._note_frame()
+
+    def _note_frame(self) -> None:
+        """The step's detail, plus a line when the viewer shows the final state after it."""
+        text = self._detail
+        with contextlib.suppress(Exception):
+            if self.viewer is not None and self.timeline and self.viewer.frame == len(self.timeline):
+                text += "\nviewer: the final state, after this step"
+        self.query_one("#review-detail", Static).update(text)
+
     def show_session(self, session_id: str) -> None:
         if session_id == self.session_id:
             return
         self.session_id = session_id
+        self._following.clear()  # highlights still on their way belong to the old table
         table = self.query_one("#review-steps", DataTable)
         table.clear()
         problems: list = []
@@ -237,13 +268,19 @@ class ReviewScreen(ModalScreen[None]):
             lines.append(f"ranking {list(ann.ranking)} unrankable {list(ann.unrankable)}"
                          f" a0 {'annotated' if ann.a0 is not None else 'none'}"
                          + (" (better than all)" if ann.a0_better else ""))
-        self.query_one("#review-detail", Static).update("\n".join(lines))
+        self._detail = "\n".join(lines)
+        self.query_one("#review-detail", Static).update(self._detail)
         self._show_in_viewer(st)
 
     def _show_in_viewer(self, st: StoredStep) -> None:
         """Show the step on the viewer's timeline of its trial, built once per trial from the store."""
         viewer = self.viewer
         if viewer is None:
+            return
+        row = f"{st.key.trial}:{st.key.index}"
+        if row in self._following:  # the slider put the cursor here: the viewer shows that frame already
+            self._following.remove(row)
+            self._note_frame()
             return
         try:
             if st.key not in self.timeline:
@@ -258,9 +295,11 @@ class ReviewScreen(ModalScreen[None]):
 
     def trial_frames(self, trial: Sequence[StoredStep]) -> list[ViewerState]:
         """A recorded trial's states for the viewer's timeline: before each step (its cloud, candidates,
-        checks, ranking and what ran), then the final state. The store keeps the cloud before each step
-        only, so the final cloud is known when the last step moved nothing (done, skip, nothing safe) or
-        when the trial is the open one (the console's current observation)."""
+        checks, ranking and what ran), then the final state. Each step's blob holds the cloud before it; the
+        final cloud is the trial's recorded final observation (schema 3: taken when the trial ended after a
+        step that ran the robot), the console's current observation while the trial is the open one, or the
+        last step's cloud when that step moved nothing (done, skip, nothing safe). Otherwise (a trial ended
+        before final observations were recorded, or whose final capture failed) the final frame has no cloud."""
         if not trial:
             return []
         from hardware.tasks import get_task
@@ -278,18 +317,29 @@ class ReviewScreen(ModalScreen[None]):
             if st.record.metrics_after is not None:
                 history.append(st.record.metrics_after)
         last = trial[-1]
-        final = None if last.record.execution is not None else frames[-1].cloud
+        final, said = self._final_cloud(opened, last, frames[-1].cloud)
         live = self._live_cloud(info.id, last.key.trial)
-        if live is not None:
-            final = live  # the open trial: the cell as it is now
+        if live is not None and (opened is None or opened.is_open):
+            final, said = live, "final state (the cell now: the trial is open)"
         frames.append(frames[-1].replace(
             cloud=final, candidates=np.zeros((0, 2, 3), np.float32), rewards=None,
             safety_ok=None, safety_reasons=None, selected=None, ranking=(), unrankable=(), a0=None, a0_better=False,
             step=last.key.index + 1, metrics_history=tuple(history),
-            message=("final state: its cloud is not recorded (the store keeps the cloud before each step)"
-                     if final is None else "final state"),
+            message=said,
         ))  # fmt: skip
         return frames
+
+    def _final_cloud(self, opened: Any, last: StoredStep, before_last: PointCloud | None
+                     ) -> tuple[PointCloud | None, str]:
+        """The trial's final cloud from the store, and what the final frame says about it."""
+        if opened is not None and opened.final is not None:
+            try:
+                return self.store.load_final(opened).cloud, "final state (recorded when the trial ended)"
+            except ValueError as exc:  # a missing or damaged blob: said, the review goes on
+                return None, f"final state: {exc}"
+        if last.record.execution is None:
+            return before_last, "final state (the last step moved nothing)"
+        return None, "final state: no final cloud was recorded for this trial"
 
     def _frame(self, st: StoredStep, info: SessionInfo, task: TaskSpec | None, history: tuple) -> ViewerState:
         """The state before one recorded step, with the operator's display choices kept."""
