@@ -44,6 +44,11 @@ def events(store, app, kind: str):
     return [e for e in store.events(app.loop.session_id) if e.kind == kind]
 
 
+def footer_labels(app) -> list[str]:
+    """The footer's key labels as drawn now."""
+    return [k.description for k in app.screen.query("FooterKey")]
+
+
 def status(app) -> str:
     return str(app.status_bar.render())
 
@@ -57,8 +62,9 @@ async def test_the_footer_shows_what_applies_now_and_the_key_list_shows_every_ke
         assert {"estop", "approve", "skip", "done", "toggle_aux", "check_all", "new_step", "keys", "quit"} <= set(guided)
         assert not {"rank", "unrankable", "undo_rank", "ras_start", "clear_estop", "cancel", "next_trial"} & set(guided)
         assert all(guided.values())
-        await pilot.pause()  # the footer recomposes on the next frame
-        labels = [k.description for k in app.screen.query("FooterKey")]
+        # the footer recomposes on a later frame (several under load): wait for it, never one pause
+        await wait_until(pilot, lambda: "approve" in footer_labels(app))
+        labels = footer_labels(app)
         assert labels[0] == "E-STOP" and "approve" in labels and "rank" not in labels
 
         await pilot.press("question_mark")  # the full list, one key away
@@ -77,7 +83,7 @@ async def test_the_footer_shows_what_applies_now_and_the_key_list_shows_every_ke
         await pilot.press("r")
         ranking = footer(app)
         assert ranking["undo_rank"] and ranking["rank"] is False  # this candidate is ranked: greyed
-        await pilot.pause()
+        await wait_until(pilot, lambda: "undo" in footer_labels(app))  # undo appears once something is ranked
         assert sum(k.region.width for k in app.screen.query("FooterKey")) <= 120  # nothing cut off
         await pilot.press("r")  # a greyed key says why instead of doing nothing
         assert app.messages[-1] == "refused: rank: candidate 0 is already ranked #1"

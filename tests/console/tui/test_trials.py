@@ -62,7 +62,7 @@ async def test_a_real_cell_shows_the_reset_phase_until_the_operator_presses_n(se
     async with app.run_test() as pilot:
         await wait_until(pilot, ready(app))
         await pilot.press("w", "y")
-        await pilot.pause()
+        await wait_until(pilot, lambda: "phase reset" in app.status_line())
         line = app.status_line()
         assert "phase reset (trial 0: rerecorded): reset the object to trial 0's initial state, then press n" in line
         assert app.messages[-1] == "reset the object back to trial 0's initial state, then press n to start the next trial"
