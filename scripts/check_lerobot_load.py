@@ -11,6 +11,8 @@ fixed-length List for (n,), Array2D / Array3D), loads every data file with
 ``Dataset.from_parquet(paths, features=...)``, checks the row count and every feature's shape, compares
 every value with a plain pyarrow read, loads the episodes, and reads meta/tasks.parquet with pandas
 (the task strings must come back as its index, which LeRobot looks tasks up by).
+
+scripts/check_lerobot_itself.sh loads an export with LeRobot's own ``LeRobotDataset`` instead.
 """
 
 from __future__ import annotations
