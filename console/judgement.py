@@ -7,7 +7,7 @@ the safety checks made so far. Every transition returns a new value or raises ``
 reason the operator reads; the value it was called on never changes. The Textual console
 (``console.tui``) keeps one for the current proposal and the viewer's ``ViewerState`` derives its
 ranking rules from one (``console.viewer``), so the rules exist once. This module imports nothing of
-the console, so both can use it (docs/ARCHITECTURE.md, "Console: one judgement").
+the console, so both can use it (docs/decisions/0070-one-judgement-value.md).
 """
 
 from __future__ import annotations

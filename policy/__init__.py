@@ -1,4 +1,4 @@
-"""The learned parts: stage-1 diffusion policy over primitive parameters (see docs/ARCHITECTURE.md, "Policy").
+"""The learned parts: stage-1 diffusion policy over primitive parameters (see docs/ARCHITECTURE.md and docs/decisions/0031-0047).
 
 Public API (imported lazily, so ``import policy`` does not pull in torch and diffusers):
 
@@ -11,7 +11,7 @@ Public API (imported lazily, so ``import policy`` does not pull in torch and dif
 - ``load_policy``, ``CheckpointError``: checkpoints (safetensors + JSON, never unpickled).
 - ``bench_propose``, ``bench_train``, ``bench_policy``: benchmark figures as dicts.
 
-Stage 2 (docs/ARCHITECTURE.md, "Policy, stage 2"):
+Stage 2 (docs/decisions/0048-0056):
 
 - ``PreferenceState`` (Protocol) / ``PreferenceSample``, ``preference_pairs``, ``Pair``, ``PairConfig``,
   ``PreferenceError``, ``A0``: ranking annotation -> ordered (winner, loser) pairs, most distant first.

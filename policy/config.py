@@ -226,7 +226,7 @@ class DiffusionConfig:
     beta_schedule: diffusers name; squared cosine as in the method.
     clip_sample_range: predicted x0 is clamped to +/- this (normalised units) at every step;
         2.0 covers the whole workspace from any cloud centre inside it for every task.
-    inference_steps: default DDIM steps (a measured speed/quality trade-off, docs/ARCHITECTURE.md).
+    inference_steps: default DDIM steps (a measured speed/quality trade-off, docs/decisions/0034-ddim-ten-steps-and-seeded-proposals.md).
     eta: default DDIM eta (0 = deterministic given the initial noise).
     timestep_spacing: where the DDIM model calls fall: "to-zero" (evenly from T - 1 down to 0, the default:
         the last call sees an almost clean sample), or diffusers' "trailing" (the first checkpoints':

@@ -55,11 +55,11 @@ from policy.train_sl import (  # stage 1's training-state files and torchrun set
     save_train_state,
 )
 
-#: The paper's 200 DPO epochs are a GPU figure; on a CPU the default is shorter (docs/ARCHITECTURE.md).
+#: The paper's 200 DPO epochs are a GPU figure; on a CPU the default is shorter (docs/decisions/0050-dpo-beta-1-lr-1e-5.md).
 GPU_DEFAULT_EPOCHS = 200
 CPU_DEFAULT_EPOCHS = 40
 #: The paper's lr on every device: unlike stage 1 (training from scratch), finetuning from the SL model
-#: needs no larger CPU lr (measured on the toy: 1e-4 ranked no better and drifted more; docs/ARCHITECTURE.md).
+#: needs no larger CPU lr (measured on the toy: 1e-4 ranked no better and drifted more; docs/decisions/0050-dpo-beta-1-lr-1e-5.md).
 GPU_DEFAULT_LR = 1e-5
 CPU_DEFAULT_LR = 1e-5
 #: β of the loss. βT = 100 at T = 100 is the value the paper's code multiplied the ε-MSE difference by.
@@ -80,7 +80,7 @@ class DPOConfig:
     augment: None = the task's stage-1 augmentation (rotation about z, shift, fling swap).
     val_fraction: share of trials held out (a ``split`` on every state is used as given).
     train_encoder: finetune the point-cloud encoder too (the method; default). False keeps it bitwise the
-        SL encoder, so scoring needs one encoder pass for both models (measured, docs/ARCHITECTURE.md).
+        SL encoder, so scoring needs one encoder pass for both models (measured, docs/decisions/0051-implicit-reward-common-draws.md).
     save_every: epochs between saved training states (the last epoch is always saved).
     resume: continue from ``out_dir`` when it holds this run's training state (same reference, config and
         data size; ``epochs`` may grow); another run's state is refused naming the field.

@@ -305,7 +305,7 @@ class LocalGeometry(nn.Module):
 
     Computed from the noisy point at every denoising step, so as the sample settles the lookup
     sharpens onto the object's surface; pooled tokens of a coarse grid alone leave a sample
-    several centimetres off (measured, docs/ARCHITECTURE.md).
+    several centimetres off (measured, docs/decisions/0041-local-geometry.md).
     """
 
     def __init__(self, cfg: ModelConfig):

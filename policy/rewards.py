@@ -25,7 +25,7 @@ from policy.model import Candidates, DiffusionPolicy, EncodedState
 from policy.network import Context
 from policy.prefdata import generator
 
-#: Noise draws per candidate by default (chosen by a measured variance/latency trade-off, docs/ARCHITECTURE.md).
+#: Noise draws per candidate by default (chosen by a measured variance/latency trade-off, docs/decisions/0052-sixteen-reward-draws.md).
 DEFAULT_DRAWS = 16
 #: Timesteps are drawn from the lowest-noise share of the T training steps (the paper: 10 %).
 LOW_NOISE_FRACTION = 0.1

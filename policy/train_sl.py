@@ -46,7 +46,7 @@ from policy.network import PolicyNet
 CPU_DEFAULT_EPOCHS = 150
 GPU_DEFAULT_EPOCHS = 2000
 #: Learning rates when ``lr`` is not given: the paper's 1e-4 for its long GPU schedule; the short CPU
-#: schedule (~1000 steps) learns ~3x faster at 1e-3 (measured, docs/ARCHITECTURE.md "Policy").
+#: schedule (~1000 steps) learns ~3x faster at 1e-3 (measured, docs/decisions/0036-cpu-schedule-lr-1e-3.md).
 GPU_DEFAULT_LR = 1e-4
 CPU_DEFAULT_LR = 1e-3
 TRAIN_STATE_FILE = "train_state.safetensors"
@@ -73,10 +73,10 @@ class TrainConfig:
     init_from: a stage-1 checkpoint folder whose weights start the run (a warm start, e.g. SL+SL from
         the SL model); its network config must be this run's. A resumable state in ``out_dir`` wins.
     noise_draws: noise draws (and timesteps) per labelled action in each step, all in one pass over one
-        encoding: lower-variance gradients for little extra cost (measured, docs/ARCHITECTURE.md).
+        encoding: lower-variance gradients for little extra cost (measured, docs/decisions/0044-four-noise-draws-per-label.md).
     low_noise_weight: an x0-predicting model's x0-MSE is weighted by clamp(SNR_t, 1, this): plain x0-MSE
         spends its gradient on high noise, where the error is the modes' spread and cannot fall, while the
-        precision of a sample is made at low noise (best fit of 1-5000: 100, docs/ARCHITECTURE.md). The
+        precision of a sample is made at low noise (best fit of 1-5000: 100, docs/decisions/0047-low-noise-weight-kept-at-1.md). The
         default stays 1 (plain x0-MSE) until stage 2 on top of a weighted model is measured: on the CPU toy
         RAS picked the preferred mode in 0.75 of held-out states against 0.8+ with W = 1.
     model / diffusion / augment: None = the task's defaults.

@@ -1,4 +1,4 @@
-"""sessions layer: what happened at the cell and what it teaches (see docs/ARCHITECTURE.md, "Sessions").
+"""sessions layer: what happened at the cell and what it teaches (see docs/reference/session-store.md and docs/decisions/0023-0030).
 
 The public API is re-exported here; the modules behind it are implementation detail.
 

@@ -11,7 +11,7 @@ FULL_ENV = "DEFORMPAM_TEST_FULL"
 
 # `make test` runs the suite in one pytest-xdist worker per core. Each worker then gets one torch
 # thread: two workers with two threads each on two cores oversubscribe them, and torch's thread pool
-# is up to 10x slower then (docs/ARCHITECTURE.md). A plain `pytest` keeps torch's own choice.
+# is up to 10x slower then (docs/decisions/0008-torch-thread-policy.md). A plain `pytest` keeps torch's own choice.
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
     os.environ.setdefault("DEFORMPAM_THREADS", "1")  # and a CLI main() run in-process keeps it (console.runtime.threads)
@@ -47,7 +47,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """One torch thread: two on the loaded 2-core machine can be 10x slower than one (measured in
-    docs/ARCHITECTURE.md); the previous setting is restored afterwards."""
+    docs/decisions/0008-torch-thread-policy.md); the previous setting is restored afterwards."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

@@ -29,7 +29,7 @@ annotation gives no pair are skipped and counted. Writes OUT/policy.json + OUT/m
 policy checkpoint recording the SL model it was finetuned from), OUT/dpo.png (loss and implicit
 accuracy per epoch) and a resumable training state: rerunning the same command continues from the
 last saved epoch (more --epochs extend the run; another SL model, beta, loss, lr or data is refused).
-Defaults are DPOConfig's (docs/ARCHITECTURE.md "Policy, stage 2"): the paper's lr and 200 epochs on
+Defaults are DPOConfig's (docs/decisions/0050-dpo-beta-1-lr-1e-5.md): the paper's lr and 200 epochs on
 CUDA, a shorter schedule on CPU. Multi-GPU: torchrun --nproc-per-node G -m console.cli train dpo ..."""
 
 REWARD_DESCRIPTION = """\
@@ -37,7 +37,7 @@ The explicit-reward baseline (sl+explicit-ras): a Bradley-Terry reward head on t
 encoder (--sl; frozen unless --train-encoder), trained on the same preference pairs as DPO (states
 with a stage-2 ranking annotation). Writes OUT/reward.json + OUT/reward.safetensors (recording the SL
 model it sits on) and OUT/reward.png (loss and pair accuracy per epoch). Not resumable: a rerun
-trains from the start and replaces OUT. Defaults are RewardConfig's (docs/ARCHITECTURE.md)."""
+trains from the start and replaces OUT. Defaults are RewardConfig's (docs/decisions/0053-explicit-reward-head.md)."""
 
 
 def _add_selection(p: argparse.ArgumentParser) -> None:

@@ -8,7 +8,7 @@ through ``CellLoop.emergency_stop`` (recorded) and blocks execution until the op
 ``escape`` only cancels. Whatever moves the robot or writes over stored data asks once first, except
 ``a`` and resuming RAS (``g``), which are the confirmation themselves. An optional ``Viewer`` shares the selection, the ranking and the a0
 annotation with the table (its listeners run on viser's thread, so they hand events over with
-``call_from_thread`` too). See docs/ARCHITECTURE.md, "Console: the Textual app".
+``call_from_thread`` too). See docs/decisions/0065-console-app-workers-and-shared-state.md.
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ mode but not to this candidate (None) and hides the rest (False). Every gated ke
 hidden binding (``explain``) that Textual falls through to when the first is not allowed: the press
 then says why instead of doing nothing. Where a key depends on what the operator has judged (ranked, a0)
 the rule reads the app's ``console.judgement.Judgement`` and, for a candidate, the refusal of the
-transition itself, so the footer and the action refuse alike. See docs/ARCHITECTURE.md, "Console: keys
-that follow the state".
+transition itself, so the footer and the action refuse alike. See
+docs/decisions/0071-keys-that-follow-the-state.md.
 """
 
 from __future__ import annotations

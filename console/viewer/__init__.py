@@ -5,7 +5,7 @@
     viewer.on_select(lambda i: table.select(i))   # browser -> app
     viewer.set_selected(3)                        # app -> browser (no event back)
 
-See docs/ARCHITECTURE.md ("Viewer") for the decisions.
+See docs/decisions/0060-0064 and 0072-0074 for the decisions.
 """
 
 from console.viewer._events import (

@@ -1,6 +1,6 @@
 """``Viewer``: renders a ``ViewerState`` into a viser server and turns clicks into events.
 
-Design (see docs/ARCHITECTURE.md, "Viewer"):
+Design (see docs/decisions/0060-viewer-one-frozen-state.md and the viewer decisions after it):
 * The state is the single source of truth. ``update(state)`` re-renders by assigning to
   handles created once (a point cloud, three batched meshes for all candidates, labels, GUI
   elements); handles are re-created only when an instance count changes.
