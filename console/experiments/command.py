@@ -49,6 +49,11 @@ def add_parser(sub: argparse._SubParsersAction, name: str, help: str = HELP) -> 
     p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--scale", type=float, default=1.0, help="multiply the paper's dataset sizes (default 1)")
     p.add_argument("--quick", action="store_true", help="tiny sizes and model: checks the whole path in minutes")
+    p.add_argument("--stage1-states", type=int, default=None, metavar="N",
+                   help="stage-1 expert states (default: the paper's, times --scale)")
+    p.add_argument("--stage2-states", type=int, default=None, metavar="N",
+                   help="stage-2 ranked states (default: the paper's, times --scale): e.g. to test whether "
+                        "the implicit reward is limited by its ranked data")
     p.add_argument("--trials", type=int, default=None, help="evaluation trials per method (default 20)")
     p.add_argument("--sweep-trials", type=int, default=None, help="trials per N of the N sweep (default 10)")
     p.add_argument("--no-sweep", action="store_true", help="skip the final-coverage-against-N sweep")
@@ -77,7 +82,9 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
     over = {k: v for k, v in (("trials", args.trials), ("sweep_trials", args.sweep_trials), ("model", args.model),
                               ("sl_epochs", args.sl_epochs), ("dpo_epochs", args.dpo_epochs),
                               ("reward_epochs", args.reward_epochs),
-                              ("low_noise_weight", args.low_noise_weight)) if v is not None}
+                              ("low_noise_weight", args.low_noise_weight),
+                              ("stage1_states", args.stage1_states), ("stage2_states", args.stage2_states))
+            if v is not None}
     over["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.no_sweep:
         over["sweep_ns"] = ()

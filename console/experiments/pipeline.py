@@ -125,6 +125,10 @@ class PipelineConfig:
         if not args and base.stage1_states != self.stage1_states:
             args.append(f"--scale {self.stage1_states / base.stage1_states:g}")
             ref = PipelineConfig.for_task(self.task, scale=self.stage1_states / base.stage1_states, device=self.device)
+        if ref.stage1_states != self.stage1_states:  # a scale cannot say it: the count itself
+            args.append(f"--stage1-states {self.stage1_states}")
+        if ref.stage2_states != self.stage2_states:
+            args.append(f"--stage2-states {self.stage2_states}")
         flags = {"trials": "--trials", "sweep_trials": "--sweep-trials", "model": "--model",
                  "sl_epochs": "--sl-epochs", "dpo_epochs": "--dpo-epochs", "reward_epochs": "--reward-epochs",
                  "low_noise_weight": "--low-noise-weight", "seed": "--seed", "device": "--device"}

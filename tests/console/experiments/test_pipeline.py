@@ -152,6 +152,23 @@ def test_the_report_names_the_command_that_makes_the_configuration():
                                      "--out runs/x")
     assert PipelineConfig.for_task("tshirt", sweep_ns=(), device="cpu").command() == \
         "deformpam experiment --task tshirt --no-sweep"
+    more = PipelineConfig.for_task("rope", stage2_states=300, device="cpu")
+    assert more.command() == "deformpam experiment --task rope --stage2-states 300"
+    assert (more.stage1_states, more.stage2_states) == (200, 300)
+
+
+def test_the_stage_sizes_can_be_given_and_the_command_remakes_them():
+    import shlex
+
+    from console.cli import build_parser
+    from console.experiments.command import config_from_args
+
+    args = build_parser().parse_args(["experiment", "--task", "rope", "--device", "cpu", "--stage1-states", "150",
+                                      "--stage2-states", "300"])
+    cfg = config_from_args(args)
+    assert (cfg.stage1_states, cfg.stage2_states) == (150, 300)
+    again = config_from_args(build_parser().parse_args(shlex.split(cfg.command())[1:] + ["--device", "cpu"]))
+    assert (again.stage1_states, again.stage2_states) == (150, 300)
 
 
 def test_an_sl_only_study_collects_no_stage_2(tmp_path, capsys):
