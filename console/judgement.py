@@ -18,11 +18,13 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
+from hardware.errors import DeformpamError
+
 if TYPE_CHECKING:
     from sessions import SafetyRecord
 
 
-class Refusal(ValueError):
+class Refusal(DeformpamError, ValueError):
     """An operator action that is refused: a repeated rank, an unknown candidate, a third pick point ...
 
     reason: the operator-facing text (also ``str(refusal)``). candidate: the candidate the refusal is

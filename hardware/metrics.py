@@ -15,6 +15,7 @@ import numpy as np
 import ot
 from scipy import ndimage
 
+from hardware.errors import ConfigError
 from hardware.geometry import Frame2D, rotate_xy
 from hardware.tasks import TaskSpec
 
@@ -33,7 +34,7 @@ class Metrics:
 
     def get(self, name: str) -> float:
         if name not in ("iou", "coverage", "emd"):
-            raise ValueError(f"unknown metric {name!r}; known: iou, coverage, emd")
+            raise ConfigError(f"unknown metric {name!r}; known: iou, coverage, emd")
         return float(getattr(self, name))
 
 

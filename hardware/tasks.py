@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.errors import InvalidActionError
+from hardware.errors import ConfigError, InvalidActionError
 from hardware.geometry import Box, Frame2D
 from hardware.primitives import Action, PrimitiveKind, PrimitiveParams
 from hardware.targets import circle_points, letter_t_points, tshirt_points
@@ -156,4 +156,4 @@ def get_task(name: str) -> TaskSpec:
     try:
         return TASKS[name]
     except KeyError:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+        raise ConfigError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None

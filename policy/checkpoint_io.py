@@ -24,6 +24,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from hardware.errors import DeformpamError
 from hardware.files import atomic_write
 from hardware.tasks import TaskSpec
 from hardware.version import CodeVersion
@@ -49,7 +50,7 @@ NOT_MODEL_SOURCES = ("__init__.py", "bench*.py", "toy*.py", "method_specs.py", "
                      "shipped.py")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DeformpamError, ValueError):
     """A checkpoint that cannot be used here: missing, corrupt, or made for something else."""
 
 

@@ -14,6 +14,7 @@ import typing
 from dataclasses import dataclass, fields
 from typing import Any
 
+from hardware.errors import ConfigError
 from hardware.tasks import TaskSpec
 
 
@@ -53,11 +54,11 @@ def from_dict(cls, data: dict[str, Any]):
     field types. Unknown keys are an error (they mean another code version), and missing keys added later
     take their legacy value (``LEGACY_VALUES``), at every level."""
     if not isinstance(data, dict):
-        raise ValueError(f"{cls.__name__} is read from a table of fields, got {type(data).__name__}")
+        raise ConfigError(f"{cls.__name__} is read from a table of fields, got {type(data).__name__}")
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"{cls.__name__} does not have field(s) {unknown}")
+        raise ConfigError(f"{cls.__name__} does not have field(s) {unknown}")
     data = {**{k: v for k, v in LEGACY_VALUES.get(cls.__name__, {}).items() if k not in data}, **data}
     hints = _field_types(cls)
     return cls(**{k: _from_json(hints.get(k), v) for k, v in data.items()})
@@ -99,12 +100,12 @@ def read_config(cls, data: dict[str, Any], section: str, legacy: bool) -> tuple[
     fields added later (``LEGACY_VALUES``) may be absent; they take their legacy value, returned with the
     config (field -> value used) so the caller records it."""
     if not isinstance(data, dict):
-        raise ValueError(f"section '{section}' is {type(data).__name__}, not a table of fields")
+        raise ConfigError(f"section '{section}' is {type(data).__name__}, not a table of fields")
     later = LEGACY_VALUES.get(cls.__name__, {}) if legacy else {}
     missing = [f.name for f in fields(cls) if f.name not in data]
     refused = [k for k in missing if k not in later]
     if refused:
-        raise ValueError(f"section '{section}' lacks field(s) {refused}: the file does not say how the model was "
+        raise ConfigError(f"section '{section}' lacks field(s) {refused}: the file does not say how the model was "
                          "built, so no default is assumed (re-save it, or add the field(s) with the trained values)")
     used = {k: later[k] for k in missing}
     return from_dict(cls, data), used
@@ -167,19 +168,19 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.prediction not in ("epsilon", "sample"):
-            raise ValueError(f"prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
+            raise ConfigError(f"prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
         if not 0 <= self.local_k <= self.n_points:
-            raise ValueError(f"local_k={self.local_k} must be in 0..n_points={self.n_points}")
+            raise ConfigError(f"local_k={self.local_k} must be in 0..n_points={self.n_points}")
         div = 2 ** (len(self.unet_channels) - 1)
         for axis, g in zip("xyz", self.grid, strict=True):
             if g % div:
-                raise ValueError(f"grid {axis}={g} must divide by {div} (2 ** (levels - 1) of the U-Net)")
+                raise ConfigError(f"grid {axis}={g} must divide by {div} (2 ** (levels - 1) of the U-Net)")
         if self.n_tokens > self.n_points:
-            raise ValueError(f"n_tokens={self.n_tokens} exceeds n_points={self.n_points}")
+            raise ConfigError(f"n_tokens={self.n_tokens} exceeds n_points={self.n_points}")
         if self.d_model % self.n_heads:
-            raise ValueError(f"d_model={self.d_model} must divide by n_heads={self.n_heads}")
+            raise ConfigError(f"d_model={self.d_model} must divide by n_heads={self.n_heads}")
         if any(lo >= hi for lo, hi in zip(self.grid_lo, self.grid_hi, strict=True)):
-            raise ValueError(f"grid_lo {self.grid_lo} must be below grid_hi {self.grid_hi}")
+            raise ConfigError(f"grid_lo {self.grid_lo} must be below grid_hi {self.grid_hi}")
 
     @classmethod
     def for_task(cls, task: TaskSpec, **overrides) -> ModelConfig:
@@ -210,7 +211,7 @@ class ModelConfig:
         ``bench fit`` and the pipeline choose from ("default", "small", "tiny")."""
         makers = {"default": cls, "small": cls.small, "tiny": cls.tiny}
         if name not in makers:
-            raise ValueError(f"unknown model preset {name!r}; known: {', '.join(PRESETS)}")
+            raise ConfigError(f"unknown model preset {name!r}; known: {', '.join(PRESETS)}")
         task_choices = {"condition_on_centre": task.align == "none", "canonical_yaw": task.align != "none"}
         return makers[name](**{**task_choices, **overrides})
 
@@ -242,8 +243,8 @@ class DiffusionConfig:
 
     def __post_init__(self) -> None:
         if self.timestep_spacing not in ("to-zero", "trailing", "leading"):
-            raise ValueError(f"timestep_spacing must be to-zero, trailing or leading, got {self.timestep_spacing!r}")
+            raise ConfigError(f"timestep_spacing must be to-zero, trailing or leading, got {self.timestep_spacing!r}")
         if not 1 <= self.inference_steps <= self.train_steps:
-            raise ValueError(f"inference_steps={self.inference_steps} must be in 1..{self.train_steps}")
+            raise ConfigError(f"inference_steps={self.inference_steps} must be in 1..{self.train_steps}")
         if self.eta < 0:
-            raise ValueError(f"eta must be >= 0, got {self.eta}")
+            raise ConfigError(f"eta must be >= 0, got {self.eta}")

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
+from hardware.errors import ConfigError
 from policy.config import DiffusionConfig
 
 DenoiseFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -56,7 +57,7 @@ class Diffusion:
         elif spacing == "to-zero":
             ts = np.round(np.linspace(tt - 1, 0, steps)).astype(np.int64) if steps > 1 else np.array([tt - 1])
         else:
-            raise ValueError(f"unknown timestep_spacing {spacing!r}; known: trailing, leading, to-zero")
+            raise ConfigError(f"unknown timestep_spacing {spacing!r}; known: trailing, leading, to-zero")
         return [int(t) for t in ts]
 
     def sampler(self, steps: int) -> DDIMScheduler:
@@ -83,9 +84,9 @@ class Diffusion:
         steps = self.cfg.inference_steps if steps is None else int(steps)
         eta = self.cfg.eta if eta is None else float(eta)
         if not 1 <= steps <= self.cfg.train_steps:
-            raise ValueError(f"DDIM steps must be in 1..{self.cfg.train_steps}, got {steps}")
+            raise ConfigError(f"DDIM steps must be in 1..{self.cfg.train_steps}, got {steps}")
         if eta < 0:
-            raise ValueError(f"eta must be >= 0, got {eta}")
+            raise ConfigError(f"eta must be >= 0, got {eta}")
         ac = self._alphas_cumprod.double()
         clip = self.cfg.clip_sample_range
         ts = self.timesteps(steps)

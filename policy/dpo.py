@@ -26,6 +26,7 @@ import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 
+from hardware.errors import ConfigError, UsageError
 from policy.checkpoint import CheckpointError, compare, describe, load_policy, read_meta, save_policy
 from policy.config import to_dict
 from policy.data import AugmentConfig
@@ -107,9 +108,9 @@ class DPOConfig:
 
     def __post_init__(self) -> None:
         if self.loss not in LOSS_FORMS:
-            raise ValueError(f"loss must be one of {LOSS_FORMS}, got {self.loss!r}")
+            raise ConfigError(f"loss must be one of {LOSS_FORMS}, got {self.loss!r}")
         if not self.beta > 0:
-            raise ValueError(f"beta must be positive, got {self.beta}")
+            raise ConfigError(f"beta must be positive, got {self.beta}")
 
     def resolved(self, policy: DiffusionPolicy, device: torch.device) -> DPOConfig:
         cuda = device.type == "cuda"
@@ -216,7 +217,7 @@ def train_dpo(sl_checkpoint_or_policy, pref_states, out_dir, config: DPOConfig |
     """
     states = list(getattr(pref_states, "states", pref_states))
     if not states:
-        raise ValueError("no preference states given")
+        raise UsageError("no preference states given")
     cfg0 = config or DPOConfig()
     with distributed(cfg0.device) as dd:
         return _train_dpo(sl_checkpoint_or_policy, states, Path(out_dir), cfg0, dd)
@@ -226,7 +227,7 @@ def _train_dpo(sl_arg, states: list, out: Path, cfg0: DPOConfig, dd: _Dist) -> d
     dev = rank_device(cfg0.device, dd)
     sl, sl_path = _load_sl(sl_arg, dev)
     if sl_path is not None and out.resolve() == Path(sl_path).resolve():
-        raise ValueError(f"the DPO output folder {out} is the SL checkpoint itself: choose another folder")
+        raise UsageError(f"the DPO output folder {out} is the SL checkpoint itself: choose another folder")
     cfg = cfg0.resolved(sl, dev)
     ref = frozen_copy(sl.net).to(dev)
     net = copy.deepcopy(sl.net).to(dev)
@@ -239,7 +240,7 @@ def _train_dpo(sl_arg, states: list, out: Path, cfg0: DPOConfig, dd: _Dist) -> d
     prepared, kept = prepare_preference_states(states, sl.normalizer, cfg.pairs)
     train_idx, val_idx = split_states(states, kept, cfg.val_fraction, cfg.seed)
     if not train_idx:
-        raise ValueError("every preference state is in the validation split: nothing to train on")
+        raise UsageError("every preference state is in the validation split: nothing to train on")
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
     identity = _run_identity(sl, cfg, prepared, train_idx, val_idx)

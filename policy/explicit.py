@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hardware.errors import UsageError
 from hardware.tasks import TaskSpec, get_task
 from policy import checkpoint_io as ckpt
 from policy.checkpoint import CheckpointError, load_policy
@@ -253,7 +254,7 @@ def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardCo
     ``reward.safetensors`` + ``reward.png`` into ``out_dir``; return the summary."""
     states = list(getattr(pref_states, "states", pref_states))
     if not states:
-        raise ValueError("no preference states given")
+        raise UsageError("no preference states given")
     cfg = config or RewardConfig()
     dev = resolve_device(cfg.device)
     sl = sl_checkpoint_or_policy if isinstance(sl_checkpoint_or_policy, DiffusionPolicy) else load_policy(
@@ -270,7 +271,7 @@ def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardCo
     prepared, kept = prepare_preference_states(states, sl.normalizer, cfg.pairs)
     train_idx, val_idx = split_states(states, kept, cfg.val_fraction, cfg.seed)
     if not train_idx:
-        raise ValueError("every preference state is in the validation split: nothing to train on")
+        raise UsageError("every preference state is in the validation split: nothing to train on")
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
     frozen = not cfg.train_encoder
     loop = PairLoop(prepared, train_idx, sl.model_config.n_points, cfg.augment, scale, ordered, cfg.batch_size,

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hardware.errors import ConfigError
 from hardware.primitives import Action
 from policy.checkpoint import CheckpointError, load_policy
 from policy.method_specs import METHODS, ROLES, MethodSpec
@@ -80,9 +81,9 @@ class Method:
                  eta: float | None = None, identities: dict[str, str] | None = None):
         rule = rule or spec.rule
         if rule not in RULES:
-            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+            raise ConfigError(f"rule must be one of {RULES}, got {rule!r}")
         if rule in ("argmax", "softmax") and scorer is None:
-            raise ValueError(f"rule {rule!r} needs a scorer; method {spec.name!r} has none")
+            raise ConfigError(f"rule {rule!r} needs a scorer; method {spec.name!r} has none")
         self.spec, self.proposer, self.scorer = spec, proposer, scorer
         self.rule, self.temperature, self.steps, self.eta = rule, float(temperature), steps, eta
         self.identities = dict(identities or {})
@@ -139,7 +140,7 @@ def propose_encoded(policy: DiffusionPolicy, state: EncodedState, n: int, seed: 
     """``policy.propose(cloud, n, seed)`` from ``state = policy.encode(cloud, seed)`` (bit for bit the
     same candidates; tested), so the scorer can reuse the proposer's encoding of the cloud."""
     if n < 1:
-        raise ValueError(f"n must be at least 1, got {n}")
+        raise ConfigError(f"n must be at least 1, got {n}")
     steps = policy.diffusion_config.inference_steps if steps is None else int(steps)
     eta = policy.diffusion_config.eta if eta is None else float(eta)
     gen = torch.Generator().manual_seed(int(seed))
@@ -154,7 +155,7 @@ def method_spec(name: str) -> MethodSpec:
     try:
         return METHODS[name]
     except KeyError:
-        raise ValueError(f"unknown method {name!r}; choose one of {sorted(METHODS)}") from None
+        raise ConfigError(f"unknown method {name!r}; choose one of {sorted(METHODS)}") from None
 
 
 def _load(role: str, value, device):
@@ -175,10 +176,10 @@ def build_method(name: str, checkpoints: Mapping[str, Any], *, device="auto", dr
     spec = method_spec(name)
     unknown = sorted(set(checkpoints) - set(ROLES))
     if unknown:
-        raise ValueError(f"unknown checkpoint role(s) {unknown}; roles are {list(ROLES)}")
+        raise ConfigError(f"unknown checkpoint role(s) {unknown}; roles are {list(ROLES)}")
     missing = [r for r in spec.requires if checkpoints.get(r) is None]
     if missing:
-        raise ValueError(f"method {name!r} needs checkpoints for roles {list(spec.requires)}; missing: {missing}")
+        raise ConfigError(f"method {name!r} needs checkpoints for roles {list(spec.requires)}; missing: {missing}")
     models = {r: _load(r, checkpoints[r], device) for r in spec.requires}
     scorer: Scorer | None = None
     if spec.scorer == "implicit":

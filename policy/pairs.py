@@ -17,13 +17,14 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from hardware.errors import ConfigError, DeformpamError
 from policy.data import Trial, TrialKey
 
 #: The loser/winner index that stands for the annotated optimal action a0 (not a candidate).
 A0 = -1
 
 
-class PreferenceError(ValueError):
+class PreferenceError(DeformpamError, ValueError):
     """A preference state whose annotation cannot give pairs (the message names state and field)."""
 
 
@@ -113,7 +114,7 @@ class PairConfig:
 
     def __post_init__(self) -> None:
         if self.max_per_state is not None and self.max_per_state < 1:
-            raise ValueError(f"max_per_state must be at least 1 or None, got {self.max_per_state}")
+            raise ConfigError(f"max_per_state must be at least 1 or None, got {self.max_per_state}")
 
 
 def a0_points(a0) -> np.ndarray | None:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from hardware.errors import UsageError
 from policy.data import AugmentConfig, augment, split_by_trial
 from policy.normalize import Normalizer, fixed_count
 from policy.pairs import PairConfig, PreferenceError, PreferenceState, state_pairs
@@ -235,7 +236,7 @@ def train_pair_epochs(loop: PairLoop, net: torch.nn.Module, opt: torch.optim.Opt
                 bar.update(job, advance=1, loss=lv, acc=acc, its=steps_run / max(run_wall, 1e-9))
             loss_sum, acc_sum, n_sum = _reduce_sums([loss_sum, acc_sum, n_sum], loop)
             if n_sum == 0:
-                raise ValueError(f"{len(loop.train_idx)} training states cannot feed {loop.world} processes")
+                raise UsageError(f"{len(loop.train_idx)} training states cannot feed {loop.world} processes")
             st.pairs_seen += int(n_sum)
             val = validate_fn()
             st.history.append({"epoch": epoch + 1, "step": st.step, "train_loss": loss_sum / n_sum,

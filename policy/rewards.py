@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from hardware.cloud import PointCloud
+from hardware.errors import ConfigError
 from policy.checkpoint import CheckpointError, describe, load_policy
 from policy.dpo import DEFAULT_BETA, dpo_beta, dpo_reference_id
 from policy.model import Candidates, DiffusionPolicy, EncodedState
@@ -100,9 +101,9 @@ class ImplicitScorer:
                  beta: float | None = None, t_fraction: float = LOW_NOISE_FRACTION, common_noise: bool = True,
                  check_reference: bool = True):
         if draws < 1:
-            raise ValueError(f"draws must be at least 1, got {draws}")
+            raise ConfigError(f"draws must be at least 1, got {draws}")
         if not 0 < t_fraction <= 1:
-            raise ValueError(f"t_fraction must be in (0, 1], got {t_fraction}")
+            raise ConfigError(f"t_fraction must be in (0, 1], got {t_fraction}")
         a, b = describe(dpo), describe(sl)
         for key in a:
             if a[key] != b[key]:

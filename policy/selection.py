@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from hardware.errors import ConfigError
 from hardware.primitives import Action
 from hardware.tasks import TaskSpec, get_task
 from policy.model import Candidates
@@ -82,21 +83,21 @@ def selection_order(rewards: np.ndarray | None, n: int, rule: str, *, temperatur
                     rng: np.random.Generator | None = None) -> tuple[int, ...]:
     """The order in which candidates are tried under ``rule`` (ties in argmax: lower index first)."""
     if rule not in RULES:
-        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        raise ConfigError(f"rule must be one of {RULES}, got {rule!r}")
     if rule == "first":
         return tuple(range(n))
     rng = rng or np.random.default_rng(0)
     if rule == "random":
         return tuple(int(i) for i in rng.permutation(n))
     if rewards is None:
-        raise ValueError(f"rule {rule!r} needs rewards")
+        raise ConfigError(f"rule {rule!r} needs rewards")
     r = np.asarray(rewards, dtype=np.float64)
     if r.shape != (n,) or not np.isfinite(r).all():
         raise ValueError(f"rewards must be {n} finite numbers, got shape {r.shape}")
     if rule == "argmax":
         return tuple(int(i) for i in np.argsort(-r, kind="stable"))
     if not temperature > 0:
-        raise ValueError(f"softmax temperature must be positive, got {temperature}")
+        raise ConfigError(f"softmax temperature must be positive, got {temperature}")
     # Gumbel-top-k: sorting r/τ + Gumbel noise samples a whole order without replacement from softmax(r/τ).
     keys = r / temperature + rng.gumbel(size=n)
     return tuple(int(i) for i in np.argsort(-keys, kind="stable"))

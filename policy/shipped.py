@@ -9,6 +9,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from hardware.errors import UsageError
+
 ROOT = Path(__file__).parent / "checkpoints"
 SHIP_FILES = ("policy.json", "model.safetensors", "loss.png")
 
@@ -25,7 +27,7 @@ def shipped_checkpoints(task: str) -> dict[str, Path]:
     missing = [str(d) for d in dirs.values() if not (d / "policy.json").exists()]
     if missing:
         have = ", ".join(shipped_tasks()) or "none"
-        raise ValueError(f"no shipped checkpoint for task {task!r} (missing {', '.join(missing)}); shipped: {have}. "
+        raise UsageError(f"no shipped checkpoint for task {task!r} (missing {', '.join(missing)}); shipped: {have}. "
                          f"Train one with: deformpam bench pipeline --task {task}")
     return dirs
 
@@ -36,7 +38,7 @@ def ship(task: str, run_dir: Path) -> dict[str, Path]:
     for role in ("sl", "dpo"):
         src, dst = Path(run_dir) / role, ROOT / task / role
         if not (src / "policy.json").exists():
-            raise ValueError(f"{src} holds no checkpoint")
+            raise UsageError(f"{src} holds no checkpoint")
         dst.mkdir(parents=True, exist_ok=True)
         for name in SHIP_FILES:
             if (src / name).exists():

@@ -25,6 +25,7 @@ import torch.distributed as dist
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from hardware.errors import ConfigError, UsageError
 from hardware.files import atomic_write
 from hardware.tasks import TaskSpec, get_task
 from policy.checkpoint import (
@@ -105,7 +106,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if not self.low_noise_weight >= 1.0:  # written so that NaN fails too
-            raise ValueError(f"low_noise_weight must be >= 1 (1 = plain x0-MSE), got {self.low_noise_weight}")
+            raise ConfigError(f"low_noise_weight must be >= 1 (1 = plain x0-MSE), got {self.low_noise_weight}")
 
     def resolved(self, task: TaskSpec, device: torch.device) -> TrainConfig:
         """Fill in every default that depends on the task or device."""
@@ -409,7 +410,7 @@ def _train(states, task: TaskSpec, out: Path, cfg0: TrainConfig, dd: _Dist,
                                                                legacy)[0])
     cfg = cfg0.resolved(task, device)
     if not states:
-        raise ValueError("no training states given")
+        raise UsageError("no training states given")
     policy = DiffusionPolicy(task, cfg.model, cfg.diffusion, net=build_net(cfg.model, cfg.seed), device=device)
     net, diffusion = policy.net, policy.diffusion
     if cfg.init_from is not None:

@@ -1,13 +1,16 @@
 """Errors the session store raises, so callers can tell a bad file from a bug.
 
 All are ``ValueError`` subclasses (like ``hardware.errors``): a broken store or a malformed
-record is bad input, and the CLI turns ``ValueError`` into ``error: ...`` and exit code 2.
+record is bad input. They derive from the project's root ``hardware.errors.DeformpamError`` too, which
+the CLI turns into ``error: ...`` and exit code 2.
 """
 
 from __future__ import annotations
 
+from hardware.errors import DeformpamError
 
-class SessionStoreError(ValueError):
+
+class SessionStoreError(DeformpamError, ValueError):
     """Base of everything the store refuses; the message says what and where."""
 
 

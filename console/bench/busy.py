@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from console.bench.perf import PerfConfig
+from hardware.errors import UsageError
 
 #: (name, use the product's policy) of the two thread policies compared.
 POLICIES = (("torch_default", False), ("product", True))
@@ -39,7 +40,7 @@ class BusyConfig:
 
     def __post_init__(self) -> None:
         if self.busy < 1 or self.rounds < 1:
-            raise ValueError("--busy-cores and --rounds must be at least 1")
+            raise UsageError("--busy-cores and --rounds must be at least 1")
 
 
 def _spinners(k: int) -> list[subprocess.Popen]:

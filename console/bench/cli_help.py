@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from console.choices import COMMANDS
+from hardware.errors import UsageError
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGET_S = 0.5
@@ -39,7 +40,7 @@ def _time_once(argv: list[str]) -> float:
 def bench_help(repeats: int = 20, commands: list[str] | None = None) -> dict:
     """Median, p90 and max wall seconds of ``--help`` for the top level and each command."""
     if repeats < 1:
-        raise ValueError(f"repeats must be >= 1, got {repeats}")
+        raise UsageError(f"repeats must be >= 1, got {repeats}")
     names = top_level_commands() if commands is None else list(commands)
     cases = {"python -c pass": ["-c", "pass"], "deformpam --help": ["-m", "console.cli", "--help"]}
     cases |= {f"deformpam {c} --help": ["-m", "console.cli", c, "--help"] for c in names}

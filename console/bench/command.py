@@ -15,6 +15,7 @@ from rich.table import Table
 from console.bench import learning
 from console.choices import TASKS
 from console.experiments import command as experiment
+from hardware.errors import UsageError
 
 
 def _bench(bsub: argparse._SubParsersAction, name: str, func, help: str, description: str,
@@ -172,7 +173,7 @@ def bench_policy(args: argparse.Namespace) -> int:
     model = ModelConfig.tiny() if args.size == "tiny" else None
     policy = DiffusionPolicy.load(args.checkpoint) if args.checkpoint else None
     if args.dpo and policy is None:
-        raise ValueError("--dpo needs --checkpoint: the SL model it was finetuned from")
+        raise UsageError("--dpo needs --checkpoint: the SL model it was finetuned from")
     figures = bench_propose(policy, task=args.task, n=args.n, repeats=args.repeats, model=model)
     if not args.skip_score:
         from policy.bench_score import bench_score

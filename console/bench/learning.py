@@ -17,6 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from console.choices import TASKS
+from hardware.errors import UsageError
 
 CEILING_DESCRIPTION = """\
 The data ceiling of stage 1. From --seeds held-out initial states (counting up from --first-seed,
@@ -73,9 +74,9 @@ def bench_ceiling(args: argparse.Namespace) -> int:
     rules = tuple(r.strip() for r in args.rules.split(",") if r.strip())
     bad = [r for r in rules if r not in RULES]
     if bad or not rules:
-        raise ValueError(f"--rules: unknown rule(s) {bad}; known: {', '.join(RULES)}")
+        raise UsageError(f"--rules: unknown rule(s) {bad}; known: {', '.join(RULES)}")
     if args.seeds < 2:
-        raise ValueError("--seeds must be at least 2 (an interval needs two trials)")
+        raise UsageError("--seeds must be at least 2 (an interval needs two trials)")
     task = get_task(args.task)
     expert = make_expert(task.name, vetted=not args.raw)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
@@ -122,7 +123,7 @@ def bench_fit_cmd(args: argparse.Namespace) -> int:
     from policy.bench_fit import bench_fit
 
     if args.states < 1:
-        raise ValueError("--states must be at least 1")
+        raise UsageError("--states must be at least 1")
     epochs = args.epochs or FIT_EPOCHS[args.model]
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -20,6 +20,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from hardware.errors import UsageError
+
 SIZES = ("default", "tiny")
 
 
@@ -64,11 +66,11 @@ class PerfConfig:
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.repeats < 1 or self.n < 1:
-            raise ValueError("--steps, --repeats and the candidate count must be at least 1")
+            raise UsageError("--steps, --repeats and the candidate count must be at least 1")
         if self.size not in SIZES:
-            raise ValueError(f"size must be one of {SIZES}, got {self.size!r}")
+            raise UsageError(f"size must be one of {SIZES}, got {self.size!r}")
         if self.dpo is not None and self.policy is None:
-            raise ValueError("--dpo needs --policy: the SL model it was finetuned from proposes and is the reference")
+            raise UsageError("--dpo needs --policy: the SL model it was finetuned from proposes and is the reference")
 
 
 def perf_models(cfg: PerfConfig):

@@ -15,6 +15,7 @@ from console.bench import command as bench
 from console.cli import demo, run, sessions, sim, train
 from console.experiments import command as experiment
 from console.runtime.threads import apply_threads, choose_threads, prepare_openmp
+from hardware.errors import DeformpamError
 
 COMMANDS = (demo, run, sim, experiment, bench, sessions, train)
 #: Commands that run torch: they get the thread policy (console.runtime.threads) before any work.
@@ -52,6 +53,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except ValueError as exc:  # bad input: say what is wrong, no traceback
+    except DeformpamError as exc:  # the project refused: say what is wrong, no traceback (a bug shows one)
         print(f"deformpam {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from console.choices import MODES, TASKS
+from hardware.errors import UsageError
 
 if TYPE_CHECKING:
     import numpy as np
@@ -129,9 +130,9 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
 
     console = Console()
     if args.trials < 1:
-        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+        raise UsageError(f"--trials must be >= 1, got {args.trials}")
     if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+        raise UsageError(f"--steps must be >= 1, got {args.steps}")
     console.print(f"[bold]demo[/]: {task.name} on the simulated cell, method [bold]{method.name}[/] "
                   f"(SL {method.identities['sl']}, DPO {method.identities['dpo']}), N = {args.candidates}; "
                   "no terminal or --headless, so RAS decides every step")

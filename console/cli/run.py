@@ -12,6 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from console.choices import MODES, SESSIONS_ENV, TASKS
+from hardware.errors import UsageError
 from policy.method_specs import METHODS
 
 if TYPE_CHECKING:
@@ -83,11 +84,11 @@ def run(args: argparse.Namespace) -> int:
 
     task = get_task(args.task)
     if args.trials < 1:
-        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+        raise UsageError(f"--trials must be >= 1, got {args.trials}")
     if args.states is not None and args.states < 1:
-        raise ValueError(f"--states must be >= 1, got {args.states}")
+        raise UsageError(f"--states must be >= 1, got {args.states}")
     if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+        raise UsageError(f"--steps must be >= 1, got {args.steps}")
     config = config_from_args(args)
     method = config.build_method()
     choose = stand_in(config.mode, k_aux=args.k_aux)

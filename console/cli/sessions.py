@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from console.choices import SESSIONS_ENV
+from hardware.errors import UsageError
 
 if TYPE_CHECKING:  # the store (numpy, SQLite) loads in the command that reads it, not for --help
     from sessions.summary import SessionSummary
@@ -290,9 +291,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.fps != 1:
         given.append("--fps")
     if given:
-        raise ValueError(f"{', '.join(given)} apply to --format lerobot only")
+        raise UsageError(f"{', '.join(given)} apply to --format lerobot only")
     if len(args.ids) != 1:
-        raise ValueError(f"the folder format exports one session: name exactly one ID (got {len(args.ids)}); "
+        raise UsageError(f"the folder format exports one session: name exactly one ID (got {len(args.ids)}); "
                          "several sessions or a --task go to one dataset with --format lerobot")
     with open_store(args.sessions_root, create=False, read_only=True) as store:
         rep = export_session(store, store.resolve_session_id(args.ids[0]), args.dir)

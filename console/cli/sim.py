@@ -12,6 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from console.choices import TASKS
+from hardware.errors import UsageError
 
 if TYPE_CHECKING:  # the simulator and metrics (torch, POT) load when a trial runs, not for --help
     from hardware.sim.rollout import Rollout
@@ -55,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     task = get_task(args.task)
     steps = task.max_steps if args.steps is None else args.steps
     if steps < 0:
-        raise ValueError(f"--steps must be >= 0, got {steps}")
+        raise UsageError(f"--steps must be >= 0, got {steps}")
     out = args.out or Path("runs/sim") / f"{task.name}-seed{args.seed}"
     console = Console(stderr=args.json)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 from rich.console import Console
 
 from console.choices import PRESETS, SESSIONS_ENV, TASKS
+from hardware.errors import UsageError
 
 if TYPE_CHECKING:  # the store and the trainers load when a stage runs, not for --help
     from sessions import Selection
@@ -160,7 +161,7 @@ def train_sl(args: argparse.Namespace) -> int:
     store, sel = _selection(args)
     data = build_sl_dataset(store, sel, use_ranking_a0=args.with_stage2_a0)
     if not data.states:
-        raise ValueError(f"no annotated '{args.task}' states in {store.root} for this selection")
+        raise UsageError(f"no annotated '{args.task}' states in {store.root} for this selection")
     for problem in data.skipped:
         console.print(f"[yellow]skipped[/] {problem}")
     console.print(f"training on {len(data.states)} states ({len(data.train)} train / {len(data.validation)} "
@@ -185,7 +186,7 @@ def _check_sl(path: Path, task: str) -> None:
 
     found = read_meta(path)["task"]
     if found != task:
-        raise ValueError(f"--sl {path} is a '{found}' policy, not a '{task}' one")
+        raise UsageError(f"--sl {path} is a '{found}' policy, not a '{task}' one")
 
 
 def _preference_data(args: argparse.Namespace, console: Console):
@@ -198,7 +199,7 @@ def _preference_data(args: argparse.Namespace, console: Console):
     for problem in data.skipped:
         console.print(f"[yellow]skipped[/] {problem}")
     if not data.states:
-        raise ValueError(f"no ranked '{args.task}' states (stage-2 ranking annotations) in {store.root} for this "
+        raise UsageError(f"no ranked '{args.task}' states (stage-2 ranking annotations) in {store.root} for this "
                          "selection: record ranking-mode sessions first (deformpam run --mode ranking --policy SL)")
     console.print(f"{len(data.states)} ranked states ({len(data.train)} train / {len(data.validation)} validation) "
                   f"from {len(data.trials)} trials")

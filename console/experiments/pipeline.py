@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hardware.errors import UsageError
 from hardware.tasks import get_task
 from sessions import Selection, build_preference_dataset, build_sl_dataset, open_store
 
@@ -79,7 +80,7 @@ class PipelineConfig:
         """The paper's sizes times ``scale``; ``quick``: a structural smoke run of a few minutes."""
         spec = get_task(task)
         if not scale > 0:
-            raise ValueError(f"--scale must be positive, got {scale}")
+            raise UsageError(f"--scale must be positive, got {scale}")
         s1, s2 = PAPER_SIZES[spec.name]
         if quick:
             base = dict(stage1_states=12, stage2_states=6, k_aux=3, n_candidates=4, trials=2, max_steps=2,
@@ -97,12 +98,12 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         unknown = sorted(set(self.methods) - set(ALL_METHODS))
         if unknown:
-            raise ValueError(f"unknown method(s) {unknown}; choose from {list(ALL_METHODS)}")
+            raise UsageError(f"unknown method(s) {unknown}; choose from {list(ALL_METHODS)}")
         if self.model not in ("small", "default", "tiny"):
-            raise ValueError(f"model must be small, default or tiny, got {self.model!r}")
+            raise UsageError(f"model must be small, default or tiny, got {self.model!r}")
         for name in ("stage1_states", "stage2_states", "trials", "n_candidates"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+                raise UsageError(f"{name} must be at least 1, got {getattr(self, name)}")
 
     @property
     def steps(self) -> int:
@@ -223,12 +224,12 @@ class Pipeline:
             if same_settings(json.loads(cfg_file.read_text()), config):
                 self.stages = json.loads(self.stages_file.read_text())
             else:
-                raise ValueError(f"{self.out} holds a run with other settings (see {cfg_file}); choose another --out "
+                raise UsageError(f"{self.out} holds a run with other settings (see {cfg_file}); choose another --out "
                                  "or delete it")
         if not finished_only:
             cfg_file.write_text(json.dumps(config.to_dict(), indent=2))
         elif not self.stages:
-            raise ValueError(f"nothing to report in {self.out}: no finished stage with these settings")
+            raise UsageError(f"nothing to report in {self.out}: no finished stage with these settings")
         self.store = open_store(self.out / "sessions", create=not finished_only)
 
     def close(self) -> None:
@@ -378,7 +379,7 @@ class Pipeline:
             # stage 2 only when a stage-2 model is evaluated (an SL-only study skips it)
             s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl)) if need - {"sl"} else None
         except NotFinished as exc:
-            raise ValueError(f"nothing to report in {self.out} yet: stage {exc} has not finished") from None
+            raise UsageError(f"nothing to report in {self.out} yet: stage {exc} has not finished") from None
         ckpts: dict[str, Path] = {"sl": sl}
         trainers = {
             "dpo": lambda: self._stage("train_dpo", lambda: self.train_dpo(sl, s2["session"]))["checkpoint"],

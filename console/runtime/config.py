@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from console.runtime.loop import session_mode
+from hardware.errors import UsageError
 from sessions import SessionMode
 
 if TYPE_CHECKING:
@@ -52,17 +53,17 @@ class RunConfig:
         ckpts = self.checkpoints
         if not ckpts:
             if self.method is not None:
-                raise ValueError(f"--method {self.method} needs checkpoints (--policy, and --dpo/--reward/--sl-sl as "
+                raise UsageError(f"--method {self.method} needs checkpoints (--policy, and --dpo/--reward/--sl-sl as "
                                  "it requires)")
             if self.mode in PROPOSING_MODES:
-                raise ValueError(f"--mode {self.mode} needs --policy CKPT (a policy that proposes candidates)")
+                raise UsageError(f"--mode {self.mode} needs --policy CKPT (a policy that proposes candidates)")
             return
         from policy.methods import method_spec  # deferred: policy.methods loads torch
 
         need = method_spec(self.method_name).requires
         unused = sorted(set(ckpts) - set(need))
         if unused:
-            raise ValueError(f"method {self.method_name!r} uses the checkpoints {list(need)}; also given: {unused} "
+            raise UsageError(f"method {self.method_name!r} uses the checkpoints {list(need)}; also given: {unused} "
                              "(drop them or pick another --method)")
 
     @property
@@ -88,5 +89,5 @@ class RunConfig:
 
         method = build_method(self.method_name, self.checkpoints)
         if method.proposer.task.name != self.task:
-            raise ValueError(f"the checkpoint is for task {method.proposer.task.name!r}, not {self.task!r}")
+            raise UsageError(f"the checkpoint is for task {method.proposer.task.name!r}, not {self.task!r}")
         return method

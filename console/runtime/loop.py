@@ -19,7 +19,7 @@ import numpy as np
 
 from hardware.annotation import RankingAnnotation
 from hardware.cloud import PointCloud, RGBDFrame
-from hardware.errors import InvalidJointStateError
+from hardware.errors import InvalidJointStateError, UsageError
 from hardware.metrics import Metrics
 from hardware.primitives import Action
 from hardware.robot import ExecutionResult, ExecutionStatus, Robot
@@ -445,7 +445,7 @@ def captured_target_metrics(store: SessionStore, task: TaskSpec, object_name: st
     def metrics(cloud: PointCloud) -> Metrics:
         target = store.latest_target(task, name)
         if target is None or target.cloud is None:
-            raise ValueError(f"no target captured for object {name!r} of task {task.name!r}: capture one (key t in "
+            raise UsageError(f"no target captured for object {name!r} of task {task.name!r}: capture one (key t in "
                              "the console) before metrics can be computed on a real cell")
         return evaluate(cloud.points, task, target=target.cloud.points)
     return metrics
@@ -454,7 +454,7 @@ def captured_target_metrics(store: SessionStore, task: TaskSpec, object_name: st
 def ras_choice(proposal: Proposal) -> Choice:
     """Autonomous RAS: the best-rewarded candidate, the others as fallbacks in reward order."""
     if not proposal.candidates:
-        raise ValueError("autonomous mode needs a policy that proposes candidates")
+        raise UsageError("autonomous mode needs a policy that proposes candidates")
     best, *rest = proposal.order
     return Choice(Decision.approved(best), proposal.candidates[best], fallbacks=tuple(rest))
 
@@ -463,7 +463,7 @@ def session_mode(name: str) -> SessionMode:
     try:
         return SessionMode(name)
     except ValueError:
-        raise ValueError(f"unknown mode {name!r}; known: {', '.join(m.value for m in SessionMode)}") from None
+        raise UsageError(f"unknown mode {name!r}; known: {', '.join(m.value for m in SessionMode)}") from None
 
 
 def ranked_choice(candidates: Sequence[Action], annotation: RankingAnnotation) -> Choice:

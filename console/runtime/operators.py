@@ -10,6 +10,7 @@ import numpy as np
 
 from console.runtime.loop import Choice, Observed, Proposal, ranked_choice, ras_choice, session_mode
 from console.runtime.wiring import SimSetup
+from hardware.errors import UsageError
 from hardware.sim.annotator import LookaheadAnnotator
 from hardware.sim.registry import make_expert
 from sessions import Decision, SessionMode, Stage1Annotation
@@ -29,7 +30,7 @@ def oracle_choice(k_expert: int = 9) -> ChooseFn:
     """Ranking mode's stand-in operator: the lookahead oracle ranks the candidates and gives a0."""
     def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
         if not proposal.candidates:
-            raise ValueError("ranking mode needs a policy that proposes candidates (--policy CKPT)")
+            raise UsageError("ranking mode needs a policy that proposes candidates (--policy CKPT)")
         oracle = LookaheadAnnotator(make_expert(setup.sim.task.name), k_expert=k_expert)
         res = oracle.annotate(setup.sim, list(proposal.candidates), rng=rng)
         return ranked_choice(proposal.candidates, res.annotation)

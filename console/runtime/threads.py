@@ -19,6 +19,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+from hardware.errors import UsageError
+
 #: Environment variable that fixes the thread count for every deformpam program (like --threads).
 THREADS_ENV = "DEFORMPAM_THREADS"
 
@@ -99,16 +101,16 @@ def choose_threads(requested: int | None = None, *, cores: int | None = None, lo
         others = others_busy_cores() if load is None else max(0.0, load)
     if requested is not None:
         if requested < 1:
-            raise ValueError(f"--threads must be at least 1, got {requested}")
+            raise UsageError(f"--threads must be at least 1, got {requested}")
         return ThreadChoice(requested, cores, others, f"{requested} as asked")
     env = os.environ.get(THREADS_ENV, "").strip()
     if env:
         try:
             n = int(env)
         except ValueError:
-            raise ValueError(f"${THREADS_ENV} must be a whole number of threads, got {env!r}") from None
+            raise UsageError(f"${THREADS_ENV} must be a whole number of threads, got {env!r}") from None
         if n < 1:
-            raise ValueError(f"${THREADS_ENV} must be at least 1, got {n}")
+            raise UsageError(f"${THREADS_ENV} must be at least 1, got {n}")
         return ThreadChoice(n, cores, others, f"{n} from ${THREADS_ENV}")
     busy = min(cores, math.floor(others + 0.5))  # cores other work keeps busy, rounded to the nearest
     n = max(1, cores - busy)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING
 
+from hardware.errors import UsageError
+
 if TYPE_CHECKING:
     from console.runtime.config import RunConfig
 
@@ -25,7 +27,7 @@ def run_interactive(config: RunConfig) -> int:
 
 def require_terminal() -> None:
     if not sys.stdin.isatty() or not sys.stdout.isatty():
-        raise ValueError("the interactive console needs a terminal (stdin and stdout a TTY): add --headless")
+        raise UsageError("the interactive console needs a terminal (stdin and stdout a TTY): add --headless")
 
 
 def run_console(config: RunConfig, store, *, method=None) -> int:

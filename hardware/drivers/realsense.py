@@ -27,7 +27,13 @@ import numpy as np
 
 from hardware.cell import CameraConfig
 from hardware.cloud import CameraIntrinsics, RGBDFrame
-from hardware.errors import CameraNotConnectedError, CameraTimeoutError, CellConfigError, MissingDriverError
+from hardware.errors import (
+    CameraNotConnectedError,
+    CameraTimeoutError,
+    CellConfigError,
+    ConfigError,
+    MissingDriverError,
+)
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +199,7 @@ class RealSenseCamera:
                  source: FrameSource | None = None):
         self._rs = _rs()
         if not timeout_s > 0:
-            raise ValueError(f"RealSenseCamera: timeout_s must be > 0 s, got {timeout_s!r}")
+            raise ConfigError(f"RealSenseCamera: timeout_s must be > 0 s, got {timeout_s!r}")
         self.config = config
         self.fps = int(fps)
         self.timeout_s = float(timeout_s)

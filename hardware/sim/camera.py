@@ -31,7 +31,7 @@ from scipy import ndimage
 
 from hardware.camera_spec import DEFAULT_CAMERA_SPEC, CameraSpec  # the spec a capture renders through
 from hardware.cloud import CameraIntrinsics, RGBDFrame
-from hardware.errors import CameraNotConnectedError, InvalidCloudError
+from hardware.errors import CameraNotConnectedError, ConfigError, InvalidCloudError
 from hardware.tasks import TABLE, TASKS
 
 FLOOR_Z = -0.75  # the floor under the table top (m)
@@ -291,11 +291,11 @@ class FakeCamera:
         clock: Callable[[], float] = time.time,
     ):
         if depth_noise_std < 0:
-            raise ValueError(f"depth_noise_std must be >= 0, got {depth_noise_std}")
+            raise ConfigError(f"depth_noise_std must be >= 0, got {depth_noise_std}")
         if seed < 0:
-            raise ValueError(f"seed must be >= 0, got {seed}")
+            raise ConfigError(f"seed must be >= 0, got {seed}")
         if splat_radius < 0:
-            raise ValueError(f"splat_radius must be >= 0, got {splat_radius}")
+            raise ConfigError(f"splat_radius must be >= 0, got {splat_radius}")
         self._get_object = _resolve_source(source)
         self.spec = spec
         self.seed = int(seed)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hardware.errors import ConfigError
 from hardware.metrics import primary_score
 from hardware.sim.base import Expert
 from hardware.sim.registry import make_cell, make_expert
@@ -42,7 +43,7 @@ def run_rule(task_name: str, seed: int, rule: str, *, expert: Expert | None = No
     member of {a0} ∪ auxiliary (``"mixture"``) or a random auxiliary action (``"auxiliary"``, a0 when
     there is none)."""
     if rule not in RULES:
-        raise ValueError(f"unknown rule {rule!r}; known: {', '.join(RULES)}")
+        raise ConfigError(f"unknown rule {rule!r}; known: {', '.join(RULES)}")
     cell = make_cell(task_name, seed)
     task = cell.task
     expert = expert if expert is not None else make_expert(task_name)

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hardware.cell import CellConfig
-from hardware.errors import InvalidActionError
+from hardware.errors import ConfigError, InvalidActionError
 from hardware.robot import ExecutionResult, ExecutionStatus, RobotBase
 from hardware.safety.types import Plan
 from hardware.sim.base import SimCell
@@ -57,7 +57,7 @@ class FakeRobot(RobotBase):
                  time_scale: float = 0.0, control_dt: float = 0.05, default_timeout_s: float | None = None):
         super().__init__(cell, checker)
         if time_scale < 0:
-            raise ValueError(f"time_scale must be >= 0, got {time_scale}")
+            raise ConfigError(f"time_scale must be >= 0, got {time_scale}")
         self.sim = sim
         self.time_scale = float(time_scale)
         self.control_dt = float(control_dt)
@@ -73,7 +73,7 @@ class FakeRobot(RobotBase):
     def inject(self, fault: Fault) -> None:
         """Arm ``fault`` for the next execution (faults strike in the order injected)."""
         if not 0.0 <= fault.at <= 1.0:
-            raise ValueError(f"fault.at must be in [0, 1], got {fault.at}")
+            raise ConfigError(f"fault.at must be in [0, 1], got {fault.at}")
         self._faults.append(fault)
 
     def corrupt_reading(self, joint: int, value: float) -> None:

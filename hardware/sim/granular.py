@@ -34,6 +34,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from hardware.errors import ConfigError
 from hardware.primitives import Action, PrimitiveKind
 from hardware.targets import in_letter_t
 from hardware.tasks import TABLE, TaskSpec
@@ -344,7 +345,7 @@ class GranularPile:
         """A disordered initial pile: two to four heaps of random mass and footprint in
         the workspace, each placed where little of it lies inside the letter T."""
         if n_particles < 1:
-            raise ValueError(f"a pile needs at least one particle, got {n_particles}")
+            raise ConfigError(f"a pile needs at least one particle, got {n_particles}")
         rng = np.random.default_rng(seed)
         ws_lo, ws_hi = np.asarray(task.workspace.lo[:2]), np.asarray(task.workspace.hi[:2])
         n_blobs = int(rng.integers(2, 5))

@@ -19,6 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from hardware.errors import ConfigError
 from hardware.primitives import Action
 from hardware.targets import ROPE_LENGTH
 from hardware.tasks import TABLE, TaskSpec
@@ -187,7 +188,7 @@ class Rope:
         self-crossings, resampled to rest length, given an unknotted over/under
         pattern and relaxed under gravity and contact."""
         if not 40 <= n_particles <= 80:
-            raise ValueError(f"n_particles must be in [40, 80], got {n_particles}")
+            raise ConfigError(f"n_particles must be in [40, 80], got {n_particles}")
         rng = np.random.default_rng(seed)
         ws_lo = np.asarray(task.workspace.lo)[:2]
         ws_hi = np.asarray(task.workspace.hi)[:2]
