@@ -14,10 +14,10 @@ import time
 
 import torch
 
+from deformpam_toys import toy_states
 from policy.bench import ddim_quality
 from policy.config import ModelConfig
 from policy.model import DiffusionPolicy
-from policy.toy import toy_states
 from policy.train_sl import TrainConfig, train
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deformpam_toys import assign_modes, toy_preference_states, toy_sl_states
 from policy.bench_score import bench_score, draws_tradeoff
 from policy.checkpoint import load_policy
 from policy.config import ModelConfig
@@ -29,8 +30,6 @@ from policy.data import collate, prepare_states
 from policy.dpo import DPOConfig, evaluate_dpo, train_dpo
 from policy.pairs import preference_pairs
 from policy.rewards import DEFAULT_DRAWS, ImplicitScorer, ranking_auc
-from policy.toy import assign_modes
-from policy.toy_prefs import toy_preference_states, toy_sl_states
 from policy.train_sl import TrainConfig, _generator, noise_and_timesteps, sl_loss, train
 
 

@@ -13,11 +13,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from deformpam_toys import assign_modes, sheet_cloud, toy_states
 from hardware.tasks import get_task
 from policy.config import ModelConfig
 from policy.data import AugmentConfig, collate, prepare_states
 from policy.model import DiffusionPolicy, resolve_device
-from policy.toy import assign_modes, sheet_cloud, toy_states
 from policy.train_sl import _generator, noise_and_timesteps, sl_loss
 
 

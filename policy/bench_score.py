@@ -17,12 +17,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from deformpam_toys import sheet_cloud
 from hardware.tasks import get_task
 from policy.config import ModelConfig
 from policy.methods import METHODS, Method
 from policy.model import DiffusionPolicy
 from policy.rewards import DEFAULT_DRAWS, ImplicitScorer, ranking_auc
-from policy.toy import sheet_cloud
 
 PAPER_STEPS = 100
 PAPER_DRAWS = 100

@@ -41,12 +41,12 @@ WEIGHTS_FILE = "model.safetensors"
 POLICY_REQUIRED = ("task", "model", "diffusion", "normalization", "weights")
 
 #: Modules of ``policy/`` that do not decide what a checkpoint's weights are or how they were trained:
-#: the package's lazy re-exports, benchmarks, toy data, the method tables, the selection rule and the
+#: the package's lazy re-exports, benchmarks, the method tables, the selection rule and the
 #: shipped-checkpoint finder. They are left out of the checkpoint's code digest, so editing them does not
 #: change what new checkpoints record. Every other module is hashed (the network, its configuration, the
 #: diffusion process, the input frame, data and augmentation, the SL / DPO / reward-head training, the
 #: rewards, this format), a module added later included.
-NOT_MODEL_SOURCES = ("__init__.py", "bench*.py", "toy*.py", "method_specs.py", "methods.py", "selection.py",
+NOT_MODEL_SOURCES = ("__init__.py", "bench*.py", "method_specs.py", "methods.py", "selection.py",
                      "shipped.py")
 
 

@@ -6,8 +6,8 @@ import sys
 
 import torch
 
+from deformpam_toys import toy_preference_states
 from policy.dpo import DPOConfig, train_dpo
-from policy.toy_prefs import toy_preference_states
 
 if __name__ == "__main__":
     torch.set_num_threads(1)

@@ -6,8 +6,8 @@ import sys
 
 import torch
 
+from deformpam_toys import toy_states
 from policy.config import ModelConfig
-from policy.toy import toy_states
 from policy.train_sl import TrainConfig, train
 
 if __name__ == "__main__":

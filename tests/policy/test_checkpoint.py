@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
+from deformpam_toys import toy_states
 from policy.checkpoint import CheckpointError, load_policy
 from policy.config import ModelConfig
 from policy.model import DiffusionPolicy
-from policy.toy import toy_states
 
 
 @pytest.fixture(scope="module")

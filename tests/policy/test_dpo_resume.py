@@ -12,10 +12,10 @@ import torch
 from safetensors.torch import load_file
 
 import policy.dpo as dpo_mod
+from deformpam_toys import toy_preference_states, toy_sl_states
 from policy.checkpoint import CheckpointError, load_policy
 from policy.config import ModelConfig
 from policy.dpo import DPOConfig, train_dpo
-from policy.toy_prefs import toy_preference_states, toy_sl_states
 from policy.train_sl import TrainConfig, train
 from tests.waiting import deadline
 

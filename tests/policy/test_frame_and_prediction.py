@@ -72,7 +72,7 @@ def test_first_checkpoints_keep_their_meaning(tmp_path):
 
 
 def test_self_conditioning_model_samples_without_leaks():
-    from policy.toy import toy_states
+    from deformpam_toys import toy_states
 
     cfg = ModelConfig.preset("tiny", get_task("rope"), self_condition=True)
     pol = DiffusionPolicy("rope", cfg, device="cpu", seed=2)
@@ -97,7 +97,7 @@ def test_self_conditioning_model_samples_without_leaks():
 
 
 def test_self_conditioning_training_runs_and_is_deterministic(tmp_path):
-    from policy.toy import toy_states
+    from deformpam_toys import toy_states
     from policy.train_sl import TrainConfig, train
 
     cfg = TrainConfig(epochs=3, batch_size=2, model=ModelConfig.preset("tiny", get_task("rope"), self_condition=True),

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 import torch
 
+from deformpam_toys import toy_states
 from policy.config import ModelConfig
 from policy.model import DiffusionPolicy, build_net
 from policy.network import farthest_point_indices
-from policy.toy import toy_states
 
 
 @pytest.fixture(scope="module")

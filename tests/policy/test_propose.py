@@ -2,13 +2,13 @@ import numpy as np
 import pytest
 import torch
 
+from deformpam_toys import toy_states
 from hardware.cloud import PointCloud
 from hardware.errors import InvalidCloudError
 from hardware.primitives import PrimitiveKind
 from hardware.tasks import get_task
 from policy.config import DiffusionConfig, ModelConfig
 from policy.model import Candidates, DiffusionPolicy
-from policy.toy import toy_states
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from deformpam_toys import toy_preference_states
 from policy.checkpoint import CheckpointError
 from policy.config import ModelConfig
 from policy.explicit import ExplicitRewardModel, ExplicitScorer
@@ -11,7 +12,6 @@ from policy.methods import METHODS, Decision, build_method, method_spec
 from policy.model import DiffusionPolicy
 from policy.rewards import ImplicitScorer, NullScorer, RandomScorer, Scorer
 from policy.selection import select, selection_order, softmax_probabilities
-from policy.toy_prefs import toy_preference_states
 
 CANDS = np.array([[[x, 0.0, 0.005], [x + 0.05, 0.0, 0.005]] for x in (-0.2, -0.1, 0.0, 0.1, 0.2)], np.float32)
 REWARDS = np.array([0.1, 0.9, 0.5, 0.7, -0.3])

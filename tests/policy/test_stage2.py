@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from deformpam_toys import assign_modes, toy_preference_states, toy_sl_states
 from policy.checkpoint import CheckpointError, load_policy
 from policy.config import ModelConfig, from_dict, to_dict
 from policy.data import AugmentConfig
@@ -31,8 +32,6 @@ from policy.methods import build_method
 from policy.model import digest, weights_bytes
 from policy.prefdata import collate_pairs, generator, prepare_preference_states
 from policy.rewards import ImplicitScorer, ranking_auc
-from policy.toy import assign_modes
-from policy.toy_prefs import toy_preference_states, toy_sl_states
 from policy.train_sl import TrainConfig, train
 
 

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
+from deformpam_toys import assign_modes, toy_states
 from hardware.tasks import get_task
 from policy.checkpoint import CheckpointError
 from policy.config import ModelConfig, from_dict, to_dict
 from policy.data import AugmentConfig, SLSample, SLState, augment, collate, prepare_states, split_by_trial
 from policy.model import DiffusionPolicy
 from policy.normalize import Normalizer
-from policy.toy import assign_modes, toy_states
 from policy.train_sl import CPU_DEFAULT_EPOCHS, TrainConfig, lr_at, train
 
 

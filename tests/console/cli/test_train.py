@@ -8,10 +8,10 @@ import json
 import pytest
 
 from console.cli import main
+from deformpam_toys import toy_states
 from policy.checkpoint import load_policy
 from policy.config import ModelConfig
 from policy.explicit import ExplicitRewardModel
-from policy.toy import toy_states
 from policy.train_sl import TrainConfig, train
 from sessions import StepKey, open_store
 from sessions.synthetic import synthetic_step
