@@ -24,6 +24,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from hardware.errors import DeformpamError
 from hardware.files import atomic_write
 from hardware.tasks import TaskSpec
 from hardware.version import CodeVersion
@@ -40,16 +41,16 @@ WEIGHTS_FILE = "model.safetensors"
 POLICY_REQUIRED = ("task", "model", "diffusion", "normalization", "weights")
 
 #: Modules of ``policy/`` that do not decide what a checkpoint's weights are or how they were trained:
-#: the package's lazy re-exports, benchmarks, toy data, the method tables, the selection rule and the
+#: the package's lazy re-exports, benchmarks, the method tables, the selection rule and the
 #: shipped-checkpoint finder. They are left out of the checkpoint's code digest, so editing them does not
 #: change what new checkpoints record. Every other module is hashed (the network, its configuration, the
 #: diffusion process, the input frame, data and augmentation, the SL / DPO / reward-head training, the
 #: rewards, this format), a module added later included.
-NOT_MODEL_SOURCES = ("__init__.py", "bench*.py", "toy*.py", "method_specs.py", "methods.py", "selection.py",
+NOT_MODEL_SOURCES = ("__init__.py", "bench*.py", "method_specs.py", "methods.py", "selection.py",
                      "shipped.py")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DeformpamError, ValueError):
     """A checkpoint that cannot be used here: missing, corrupt, or made for something else."""
 
 
