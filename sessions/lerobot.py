@@ -12,11 +12,12 @@ Layout (LeRobot v3.0; one data file unless it would pass ``max_file_mb``)::
     meta/tasks.parquet                          task string (the pandas index) -> task_index
     meta/episodes/chunk-000/file-000.parquet    one row per episode: length, data file, frame range
     data/chunk-000/file-000.parquet             one row per frame
+    videos/observation.images.color/chunk-000/file-000.mp4   the colour frames, when every step has one
     deformpam/final_observations.parquet        each episode's final cloud (after its last step), not a frame
     README.md                                   what every feature means
 
-pyarrow is imported inside the functions that write or read parquet, so importing this module (and
-``deformpam --help``) stays fast. Nothing in the store is written: the export only reads.
+pyarrow (and PyAV, the optional ``video`` extra, for the colour frames) is imported inside the functions
+that use it, so importing this module (and ``deformpam --help``) stays fast. Nothing in the store is written: the export only reads.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ from sessions.store import SessionStore
 
 CODEBASE_VERSION = "v3.0"
 FORMAT = "deformpam-lerobot-export"
-FORMAT_VERSION = 2  # 2: + deformpam/final_observations.parquet and the episodes' deformpam/final_n_points
+FORMAT_VERSION = 3  # 2: + deformpam/final_observations.parquet and the episodes' deformpam/final_n_points;
+# 3: + the colour frames as video (observation.images.color) when the steps have them
 DEFAULT_N_POINTS = ModelConfig.n_points  # the policy's fixed input size (3000)
 DEFAULT_N_CANDIDATES = 8  # the paper's N: candidates are padded to at least this many
 DEFAULT_N_AUXILIARY = 9  # the paper's K: auxiliary actions are padded to at least this many
@@ -55,6 +57,13 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"  # LeRobot's template
+VIDEO_KEY = "observation.images.color"
+VIDEO_CODEC = "libx264"  # PyAV's encoder; info.json names the stream's codec as ffprobe does: h264
+VIDEO_PIX_FMT = "yuv444p"  # no chroma subsampling: with crf 0, colours round-trip within 2 levels of 255
+VIDEO_OPTIONS = {"crf": "0", "g": "2"}  # lossless (in YUV); a keyframe every 2 frames, as LeRobot, for seeking
+DEFAULT_VIDEO_FILE_MB = 200  # LeRobot's: a video file is closed (at an episode boundary) past this size
+VIDEO_FIX = "pip install 'deformpam[video]' (PyAV, av==15.1.0)"
 FINALS_PATH = "deformpam/final_observations.parquet"  # outside meta/ and data/: LeRobot never reads it
 DECISION_KINDS = tuple(k.value for k in DecisionKind)  # decision.kind's codes, in this order
 
@@ -67,11 +76,21 @@ FINAL_OBSERVATIONS = (
     "count, 0 where the episode has none. LeRobot does not read this file; it is not in stats.json."
 )
 NO_VIDEO = (
-    "No video is exported. The colour frame is optional per step (sessions usually keep only the segmented "
-    "cloud), the steps of a trial are primitives several seconds apart (a 'video' of a few stills per "
-    "trial), and encoding needs a video encoder (ffmpeg / PyAV) that deformpam does not depend on. The "
-    "observation is observation.point_cloud; recorded RGB-D frames stay in the store and in the folder "
-    "export (`deformpam sessions export ID DIR`, frame_color / frame_depth in each state's npz)."
+    "No video is exported: {why}. The colour frame is optional per step (sessions recorded without "
+    "--record-frames keep only the segmented cloud); when every exported step has one, the colour frames are "
+    "exported as the video feature " + VIDEO_KEY + ". The observation is observation.point_cloud; recorded "
+    "RGB-D frames stay in the store and in the folder export (`deformpam sessions export ID DIR`, "
+    "frame_color / frame_depth in each state's npz)."
+)
+VIDEO = (
+    "The camera's colour frame of every step is the video feature " + VIDEO_KEY + " (H, W, 3): one frame per "
+    "data frame, encoded with " + VIDEO_CODEC + " " + VIDEO_PIX_FMT + " crf 0 (lossless in YUV: the RGB values "
+    "come back within 2 levels), a keyframe every 2 frames. Episodes are concatenated in " + VIDEO_PATH + " "
+    "(a file is closed at an episode boundary past video_files_size_in_mb); an episode's frames are at "
+    "videos/" + VIDEO_KEY + "/from_timestamp + timestamp in its file (meta/episodes), timestamp = "
+    "frame_index / fps as in the data files. Its stats are per channel over all pixels, in [0, 1], shape "
+    "(3, 1, 1), as LeRobot's. Depth is not exported as video (it stays in the store and the folder export); "
+    "the final observation's frame is no data frame and is not in the video."
 )
 
 
@@ -90,6 +109,11 @@ class LeRobotExportConfig:
         in the training datasets).
     max_file_mb: a data file is closed at an episode boundary before its (uncompressed) size passes this.
     chunks_size: files per chunk folder (LeRobot's 1000).
+    video: export the steps' colour frames as the video feature observation.images.color when every
+        exported step has one (needs PyAV: the ``video`` extra); False leaves them out. An export whose
+        steps only partly have frames is refused unless False; without PyAV, one whose steps have frames
+        is refused (naming the fix) unless False.
+    max_video_file_mb: a video file is closed at an episode boundary once its encoded size passes this.
     """
 
     n_points: int = DEFAULT_N_POINTS
@@ -99,9 +123,11 @@ class LeRobotExportConfig:
     include_discarded: bool = False
     max_file_mb: int = DEFAULT_DATA_FILE_MB
     chunks_size: int = DEFAULT_CHUNK_SIZE
+    video: bool = True
+    max_video_file_mb: int = DEFAULT_VIDEO_FILE_MB
 
     def __post_init__(self) -> None:
-        for name in ("n_points", "fps", "max_file_mb", "chunks_size"):
+        for name in ("n_points", "fps", "max_file_mb", "chunks_size", "max_video_file_mb"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InvalidRecordError(f"{name} must be an integer >= 1, got {v!r}")
@@ -125,13 +151,14 @@ class LeRobotExportReport:
     n_candidates: int
     n_auxiliary: int
     skipped_trials: tuple[str, ...] = field(default=())  # "session trial i: why"
+    video_files: int = 0  # mp4 files of observation.images.color (0: no video feature)
 
     def to_json(self) -> dict:
         return {"dir": str(self.directory), "format": "lerobot", "codebase_version": CODEBASE_VERSION,
                 "sessions": list(self.sessions), "episodes": self.episodes, "frames": self.frames,
                 "tasks": list(self.tasks), "data_files": self.data_files, "n_points": self.n_points,
                 "n_candidates": self.n_candidates, "n_auxiliary": self.n_auxiliary,
-                "skipped_trials": list(self.skipped_trials)}
+                "skipped_trials": list(self.skipped_trials), "video_files": self.video_files}
 
 
 # --- features -------------------------------------------------------------------------------------
@@ -395,6 +422,7 @@ class _Episode:
     trial: TrialInfo
     length: int
     task: str
+    framed: int = 0  # of its steps, those with a camera frame
 
 
 def _task_string(task: str) -> str:
@@ -447,8 +475,10 @@ def _plan(store: SessionStore, infos: list[SessionInfo], named: bool, cfg: LeRob
     max_n = max_k = 0
     for info in infos:
         counts: dict[int, int] = {}
+        framed: dict[int, int] = {}
         for st in store.steps(info.id, load_observation=False):
             counts[st.key.trial] = counts.get(st.key.trial, 0) + 1
+            framed[st.key.trial] = framed.get(st.key.trial, 0) + bool(st.has_frame)
             r = st.record
             max_n = max(max_n, len(r.candidates))
             max_k = max(max_k, 0 if r.stage1 is None else len(r.stage1.auxiliary))
@@ -473,7 +503,7 @@ def _plan(store: SessionStore, infos: list[SessionInfo], named: bool, cfg: LeRob
                 skipped.append(f"session {info.id} trial {tr.index}: ended as {tr.outcome.value} (--include-discarded "
                                "exports it)")
             else:
-                episodes.append(_Episode(info, tr, n, task))
+                episodes.append(_Episode(info, tr, n, task, framed.get(tr.index, 0)))
         if named and len(episodes) == n_before:
             raise InvalidRecordError(f"session {info.id} has no usable trials (all re-recorded or discarded): "
                                      "nothing to export from it; --include-discarded exports them")
@@ -483,6 +513,106 @@ def _plan(store: SessionStore, infos: list[SessionInfo], named: bool, cfg: LeRob
     n = cfg.n_candidates if cfg.n_candidates is not None else max(DEFAULT_N_CANDIDATES, max_n)
     k = cfg.n_auxiliary if cfg.n_auxiliary is not None else max(DEFAULT_N_AUXILIARY, max_k)
     return episodes, n, k, skipped
+
+
+def _video_plan(episodes: list[_Episode], cfg: LeRobotExportConfig):
+    """Whether the export has the video feature, and the PyAV module when it has; refusals before writing."""
+    framed = sum(e.framed for e in episodes)
+    total = sum(e.length for e in episodes)
+    if not cfg.video:
+        return None, "left out on request (--no-video)" if framed else "no exported step has a camera frame"
+    if framed == 0:
+        return None, "no exported step has a camera frame"
+    if framed < total:
+        partly = [f"{e.info.id} trial {e.trial.index} ({e.framed} of {e.length})" for e in episodes
+                  if e.framed < e.length]
+        raise InvalidRecordError(
+            f"{framed} of the {total} exported steps have a camera frame: a LeRobot video needs one for every "
+            f"frame; steps without one are in {', '.join(partly[:5])}{' ...' if len(partly) > 5 else ''}. "
+            "Export sessions recorded all with (or all without) --record-frames, or pass --no-video")
+    try:
+        import av
+    except ImportError as e:
+        raise InvalidRecordError(f"the exported steps have camera frames, and writing them as video needs PyAV, "
+                                 f"which is not installed ({e}): {VIDEO_FIX}; or pass --no-video to export "
+                                 "without the video") from None
+    return av, None
+
+
+_MB = 1024 * 1024  # bytes in a max_video_file_mb (a test makes it smaller)
+
+
+class _VideoWriter:
+    """observation.images.color's mp4 files: episodes appended to the open file, which is closed at an
+    episode boundary past max_video_file_mb; frame p of a file has pts p in time base 1 / fps."""
+
+    def __init__(self, av, root: Path, cfg: LeRobotExportConfig) -> None:
+        self.av, self.root, self.cfg = av, root, cfg
+        self.chunk = self.file = 0
+        self.container = self.stream = None
+        self.frames = self.bytes = self.files = 0
+        self.shape: tuple[int, int] | None = None
+        self.moments = _Moments()
+
+    def start_episode(self) -> tuple[int, int, float]:
+        """(chunk, file, from_timestamp) of the episode about to be added."""
+        if self.container is not None and self.bytes > self.cfg.max_video_file_mb * _MB:
+            self._close()
+            self.chunk, self.file = (self.chunk + 1, 0) if self.file == self.cfg.chunks_size - 1 \
+                else (self.chunk, self.file + 1)
+        return self.chunk, self.file, self.frames / self.cfg.fps
+
+    def add(self, color: np.ndarray, where: str) -> None:
+        color = np.ascontiguousarray(color, np.uint8)
+        h, w = color.shape[:2]
+        if self.shape is None:
+            self.shape = (h, w)
+        elif (h, w) != self.shape:
+            raise InvalidRecordError(f"{where}'s colour frame is {w} x {h}, the earlier ones {self.shape[1]} x "
+                                     f"{self.shape[0]}: one video needs one size; pass --no-video")
+        if self.container is None:
+            path = self.root / VIDEO_PATH.format(video_key=VIDEO_KEY, chunk_index=self.chunk, file_index=self.file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.container = self.av.open(str(path), "w")
+            self.stream = self.container.add_stream(VIDEO_CODEC, rate=self.cfg.fps)
+            self.stream.width, self.stream.height, self.stream.pix_fmt = w, h, VIDEO_PIX_FMT
+            self.stream.options = dict(VIDEO_OPTIONS)
+        vf = self.av.VideoFrame.from_ndarray(color, format="rgb24")
+        vf.pts = self.frames
+        self._mux(self.stream.encode(vf))
+        self.frames += 1
+        self.moments.update(color.reshape(-1, 3).astype(np.float64) / 255.0)
+
+    def end_timestamp(self) -> float:
+        return self.frames / self.cfg.fps
+
+    def _mux(self, packets) -> None:
+        for pkt in packets:
+            self.bytes += pkt.size
+            self.container.mux(pkt)
+
+    def _close(self) -> None:
+        self._mux(self.stream.encode())
+        self.container.close()
+        self.container = self.stream = None
+        self.files += 1
+        self.frames = self.bytes = 0  # the next episode starts the next file at 0 s
+
+    def close(self) -> None:
+        if self.container is not None:
+            self._close()
+
+    def feature_info(self) -> dict:
+        h, w = self.shape
+        return {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+                "description": "The camera's colour frame (RGB, uint8 decoded) at this state, before the step; "
+                               "see the video notes (deformpam.video).",
+                "info": {"video.height": h, "video.width": w, "video.codec": "h264", "video.pix_fmt": VIDEO_PIX_FMT,
+                         "video.is_depth_map": False, "video.fps": self.cfg.fps, "video.channels": 3,
+                         "has_audio": False}}
+
+    def stats(self) -> dict:
+        return {k: [[[x]] for x in v] if k != "count" else v for k, v in self.moments.to_json().items()}
 
 
 def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, sessions: Sequence[str] | None = None,
@@ -504,6 +634,7 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
     _check_out(out, store, force)
     infos, named = _select_sessions(store, sessions, task)
     episodes, n, k, skipped = _plan(store, infos, named, cfg)
+    av, no_video = _video_plan(episodes, cfg)
     feats = _features(cfg.n_points, n, k)
     task_strings = list(dict.fromkeys(e.task for e in episodes))
     bytes_per_frame = sum(int(np.prod(f.shape)) * (1 if f.dtype == "bool" else 4 if f.dtype == "float32" else 8)
@@ -519,6 +650,7 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
         buffer: list[dict[str, np.ndarray]] = []
         index = 0
         n_files = 0
+        video = None if av is None else _VideoWriter(av, tmp, cfg)
 
         def flush() -> None:
             nonlocal n_files
@@ -539,7 +671,15 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
                 chunk, file = (chunk + 1, 0) if file == cfg.chunks_size - 1 else (chunk, file + 1)
             start = index
             steps = list(_iter_steps(store, ep))
+            if video is not None:
+                v_chunk, v_file, v_from = video.start_episode()
             for i, st in enumerate(steps):
+                if video is not None:
+                    frame = st.record.observation.frame
+                    if frame is None or st.key.index != i:  # a step gained or lost its frame since the plan
+                        raise InvalidRecordError(f"{st.key}: no camera frame, or not the trial's step {i}: the "
+                                                 "video needs one frame per step, in order; pass --no-video")
+                    video.add(frame.color, str(st.key))
                 fr = _frame(st, cfg, n, k)
                 fr.update({"next.done": np.bool_(i == len(steps) - 1),
                            "timestamp": np.float32(st.key.index / cfg.fps), "frame_index": np.int64(st.key.index),
@@ -562,19 +702,29 @@ def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, session
                             "deformpam/outcome": None if ep.trial.outcome is None else ep.trial.outcome.value,
                             "deformpam/task": ep.info.task,
                             "deformpam/final_n_points": finals[-1][2] if final is not None else 0})
+            if video is not None:
+                ep_rows[-1].update({f"videos/{VIDEO_KEY}/chunk_index": v_chunk, f"videos/{VIDEO_KEY}/file_index": v_file,
+                                    f"videos/{VIDEO_KEY}/from_timestamp": v_from,
+                                    f"videos/{VIDEO_KEY}/to_timestamp": video.end_timestamp()})
         flush()
+        if video is not None:
+            video.close()
         _write_finals(pa, pq, tmp / FINALS_PATH, finals, cfg.n_points)
 
         _write_parquet(pa, pq, tmp / EPISODES_PATH.format(chunk_index=0, file_index=0), _episodes_columns(pa, ep_rows))
         cols, meta = _tasks_table(pa, task_strings)
         _write_parquet(pa, pq, tmp / TASKS_PATH, cols, meta)
         stats = {name: m.to_json() for name, m in moments.items() if m.count}
+        if video is not None:
+            stats[VIDEO_KEY] = video.stats()
         _write_json(tmp / STATS_PATH, stats)
-        info = _info(feats, cfg, len(episodes), index, task_strings, infos, episodes, n, k)
+        info = _info(feats, cfg, len(episodes), index, task_strings, infos, episodes, n, k,
+                     None if video is None else video.feature_info(), no_video)
         _write_json(tmp / INFO_PATH, info)
         (tmp / "README.md").write_text(_readme(info, feats), encoding="utf-8")
     return LeRobotExportReport(out, tuple(dict.fromkeys(e.info.id for e in episodes)), len(episodes), index,
-                               tuple(task_strings), n_files, cfg.n_points, n, k, tuple(skipped))
+                               tuple(task_strings), n_files, cfg.n_points, n, k, tuple(skipped),
+                               0 if video is None else video.files)
 
 
 def _write_finals(pa, pq, path: Path, finals: list[tuple[int, np.ndarray, int]], p: int) -> None:
@@ -601,6 +751,8 @@ def _episodes_columns(pa, rows: list[dict]) -> dict:
             cols[key] = pa.array(vals, pa.list_(pa.string()))
         elif key in ("deformpam/session_id", "deformpam/outcome", "deformpam/task"):
             cols[key] = pa.array(vals, pa.string())
+        elif key.endswith("_timestamp"):
+            cols[key] = pa.array(vals, pa.float64())
         else:
             cols[key] = pa.array(vals, pa.int64())
     return cols
@@ -612,8 +764,13 @@ def _write_json(path: Path, value) -> None:
 
 
 def _info(feats: list[_Feature], cfg: LeRobotExportConfig, n_episodes: int, n_frames: int, tasks: list[str],
-          infos: list[SessionInfo], episodes: list[_Episode], n: int, k: int) -> dict:
+          infos: list[SessionInfo], episodes: list[_Episode], n: int, k: int, video: dict | None = None,
+          no_video: str | None = None) -> dict:
     used = {e.info.id for e in episodes}
+    features = {f.name: f.info() for f in feats}
+    if video is not None:  # after the point cloud, as LeRobot lists cameras among the observations
+        items = list(features.items())
+        features = dict(items[:2] + [(VIDEO_KEY, video)] + items[2:])
     return {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": "deformpam",
@@ -622,16 +779,16 @@ def _info(feats: list[_Feature], cfg: LeRobotExportConfig, n_episodes: int, n_fr
         "total_tasks": len(tasks),
         "chunks_size": cfg.chunks_size,
         "data_files_size_in_mb": cfg.max_file_mb,
-        "video_files_size_in_mb": 200,
+        "video_files_size_in_mb": cfg.max_video_file_mb,
         "fps": cfg.fps,
         "splits": {"train": f"0:{n_episodes}"},
         "data_path": DATA_PATH,
-        "video_path": None,  # as LeRobot writes it for a dataset without video features
-        "features": {f.name: f.info() for f in feats},
+        "video_path": VIDEO_PATH if video is not None else None,  # null: as LeRobot writes it without video
+        "features": features,
         "deformpam": {
             "format": FORMAT, "format_version": FORMAT_VERSION, "exported": time.time(),
             "exported_by": str(code_version()),
-            "video": NO_VIDEO,
+            "video": VIDEO if video is not None else NO_VIDEO.format(why=no_video),
             "final_observations": FINAL_OBSERVATIONS, "final_observations_path": FINALS_PATH,
             "n_points": cfg.n_points, "n_candidates": n, "n_auxiliary": k,
             "padding": ("Sets that vary per step are padded to a fixed size: candidates.* to n_candidates, "
@@ -650,7 +807,7 @@ def _info(feats: list[_Feature], cfg: LeRobotExportConfig, n_episodes: int, n_fr
     }
 
 
-def _readme(info: dict, feats: list[_Feature]) -> str:
+def _readme(info: dict, feats: list[_Feature]) -> str:  # feats: unused, the table is info.json's
     d = info["deformpam"]
     lines = [
         "---", "tags:", "- LeRobot", "- deformpam", "---", "",
@@ -671,11 +828,14 @@ def _readme(info: dict, feats: list[_Feature]) -> str:
         "exclusive), and `deformpam/session_id`, `deformpam/trial`, `deformpam/seed`, `deformpam/outcome`, "
         "`deformpam/task`, `deformpam/final_n_points`.",
         f"- `{info['data_path']}`: one row per frame.",
+        *([f"- `{info['video_path']}`: the colour frames (`{VIDEO_KEY}`; meta/episodes' `videos/{VIDEO_KEY}/*` "
+           "columns say where each episode is; below)."] if info["video_path"] else []),
         f"- `{d['final_observations_path']}`: each episode's final cloud, after its last step (below).", "",
         "## Features", "",
         "| feature | dtype | shape | meaning |", "| --- | --- | --- | --- |",
     ]
-    lines += [f"| `{f.name}` | {f.dtype} | {tuple(f.shape)} | {f.description} |" for f in feats]
+    lines += [f"| `{name}` | {f['dtype']} | {tuple(f['shape'])} | {f['description']} |"
+              for name, f in info["features"].items()]
     lines += ["", "## Padding", "", d["padding"], "", "## Statistics", "", d["stats"], "", "## Video", "", d["video"], "",
               "## Final observations", "", d["final_observations"], "",
               "## Reading it with pyarrow", "", "```python", "import pyarrow.parquet as pq",

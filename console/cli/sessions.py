@@ -84,6 +84,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--fps", type=int, default=1, help="lerobot: fps in info.json; timestamp = step / fps (default 1)")
     s.add_argument("--include-discarded", action="store_true",
                    help="lerobot: also export trials ended as re-recorded or discarded")
+    s.add_argument("--no-video", action="store_true",
+                   help="lerobot: leave the steps' camera frames out (by default, when every step has one, they "
+                        "are the video feature observation.images.color; needs the video extra, PyAV)")
     s.add_argument("--force", action="store_true", help="lerobot: replace an earlier LeRobot export in DIR")
     s.add_argument("--json", action="store_true", help="print what was written as JSON")
     s.set_defaults(func=cmd_export)
@@ -279,7 +282,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
     return 0
 
 
-_LEROBOT_ONLY = ("task", "points", "candidates", "auxiliary", "include_discarded", "force")
+_LEROBOT_ONLY = ("task", "points", "candidates", "auxiliary", "include_discarded", "no_video", "force")
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -312,7 +315,7 @@ def _export_lerobot(args: argparse.Namespace) -> int:
 
     cfg = LeRobotExportConfig(n_points=DEFAULT_N_POINTS if args.points is None else args.points,
                               n_candidates=args.candidates, n_auxiliary=args.auxiliary, fps=args.fps,
-                              include_discarded=args.include_discarded)
+                              include_discarded=args.include_discarded, video=not args.no_video)
     with open_store(args.sessions_root, create=False, read_only=True) as store:
         rep = export_lerobot(store, args.dir, sessions=args.ids, task=args.task, config=cfg, force=args.force)
     if args.json:
@@ -321,8 +324,9 @@ def _export_lerobot(args: argparse.Namespace) -> int:
     # plain lines, never wrapped: a path stays whole
     print(f"exported {len(rep.sessions)} session(s) ({', '.join(rep.sessions)}) as a LeRobot v3.0 dataset: "
             f"{rep.episodes} episodes, {rep.frames} frames, {rep.n_points} points per cloud, "
-            f"{rep.n_candidates} candidate / {rep.n_auxiliary} auxiliary slots, to {rep.directory} (see its "
-            "README.md and meta/info.json)")
+            f"{rep.n_candidates} candidate / {rep.n_auxiliary} auxiliary slots, "
+            + (f"the colour frames as video ({rep.video_files} mp4 file(s)), " if rep.video_files else "")
+            + f"to {rep.directory} (see its README.md and meta/info.json)")
     for s in rep.skipped_trials:
         print(f"left out: {s}")
     return 0

@@ -330,3 +330,137 @@ def test_the_cli_exports_sessions_or_a_task(recorded, tmp_path, capsys):
     code = main(["sessions", "export", "nope", str(tmp_path / "f"), "--format", "lerobot", "--sessions", str(root)])
     assert code == 2 and "no session 'nope'" in capsys.readouterr().err
     assert _tree_hashes(root) == before
+
+
+# --- video: the colour frames as observation.images.color ------------------------------------------
+
+VIDEO_KEY = "observation.images.color"
+
+
+def _framed_store(root, trials=((0, 3), (1, 2)), frame_at=lambda t, i: True, session_id="rope-f"):
+    """A rope session whose steps carry synthetic 64 x 48 RGB-D frames (frame_at: which steps); returns the
+    steps by (trial, index)."""
+    steps = {}
+    with SQLiteSessionStore(root) as s:
+        info = s.create_session("rope", "guided", "erin", session_id=session_id, created=1_700_000_400.0)
+        for t, n in trials:
+            s.start_trial(info.id, seed=t)
+            for i in range(n):
+                st = synthetic_step("rope", t, i, seed=7, n_points=100, with_frame=frame_at(t, i))
+                s.record_step(info.id, st)
+                steps[(t, i)] = st
+            s.end_trial(info.id, t, "success")
+    return steps
+
+
+def _decode(path):
+    av = pytest.importorskip("av")
+    with av.open(str(path)) as c:
+        st = c.streams.video[0]
+        codec, pix_fmt = st.codec_context.name, st.codec_context.pix_fmt
+        frames = [(f.time, f.to_ndarray(format="rgb24")) for f in c.decode(video=0)]
+    return codec, pix_fmt, frames
+
+
+def test_recorded_frames_become_a_video_that_decodes_to_them(tmp_path):
+    pytest.importorskip("av")
+    steps = _framed_store(tmp_path / "store")
+    out = tmp_path / "ds"
+    rep = _export(tmp_path / "store", out, sessions=["rope-f"], config=dataclasses.replace(SMALL, fps=2))
+    assert rep.video_files == 1 and rep.to_json()["video_files"] == 1
+    info, data, eps = _load(out)
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    ft = info["features"][VIDEO_KEY]
+    assert ft["dtype"] == "video" and ft["shape"] == [48, 64, 3] and ft["names"] == ["height", "width", "channels"]
+    assert ft["info"] == {"video.height": 48, "video.width": 64, "video.codec": "h264", "video.pix_fmt": "yuv444p",
+                          "video.is_depth_map": False, "video.fps": 2, "video.channels": 3, "has_audio": False}
+    assert VIDEO_KEY not in data.column_names  # a video feature is no parquet column
+    assert set(data.column_names) == set(info["features"]) - {VIDEO_KEY}
+    assert "No video" not in info["deformpam"]["video"] and VIDEO_KEY in (out / "README.md").read_text()
+    path = out / info["video_path"].format(video_key=VIDEO_KEY, chunk_index=0, file_index=0)
+    assert path.is_file() and list((out / "videos").rglob("*.mp4")) == [path]
+    codec, pix_fmt, frames = _decode(path)
+    assert (codec, pix_fmt) == ("h264", "yuv444p")
+    assert len(frames) == info["total_frames"] == 5
+    # episodes: where each one is in the file, in seconds at the dataset's fps
+    cols = [f"videos/{VIDEO_KEY}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
+    assert [tuple(e[c] for c in cols) for e in eps] == [(0, 0, 0.0, 1.5), (0, 0, 1.5, 2.5)]
+    ts = _col(data, info, "timestamp")[:, 0]
+    ep_of = _col(data, info, "episode_index")[:, 0]
+    for row, (t, rgb) in enumerate(frames):  # the frame of data row r is at from_timestamp + timestamp
+        assert t == pytest.approx(eps[ep_of[row]][cols[2]] + ts[row], abs=1e-6)
+        e = eps[ep_of[row]]
+        want = steps[(e["deformpam/trial"], int(_col(data, info, "frame_index")[row, 0]))].observation.frame.color
+        assert rgb.shape == (48, 64, 3)
+        assert np.abs(rgb.astype(int) - want.astype(int)).max() <= 3  # lossless in YUV: rounding only
+    stats = json.loads((out / "meta/stats.json").read_text())[VIDEO_KEY]
+    allpix = np.concatenate([st.observation.frame.color.reshape(-1, 3) for st in steps.values()]) / 255.0
+    np.testing.assert_allclose(np.array(stats["mean"]).reshape(3), allpix.mean(axis=0), atol=1e-9)
+    assert np.array(stats["std"]).shape == (3, 1, 1) and stats["count"] == [allpix.shape[0]]
+
+
+def test_video_files_roll_over_at_episode_boundaries(tmp_path, monkeypatch):
+    pytest.importorskip("av")
+    import sessions.lerobot as lr
+
+    _framed_store(tmp_path / "store", trials=((0, 2), (1, 2), (2, 1)))
+    out = tmp_path / "ds"
+    rep = _export(tmp_path / "store", out, sessions=["rope-f"], config=dataclasses.replace(SMALL, chunks_size=2))
+    assert rep.video_files == 1  # 200 MB: one file
+    monkeypatch.setattr(lr, "_MB", 1)  # max_video_file_mb=1 is now 1 byte: every episode fills its file
+    out = tmp_path / "ds2"
+    rep = _export(tmp_path / "store", out, sessions=["rope-f"],
+                  config=dataclasses.replace(SMALL, chunks_size=2, max_video_file_mb=1))
+    info, _, eps = _load(out)
+    assert rep.video_files == 3 and info["video_files_size_in_mb"] == 1
+    where = [(e[f"videos/{VIDEO_KEY}/chunk_index"], e[f"videos/{VIDEO_KEY}/file_index"],
+              e[f"videos/{VIDEO_KEY}/from_timestamp"], e[f"videos/{VIDEO_KEY}/to_timestamp"]) for e in eps]
+    assert where == [(0, 0, 0.0, 2.0), (0, 1, 0.0, 2.0), (1, 0, 0.0, 1.0)]  # 2 files a chunk
+    for (c, f, _, _), e in zip(where, eps, strict=True):
+        path = out / info["video_path"].format(video_key=VIDEO_KEY, chunk_index=c, file_index=f)
+        assert len(_decode(path)[2]) == e["length"]
+
+
+def test_no_frames_no_video_feature(recorded, tmp_path):
+    root, _ = recorded
+    out = tmp_path / "ds"
+    rep = _export(root, out, sessions=["rope-a"], config=SMALL)
+    info, _, eps = _load(out)
+    assert rep.video_files == 0 and not (out / "videos").exists()
+    assert info["video_path"] is None and VIDEO_KEY not in info["features"]
+    assert not any(k.startswith("videos/") for k in eps[0])
+    assert "no exported step has a camera frame" in info["deformpam"]["video"]
+
+
+def test_mixed_frames_are_refused_unless_no_video(tmp_path):
+    _framed_store(tmp_path / "store", frame_at=lambda t, i: (t, i) != (1, 1))
+    with pytest.raises(InvalidRecordError, match=r"4 of the 5 exported steps have a camera frame.*rope-f trial 1 "
+                                                 r"\(1 of 2\).*--no-video"):
+        _export(tmp_path / "store", tmp_path / "ds", sessions=["rope-f"], config=SMALL)
+    assert not (tmp_path / "ds").exists()
+    rep = _export(tmp_path / "store", tmp_path / "ds", sessions=["rope-f"], config=dataclasses.replace(SMALL, video=False))
+    info = json.loads((tmp_path / "ds/meta/info.json").read_text())
+    assert rep.video_files == 0 and VIDEO_KEY not in info["features"] and "--no-video" in info["deformpam"]["video"]
+
+
+def test_frames_without_pyav_are_refused_naming_the_fix(tmp_path, monkeypatch):
+    import sys
+
+    _framed_store(tmp_path / "store", trials=((0, 1),))
+    monkeypatch.setitem(sys.modules, "av", None)  # import av raises ImportError
+    with pytest.raises(InvalidRecordError, match=r"needs PyAV.*deformpam\[video\].*--no-video"):
+        _export(tmp_path / "store", tmp_path / "ds", sessions=["rope-f"], config=SMALL)
+    assert not (tmp_path / "ds").exists()
+    rep = _export(tmp_path / "store", tmp_path / "ds", sessions=["rope-f"], config=dataclasses.replace(SMALL, video=False))
+    assert rep.video_files == 0 and rep.frames == 1
+
+
+def test_cli_no_video(tmp_path, capsys):
+    pytest.importorskip("av")
+    _framed_store(tmp_path / "store", trials=((0, 2),))
+    assert main(["sessions", "export", "rope-f", str(tmp_path / "a"), "--format", "lerobot", "--points", "16",
+                 "--sessions", str(tmp_path / "store")]) == 0
+    assert "as video (1 mp4 file(s))" in capsys.readouterr().out
+    assert main(["sessions", "export", "rope-f", str(tmp_path / "b"), "--format", "lerobot", "--points", "16",
+                 "--no-video", "--sessions", str(tmp_path / "store")]) == 0
+    assert not (tmp_path / "b/videos").exists()
