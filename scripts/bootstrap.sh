@@ -56,8 +56,9 @@ PYTHON=${PYTHON:-python3}
 VENV=.venv
 STAMP="$VENV/.stamp"
 # The extras installed with the package: the tests' tools, and pyrealsense2, whose software device the
-# RealSense driver's tests drive (scripts/lock.sh pins the same set).
-EXTRAS=test,realsense
+# RealSense driver's tests drive, and PyAV, which the LeRobot export's video tests use (scripts/lock.sh pins
+# the same set).
+EXTRAS=test,realsense,video
 want=$(cat pyproject.toml requirements.lock | sha256sum | cut -d' ' -f1)
 
 # open3d's binary needs libusb-1.0 from the system (ImportError: libusb-1.0.so.0 otherwise).

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Refresh requirements.lock: every package of a clean install of deformpam[test,realsense] (the extras
+# Refresh requirements.lock: every package of a clean install of deformpam[test,realsense,video] (the extras
 # scripts/bootstrap.sh installs), pinned exactly.
 # The bootstrap installs with `pip install -c requirements.lock`, so two fresh installs a month apart get
 # the same versions. Run it after changing a dependency in pyproject.toml (`make lock`), then commit both.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-EXTRAS=test,realsense  # the same as scripts/bootstrap.sh's
+EXTRAS=test,realsense,video  # the same as scripts/bootstrap.sh's
 
 PYTHON=${PYTHON:-python3}
 tmp=$(mktemp -d)
