@@ -8,8 +8,8 @@ falls back to downloading from the hub when a local file is missing: that must n
     python scripts/check_lerobot_itself.py DATASET_DIR [--torchvision-standin] [--expect-labels] [--json OUT]
 
 --torchvision-standin puts a stand-in `torchvision` module in sys.modules before lerobot is imported:
-lerobot.datasets imports torchvision at module level (for image features and video decoding, which this
-export has none of), and no torchvision build on PyPI loads beside torch 2.13.0+cpu (the wrapper tries the
+lerobot.datasets imports torchvision at module level (for image features and video decoding, which an
+export without camera frames has none of), and no torchvision build on PyPI loads beside torch 2.13.0+cpu (the wrapper tries the
 real one first). Every attribute asked of the stand-in is recorded, and the check fails if any was: the
 stand-in only makes the imports succeed, it never stands in for a call.
 
@@ -19,7 +19,9 @@ shape (LeRobot's 0-d for shape (1,)) and torch dtype, and equals a plain pyarrow
 files; the task string comes back; the stats load; a torch DataLoader batches it; delta_timestamps
 respects the episode boundaries of meta/episodes (clamped and padded at each episode's ends); a
 one-episode subset loads only that episode; `dataset_to_policy_features` takes as policy inputs exactly
-the `observation*` and `action*` features. --expect-labels (a fresh export of a guided and a ranking
+the `observation*` and `action*` features. An export with the video feature (sessions recorded with
+the step loop's record_frames) has its video keys checked against info.json and each decoded frame's shape (3, H, W)
+float32; decoding needs the real torchvision (or torchcodec): with the stand-in such an export is refused. --expect-labels (a fresh export of a guided and a ranking
 session) also requires a frame with candidates, one with a ranking and one with a0 and auxiliary actions.
 """
 
@@ -109,7 +111,14 @@ def main() -> int:
     assert ds.meta.total_tasks == info["total_tasks"] == len(ds.meta.tasks)
     assert ds.fps == fps
     assert set(ds.features) == set(feats), set(ds.features) ^ set(feats)
-    assert not ds.meta.video_keys and not ds.meta.camera_keys
+    video = {k for k, ft in feats.items() if ft["dtype"] == "video"}
+    assert set(ds.meta.video_keys) == set(ds.meta.camera_keys) == video, (ds.meta.video_keys, video)
+    if video and args.torchvision_standin:
+        print(f"check: the export has video ({', '.join(sorted(video))}): decoding it needs the real torchvision "
+              "(or torchcodec), not the stand-in", file=sys.stderr)
+        return 2
+    video_shape = {k: (feats[k]["shape"][2], feats[k]["shape"][0], feats[k]["shape"][1]) for k in video}  # CHW
+    feats_all, feats = feats, {k: ft for k, ft in feats.items() if k not in video}  # the parquet features
 
     paths = sorted((root / "data").glob("*/*.parquet"))
     table = pa.concat_tables([pq.read_table(p) for p in paths])
@@ -128,6 +137,9 @@ def main() -> int:
             assert tuple(v.shape) == want_shape, (i, key, tuple(v.shape), want_shape)
             assert v.dtype == torch_dtype[ft["dtype"]], (i, key, v.dtype, ft["dtype"])
             np.testing.assert_array_equal(v.numpy().reshape(shape), expected[key][i], err_msg=f"frame {i} {key}")
+        for key, shape in video_shape.items():
+            v = item[key]
+            assert tuple(v.shape) == shape and v.dtype == torch.float32, (i, key, tuple(v.shape), v.dtype)
         assert item["task"] == tasks[int(item["task_index"])], (i, item["task"])
 
     eps = ds.meta.episodes
@@ -173,7 +185,7 @@ def main() -> int:
     assert all(int(sub[j]["episode_index"]) == last for j in range(len(sub)))
 
     policy = {k: f.type.name for k, f in dataset_to_policy_features(ds.meta.features).items()}
-    inputs = {k for k in feats if k.startswith(("observation", "action"))}
+    inputs = {k for k in feats_all if k.startswith(("observation", "action"))}
     assert set(policy) == inputs, set(policy) ^ inputs
 
     counts = {
