@@ -14,15 +14,35 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 from textual.binding import Binding
 
-from console.judgement import Refusal
+from console.judgement import Judgement, Refusal
 from sessions import SessionMode
 
-if TYPE_CHECKING:
-    from console.tui.app import ConsoleApp
+
+class ConsoleApp(Protocol):
+    """What the key rules read of the app (``console.tui.app.ConsoleApp``): named here as a protocol,
+    so keys.py does not import the app that imports it (import-linter keeps console acyclic)."""
+
+    auto_running: bool
+    busy: str | None
+    mode: SessionMode
+    loop: Any
+    viewer: Any
+    proposal: Any
+    observed: Any
+    ras_started: bool
+    reset_pending: bool
+
+    @property
+    def selected(self) -> int | None: ...
+
+    @property
+    def judgement(self) -> Judgement: ...
+
+    def _safety_of(self, i: int) -> tuple[bool | None, str]: ...
 
 ESTOP_KEYS = "space,ctrl+e"  # space: the biggest key, hit blind; ctrl+e also works inside text fields
 MOVES = ("approve", "override", "unrankable", "ras_start", "ras_resume")  # blocked while the E-STOP is engaged
