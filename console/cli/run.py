@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object", default=None, metavar="NAME",
                    help="the object whose target the console's capture key (t) records (default: the task's name)")
     p.add_argument("--no-stop-on-success", action="store_true", help="run every trial to its max steps")
+    p.add_argument("--record-frames", action="store_true",
+                   help="also store each step's RGB-D frame (about 1 MB a step): the LeRobot export then "
+                        "writes the colour frames as video")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
     p.add_argument("--json", action="store_true", help="print the run as JSON (session id and every step)")
     p.set_defaults(func=run)
@@ -68,7 +71,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
     return RunConfig(task=args.task, mode=args.mode, policy=args.policy, dpo=args.dpo, reward=args.reward,
                      sl_sl=args.sl_sl, method=args.method, seed=args.seed, n_candidates=args.candidates,
-                     sessions=args.sessions, host=args.host, port=args.port, object_name=args.object)
+                     sessions=args.sessions, host=args.host, port=args.port, object_name=args.object,
+                     record_frames=args.record_frames)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         report = run_headless(task.name, config.mode, store, steps=steps, trials=args.trials, seed=config.seed,
                               method=method, n_candidates=config.n_candidates, choose=choose,
                               stop_on_success=not args.no_stop_on_success, on_step=on_step,
-                              states=args.states)
+                              states=args.states, record_frames=config.record_frames)
     if args.json:
         print(json.dumps(report.to_json()))
         return 0

@@ -32,7 +32,8 @@ class RunConfig:
     ``reward``, sl+sl with only ``sl_sl``, else sl). seed: the first trial's initial state.
     n_candidates: proposals per step. sessions: the store's root (None: the default root).
     host, port: the viewer's address. object_name: the object whose target the console's ``t``
-    captures (default: the task's name)."""
+    captures (default: the task's name). record_frames: store each step's RGB-D frame as well as its
+    cloud (about 1 MB a step; the LeRobot export turns the colour frames into video)."""
 
     task: str
     mode: SessionMode
@@ -47,6 +48,7 @@ class RunConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     object_name: str | None = None
+    record_frames: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", session_mode(str(self.mode)))

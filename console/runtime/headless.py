@@ -46,7 +46,8 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
                  seed: int = 0, proposer=None, scorer=None, method=None, n_candidates: int = 8,
                  choose: ChooseFn | None = None,
                  stop_on_success: bool = True, policy_ids: dict[str, str] | None = None,
-                 on_step: Callable[[int, StepOutcome], None] | None = None, states: int | None = None) -> RunReport:
+                 on_step: Callable[[int, StepOutcome], None] | None = None, states: int | None = None,
+                 record_frames: bool = False) -> RunReport:
     """Run ``trials`` trials of at most ``steps`` steps (default: the task's max) and record them.
 
     With ``states``, trials go on (new seeds) until that many steps are recorded, the last trial
@@ -58,7 +59,7 @@ def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None
     spec = get_task(task)
     choose = choose or stand_in(session_mode(mode))
     setup = build_cell_loop(spec, store, mode, seed=seed, proposer=proposer, scorer=scorer, method=method,
-                            n_candidates=n_candidates, policy_ids=policy_ids)
+                            n_candidates=n_candidates, policy_ids=policy_ids, record_frames=record_frames)
     loop = setup.loop
     report = RunReport(loop.session_id, spec.name, str(mode))
     rng = np.random.default_rng(seed + 7919)

@@ -37,10 +37,12 @@ class SimSetup:
 
 def build_cell_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode | str, *, seed: int = 0,
                     proposer=None, scorer=None, method=None, n_candidates: int = 8, operator: str = "scripted",
-                    cell: CellConfig | None = None, policy_ids: dict[str, str] | None = None) -> SimSetup:
+                    cell: CellConfig | None = None, policy_ids: dict[str, str] | None = None,
+                    record_frames: bool = False) -> SimSetup:
     """Devices from the cell file (fake drivers on ``sim``), segmenter, checker and a new session.
     ``method`` (a ``policy.methods.Method``) replaces ``proposer`` + ``scorer`` when given; its
-    checkpoint identities are recorded as the session's policy."""
+    checkpoint identities are recorded as the session's policy. ``record_frames``: store each step's
+    RGB-D frame too (``CellLoop.record_frames``)."""
     task = get_task(task) if isinstance(task, str) else task
     cell = cell or load_cell()
     sim = make_cell(task.name, seed)
@@ -59,5 +61,5 @@ def build_cell_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode
 
     loop = CellLoop(task, store, info.id, robot, camera, Open3DSegmenter(task, cell), checker,
                     proposer=proposer, scorer=scorer, method=method, n_candidates=n_candidates, seed=seed,
-                    reset_cell=reset_cell)
+                    reset_cell=reset_cell, record_frames=record_frames)
     return SimSetup(loop, sim)

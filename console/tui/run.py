@@ -42,7 +42,8 @@ def run_console(config: RunConfig, store, *, method=None) -> int:
     require_terminal()
     task = get_task(config.task)
     setup = build_cell_loop(task, store, config.mode, seed=config.seed, method=method,
-                            n_candidates=config.n_candidates, operator="console")
+                            n_candidates=config.n_candidates, operator="console",
+                            record_frames=config.record_frames)
     viewer = None
     try:
         viewer = Viewer(host=config.host, port=config.port)

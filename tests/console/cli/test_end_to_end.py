@@ -29,3 +29,25 @@ def test_collect_train_and_run(tmp_path, capsys):
     assert info.mode.value == "autonomous" and info.policy["sl"] == meta["model_id"]
     step = next(iter(store.steps(run["session"]))).record
     assert len(step.candidates) == 8 and step.safety
+
+
+def test_recorded_frames_become_the_exports_video(tmp_path, capsys):
+    """`run --record-frames` keeps each step's RGB-D frame; the LeRobot export then writes them as video."""
+    import pytest
+
+    av = pytest.importorskip("av")
+    root, ds = str(tmp_path / "s"), tmp_path / "ds"
+    assert main(["run", "--task", "rope", "--mode", "guided", "--headless", "--states", "2", "--record-frames",
+                 "--sessions", root, "--json"]) == 0
+    session = json.loads(capsys.readouterr().out)["session"]
+    store = open_store(root, create=False)
+    frames = [s.record.observation.frame for s in store.steps(session, load_observation=True)]
+    assert len(frames) == 2 and all(f is not None for f in frames)
+    store.close()
+    assert main(["sessions", "export", session, str(ds), "--format", "lerobot", "--points", "64",
+                 "--sessions", root]) == 0
+    videos = sorted(ds.glob("videos/observation.images.color/chunk-*/file-*.mp4"))
+    assert len(videos) == 1
+    with av.open(str(videos[0])) as container:
+        decoded = [f for f in container.decode(video=0)]
+    assert len(decoded) == 2 and (decoded[0].height, decoded[0].width) == frames[0].color.shape[:2]
