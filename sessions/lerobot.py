@@ -77,7 +77,7 @@ FINAL_OBSERVATIONS = (
 )
 NO_VIDEO = (
     "No video is exported: {why}. The colour frame is optional per step (sessions recorded without "
-    "the step loop's record_frames keep only the segmented cloud); when every exported step has one, the colour frames are "
+    "deformpam run --record-frames keep only the segmented cloud); when every exported step has one, the colour frames are "
     "exported as the video feature " + VIDEO_KEY + ". The observation is observation.point_cloud; recorded "
     "RGB-D frames stay in the store and in the folder export (`deformpam sessions export ID DIR`, "
     "frame_color / frame_depth in each state's npz)."
@@ -529,7 +529,7 @@ def _video_plan(episodes: list[_Episode], cfg: LeRobotExportConfig):
         raise InvalidRecordError(
             f"{framed} of the {total} exported steps have a camera frame: a LeRobot video needs one for every "
             f"frame; steps without one are in {', '.join(partly[:5])}{' ...' if len(partly) > 5 else ''}. "
-            "Export sessions recorded all with (or all without) frames (the step loop's record_frames), or pass --no-video")
+            "Export sessions recorded all with (or all without) frames (deformpam run --record-frames), or pass --no-video")
     try:
         import av
     except ImportError as e:
