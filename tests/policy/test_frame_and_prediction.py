@@ -63,10 +63,9 @@ def test_first_checkpoints_keep_their_meaning(tmp_path):
 
     import policy
 
-    shipped = Path(policy.__file__).parent / "checkpoints" / "tshirt" / "sl"
-    if not (shipped / "policy.json").exists():
-        pytest.skip("no shipped T-shirt checkpoint")
-    pol = DiffusionPolicy.load(shipped, device="cpu")
+    # the T-shirt SL checkpoint shipped until session 6: written before local geometry, x0 and canonical yaw
+    legacy = Path(__file__).parent / "fixtures" / "legacy-tshirt-sl"
+    pol = DiffusionPolicy.load(legacy, device="cpu")
     assert pol.model_config.local_k == 0 and pol.model_config.prediction == "epsilon"
     assert pol.diffusion_config.timestep_spacing == "trailing" and not pol.normalizer.canonical_yaw
 
