@@ -1,7 +1,6 @@
 """Canonical-yaw frames, x0-prediction and the first checkpoints' meaning under the new defaults."""
 
 import numpy as np
-import pytest
 import torch
 
 from hardware.tasks import get_task
@@ -61,7 +60,6 @@ def test_first_checkpoints_keep_their_meaning(tmp_path):
     assert (cfg.local_k, cfg.prediction, cfg.canonical_yaw) == (0, "epsilon", False)
     from pathlib import Path
 
-    import policy
 
     # the T-shirt SL checkpoint shipped until session 6: written before local geometry, x0 and canonical yaw
     legacy = Path(__file__).parent / "fixtures" / "legacy-tshirt-sl"
