@@ -46,6 +46,7 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
                     "canonical_yaw": False, "self_condition": False},
     "DiffusionConfig": {},
     "TrainConfig": {"noise_draws": 1, "low_noise_weight": 1.0},
+    "DPOConfig": {"t_fraction": 1.0},
 }
 
 

@@ -80,6 +80,9 @@ class DPOConfig:
     pairs: which pairs and how many per state (most distant first under a cap).
     augment: None = the task's stage-1 augmentation (rotation about z, shift, fling swap).
     val_fraction: share of trials held out (a ``split`` on every state is used as given).
+    t_fraction: draw the training timesteps from the lowest ``t_fraction`` of the schedule. 1 (default) is
+        Diffusion-DPO's uniform draw over all of it; the implicit reward reads only the lowest 10 %
+        (``policy.rewards.LOW_NOISE_FRACTION``), so 0.1 spends every pair on the band the reward uses.
     train_encoder: finetune the point-cloud encoder too (the method; default). False keeps it bitwise the
         SL encoder, so scoring needs one encoder pass for both models (measured, docs/decisions/0051-implicit-reward-common-draws.md).
     save_every: epochs between saved training states (the last epoch is always saved).
@@ -98,6 +101,7 @@ class DPOConfig:
     grad_clip: float | None = 1.0
     val_fraction: float = 0.1
     train_encoder: bool = True
+    t_fraction: float = 1.0
     pairs: PairConfig | None = None
     augment: AugmentConfig | None = None
     seed: int = 0
@@ -111,6 +115,8 @@ class DPOConfig:
             raise ConfigError(f"loss must be one of {LOSS_FORMS}, got {self.loss!r}")
         if not self.beta > 0:
             raise ConfigError(f"beta must be positive, got {self.beta}")
+        if not 0 < self.t_fraction <= 1:
+            raise ConfigError(f"t_fraction must be in (0, 1], got {self.t_fraction}")
 
     def resolved(self, policy: DiffusionPolicy, device: torch.device) -> DPOConfig:
         cuda = device.type == "cuda"
@@ -122,10 +128,12 @@ class DPOConfig:
 
 # -- the loss ------------------------------------------------------------------------------------------
 
-def pair_noise(batch: PairBatch, train_steps: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """One ε (B, Q, 2, 3) and one t (B, Q) per pair, drawn on the CPU (device-independent)."""
+def pair_noise(batch: PairBatch, train_steps: int, gen: torch.Generator,
+               t_fraction: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """One ε (B, Q, 2, 3) and one t (B, Q) per pair, drawn on the CPU (device-independent); t uniform over
+    the lowest ``t_fraction`` of the ``train_steps`` timesteps (at least one)."""
     noise = torch.randn(batch.win.shape, generator=gen)
-    t = torch.randint(0, train_steps, batch.win.shape[:2], generator=gen)
+    t = torch.randint(0, max(1, round(t_fraction * train_steps)), batch.win.shape[:2], generator=gen)
     return noise, t
 
 
@@ -194,7 +202,7 @@ def _validate(net, ref, diffusion, prepared, idx, cfg: DPOConfig, device, scale,
     for s in range(0, len(idx), cfg.batch_size):
         batch = collate_pairs([prepared[i] for i in idx[s:s + cfg.batch_size]], net.cfg.n_points, rng, None, scale,
                               ordered)
-        noise, t = pair_noise(batch, diffusion.cfg.train_steps, gen)
+        noise, t = pair_noise(batch, diffusion.cfg.train_steps, gen, cfg.t_fraction)
         batch = batch.to(device)
         pe, re = pair_errors([net, ref], diffusion, batch, noise.to(device), t.to(device))
         m = dpo_margin(pe, re, beta_t)
@@ -257,7 +265,7 @@ def _train_dpo(sl_arg, states: list, out: Path, cfg0: DPOConfig, dd: _Dist) -> d
                     cfg.epochs, cfg.seed, dev, dd.rank, dd.world)
 
     def step_fn(batch: PairBatch, key: BatchKey) -> tuple[torch.Tensor, float]:
-        noise, t = pair_noise(batch, diffusion.cfg.train_steps, generator(*key.seed(cfg.seed, 1)))
+        noise, t = pair_noise(batch, diffusion.cfg.train_steps, generator(*key.seed(cfg.seed, 1)), cfg.t_fraction)
         noise, t = noise.to(dev), t.to(dev)
         pe, = pair_errors([model], diffusion, batch, noise, t)
         with torch.no_grad():

@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from console.bench import learning
+from console.bench import learning, selection
 from console.choices import TASKS
 from console.experiments import command as experiment
 from hardware.errors import UsageError
@@ -121,6 +121,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help="untrained models' size (default: the task's real network)")
     experiment.add_parser(bsub, "pipeline", experiment.HELP + " (the same as 'deformpam experiment')")
     learning.register(bsub, _bench)
+    selection.register(bsub, _bench)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 

@@ -107,6 +107,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--loss", choices=sorted(LOSS_CHOICES), default="logsigmoid",
                    help="logsigmoid (= method): −log σ(m), the method's loss (default); "
                         "sigmoid (= paper): −σ(m), as the paper's code")
+    d.add_argument("--t-fraction", type=float, default=None, metavar="F",
+                   help="draw training timesteps from the lowest F of the schedule (default 1: all of it, as "
+                        "Diffusion-DPO; 0.1 = the band the implicit reward reads)")
     d.add_argument("--frozen-encoder", action="store_true",
                    help="keep the point-cloud encoder bitwise the SL one (scoring then needs one encoder pass)")
     d.add_argument("--save-every", type=int, default=None, metavar="E", help="epochs between saved training states")
@@ -232,7 +235,8 @@ def train_dpo(args: argparse.Namespace) -> int:
 
     console = Console(stderr=args.json)
     data = _preference_data(args, console)
-    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", beta="beta", save_every="save_every")
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", beta="beta", save_every="save_every",
+                t_fraction="t_fraction")
     cfg = DPOConfig(seed=args.seed, device=args.device, loss=LOSS_CHOICES[args.loss], resume=not args.no_resume,
                     train_encoder=not args.frozen_encoder, pairs=_pairs(args), progress=True, **kw)
     summary = train_dpo(args.sl, data, args.out, cfg)

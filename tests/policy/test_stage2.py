@@ -155,6 +155,21 @@ def test_same_noise_and_timestep_for_winner_loser_policy_and_reference(stage2):
     assert float(dpo_loss(m, mask)) == pytest.approx(float(-torch.nn.functional.logsigmoid(m).mean()))
 
 
+def test_dpo_timesteps_can_be_drawn_from_the_low_noise_band_the_reward_reads(stage2):
+    sl, pref = stage2["sl_policy"], stage2["pref"]
+    prepared, _ = prepare_preference_states(pref[:4], sl.normalizer)
+    batch = collate_pairs(prepared, sl.model_config.n_points, np.random.default_rng(0), None, 0.4, True)
+    _, t_all = pair_noise(batch, 100, generator(0))
+    _, t_low = pair_noise(batch, 100, generator(0), t_fraction=0.1)
+    assert int(t_low.max()) < 10 <= int(t_all.max())
+    assert int(pair_noise(batch, 100, generator(0), t_fraction=0.001)[1].max()) == 0  # at least one timestep
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="t_fraction"):
+            DPOConfig(t_fraction=bad)
+    old = {k: v for k, v in to_dict(DPOConfig()).items() if k != "t_fraction"}  # a checkpoint from before the field
+    assert from_dict(DPOConfig, old).t_fraction == 1.0
+
+
 def test_reference_is_frozen_and_the_callers_policy_untouched(stage2, tmp_path):
     sl = stage2["sl_policy"]
     before = digest(weights_bytes(sl.net))

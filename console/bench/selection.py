@@ -1,0 +1,210 @@
+"""``deformpam bench selection``: how well a scorer picks among the SL policy's candidates on unseen states.
+
+The evaluation's success depends on two things: whether the N candidates contain a good action, and
+whether the scorer finds it. This bench separates them. On states from the SL policy's own trajectories
+(it executes its first candidate, as the ``sl`` method does), from seeds never used in training, the
+simulated cell's one-step lookahead gives every candidate its true gain in the task's success metric.
+Each scorer is judged by the gain of the candidate it ranks first, next to the first candidate (what SL
+executes), the average candidate (a random pick) and the best one (an oracle selector), and by the rank
+correlation of its rewards with the true gains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from console.choices import TASKS
+from console.experiments.report import _spearman, mean_ci
+from hardware.errors import UsageError
+
+DESCRIPTION = """\
+Selection quality on unseen states. From --seeds initial states (counting up from --first-seed, by
+default the pipeline's evaluation seeds) the SL policy (--sl) runs --steps steps, executing its first
+candidate each time; at every state it proposes -n candidates and the simulated cell's one-step
+lookahead measures each candidate's gain in the task's success metric. Every scorer ranks the same
+candidates: the implicit reward of each --dpo model against the SL model (M = --draws), and with
+--paper-draws the same with 100 draws. Reported per scorer, mean and 95 % interval over states:
+  pick_gain   gain of the candidate the scorer ranks first,
+  spearman    rank correlation of its rewards with the true gains,
+  top1        share of states where it picks the best candidate,
+  recovered   (pick_gain - mean) / (best - mean): the share of an oracle selector's advantage it gets.
+Baselines: first (what SL executes), mean (a random pick), best (an oracle selector), and the expert's
+a0 on the same states. States of one trial are correlated, so the intervals are optimistic."""
+
+BASELINES = ("first", "mean", "best", "a0")
+Scorer = Callable[[np.ndarray, object, int], np.ndarray]  # (cloud points, candidates, seed) -> rewards
+
+
+@dataclass
+class SelectionState:
+    """One state: the true one-step gains of its candidates and each scorer's rewards for them."""
+
+    seed: int
+    step: int
+    gains: np.ndarray  # (n,), NaN where the task refused a candidate
+    a0_gain: float
+    rewards: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def collect_states(task_name: str, sl, scorers: dict[str, Scorer], seeds: Sequence[int], steps: int, n: int,
+                   progress: Callable[[], None] | None = None) -> list[SelectionState]:
+    """Run the SL policy from each seed for ``steps`` steps and score its candidates at every state."""
+    from hardware.cell import load_cell
+    from hardware.errors import SegmentationError
+    from hardware.segmentation import Open3DSegmenter
+    from hardware.sim.camera import FakeCamera
+    from hardware.sim.registry import make_cell, make_expert
+    from hardware.sim.vetted import lookahead_gain
+    from hardware.tasks import get_task
+
+    task = get_task(task_name)
+    expert = make_expert(task.name)
+    segmenter = Open3DSegmenter(task, load_cell())
+    out: list[SelectionState] = []
+    for s in seeds:
+        cell = make_cell(task.name, s)
+        camera = FakeCamera(cell, seed=s)
+        camera.connect()
+        rng = np.random.default_rng([s, 23])
+        try:
+            for k in range(steps):
+                if cell.is_success():
+                    break
+                try:
+                    cloud = segmenter.segment(camera.capture()).cloud.points
+                except SegmentationError:
+                    break
+                seed = int(rng.integers(2**31))
+                cands = sl.propose(cloud, n=n, seed=seed)
+                actions = cands.actions()
+                gains = np.full(len(actions), np.nan)
+                for i, a in enumerate(actions):
+                    with contextlib.suppress(ValueError):  # the task refuses it (e.g. a degenerate fling): NaN
+                        gains[i] = lookahead_gain(cell, a)
+                a0 = expert.annotate(cell, k=0, rng=rng).a0
+                state = SelectionState(s, k, gains, lookahead_gain(cell, a0))
+                for name, score in scorers.items():
+                    state.rewards[name] = np.asarray(score(cloud, cands, seed), dtype=np.float64)
+                out.append(state)
+                if progress:
+                    progress()
+                cell.step(actions[0], with_emd=False)
+        finally:
+            camera.disconnect()
+    return out
+
+
+def summarise(states: list[SelectionState]) -> dict:
+    """Per scorer and baseline: pick gain, Spearman, top-1 and recovered share, mean ± 95 % interval."""
+    if not states:
+        raise UsageError("no state could be scored (every trial failed to segment at its first step)")
+    names = list(states[0].rewards)
+    clash = sorted(set(names) & set(BASELINES))
+    if clash:
+        raise UsageError(f"scorer name(s) {clash} are baseline names; choose others")
+    rows: dict[str, dict[str, list[float]]] = {k: {"pick_gain": []} for k in BASELINES}
+    for name in names:
+        rows[name] = {"pick_gain": [], "spearman": [], "top1": [], "recovered": []}
+    for st in states:
+        ok = np.isfinite(st.gains)
+        if not ok.any():
+            continue
+        g = st.gains[ok]
+        best, mean = float(g.max()), float(g.mean())
+        rows["first"]["pick_gain"].append(float(st.gains[0]) if ok[0] else float("nan"))
+        rows["mean"]["pick_gain"].append(mean)
+        rows["best"]["pick_gain"].append(best)
+        rows["a0"]["pick_gain"].append(st.a0_gain)
+        for name in names:
+            r = st.rewards[name][ok]
+            pick = float(g[int(np.argmax(r))])
+            rows[name]["pick_gain"].append(pick)
+            rows[name]["spearman"].append(_spearman(list(r), list(g)))
+            rows[name]["top1"].append(float(pick >= best))
+            if best - mean > 1e-9:
+                rows[name]["recovered"].append((pick - mean) / (best - mean))
+    out: dict = {}
+    for name, figs in rows.items():
+        out[name] = {}
+        for k, v in figs.items():
+            m, h = mean_ci(v)
+            out[name][k] = {"mean": m, "ci95": h, "n": len([x for x in v if np.isfinite(x)])}
+    return out
+
+
+def register(bsub: argparse._SubParsersAction, make) -> None:
+    p = make(bsub, "selection", bench_selection_cmd, "how well scorers pick among SL candidates on unseen states",
+             DESCRIPTION, raw=True)
+    p.add_argument("--task", default="rope", choices=sorted(TASKS), help="task (default rope)")
+    p.add_argument("--sl", type=Path, required=True, metavar="CKPT", help="the SL checkpoint that proposes")
+    p.add_argument("--dpo", type=Path, action="append", default=[], metavar="CKPT",
+                   help="a DPO checkpoint of that SL model, scored by its implicit reward (repeatable)")
+    p.add_argument("--seeds", type=int, default=10, help="initial states (default 10)")
+    p.add_argument("--first-seed", type=int, default=100000, help="first seed (default 100000, the evaluation seeds)")
+    p.add_argument("--steps", type=int, default=4, help="states per trial along the SL trajectory (default 4)")
+    p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per state (default 8)")
+    p.add_argument("--draws", type=int, default=None, help="implicit-reward draws M (default: the product's)")
+    p.add_argument("--paper-draws", action="store_true", help="also score each DPO model with the paper's 100 draws")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: robust on a shared machine)")
+    p.add_argument("--out", type=Path, default=None, help="also write the per-state data as JSON here")
+
+
+def bench_selection_cmd(args: argparse.Namespace) -> int:
+    from policy.bench_score import PAPER_DRAWS
+    from policy.checkpoint import load_policy
+    from policy.rewards import DEFAULT_DRAWS, ImplicitScorer
+
+    if args.seeds < 2:
+        raise UsageError("--seeds must be at least 2 (an interval needs two states)")
+    if args.steps < 1 or args.candidates < 2:
+        raise UsageError("--steps must be at least 1 and --candidates at least 2")
+    sl = load_policy(args.sl, device="cpu")
+    scorers: dict[str, Scorer] = {}
+    draws = args.draws or DEFAULT_DRAWS
+    for path in args.dpo:
+        dpo = load_policy(path, device="cpu")
+        label = path.name if path.name not in ("dpo",) else f"{path.parent.name}/{path.name}"
+        for m in (draws, PAPER_DRAWS) if args.paper_draws else (draws,):
+            sc = ImplicitScorer(dpo, sl, draws=m)
+            scorers[f"{label} M={m}"] = lambda cloud, cands, seed, sc=sc: sc.score(cloud, cands, seed=seed)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=Console(stderr=True), transient=args.json) as prog:
+        bar = prog.add_task(f"{args.task}: scoring states", total=len(seeds) * args.steps)
+        states = collect_states(args.task, sl, scorers, seeds, args.steps, args.candidates,
+                                progress=lambda: prog.advance(bar))
+    result = {"task": args.task, "sl": str(args.sl), "seeds": args.seeds, "first_seed": args.first_seed,
+              "steps": args.steps, "candidates": args.candidates, "states": len(states),
+              "scorers": summarise(states)}
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({**result, "per_state": [
+            {"seed": s.seed, "step": s.step, "gains": [None if not np.isfinite(g) else g for g in s.gains],
+             "a0_gain": s.a0_gain, "rewards": {k: v.tolist() for k, v in s.rewards.items()}} for s in states]}))
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    t = Table(title=f"selection on {len(states)} unseen {args.task} states ({args.candidates} SL candidates each)")
+    for c in ("scorer", "pick gain (95 % CI)", "spearman", "top-1", "recovered"):
+        t.add_column(c, justify="right")
+
+    def cell(row: dict, key: str, fmt: str) -> str:
+        if key not in row:
+            return ""
+        return f"{row[key]['mean']:{fmt}} ± {row[key]['ci95']:{fmt}}"
+
+    for name, row in result["scorers"].items():
+        t.add_row(name, cell(row, "pick_gain", ".4f"), cell(row, "spearman", ".2f"), cell(row, "top1", ".2f"),
+                  cell(row, "recovered", ".2f"))
+    Console().print(t)
+    return 0
