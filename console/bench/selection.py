@@ -39,7 +39,10 @@ candidates: the implicit reward of each --dpo model against the SL model (M = --
   top1        share of states where it picks the best candidate,
   recovered   (pick_gain - mean) / (best - mean): the share of an oracle selector's advantage it gets.
 Baselines: first (what SL executes), mean (a random pick), best (an oracle selector), and the expert's
-a0 on the same states. States of one trial are correlated, so the intervals are optimistic."""
+a0 on the same states. States of one trial are correlated, so the intervals are optimistic.
+With --trials K, also K whole evaluation trials (the pipeline's seeds and step limit) in which the
+oracle executes the best of the SL candidates by lookahead: the selection ceiling, i.e. what a perfect
+reward would make of these proposals (final success metric and success rate)."""
 
 BASELINES = ("first", "mean", "best", "a0")
 Scorer = Callable[[np.ndarray, object, int], np.ndarray]  # (cloud points, candidates, seed) -> rewards
@@ -142,6 +145,54 @@ def summarise(states: list[SelectionState]) -> dict:
     return out
 
 
+def oracle_selector(setup, observed, proposal, rng):
+    """A stand-in operator that executes the candidate with the best one-step lookahead gain (the others
+    as fallbacks in gain order): reward-guided selection with a perfect reward."""
+    from console.runtime.loop import Choice
+    from hardware.sim.vetted import lookahead_gain
+    from sessions import Decision
+
+    gains = np.full(len(proposal.candidates), -np.inf)
+    for i, a in enumerate(proposal.candidates):
+        with contextlib.suppress(ValueError):
+            gains[i] = lookahead_gain(setup.sim, a)
+    order = [int(i) for i in np.argsort(-gains, kind="stable")]
+    return Choice(Decision.approved(order[0]), proposal.candidates[order[0]], fallbacks=tuple(order[1:]))
+
+
+def selection_ceiling(task_name: str, sl_dir: Path, trials: int, n: int, first_seed: int,
+                      on_step: Callable | None = None, steps: int | None = None) -> dict:
+    """``trials`` evaluation trials of the SL proposals under ``oracle_selector``, recorded in a throw-away
+    store: final success metric (mean, 95 % interval, per trial) and success rate. ``steps``: a shorter
+    step limit than the task's (None)."""
+    import tempfile
+
+    from console.runtime.headless import run_headless
+    from hardware.tasks import get_task
+    from policy.methods import build_method
+    from sessions import open_store
+
+    task = get_task(task_name)
+    method = build_method("sl", {"sl": Path(sl_dir)}, device="cpu")
+    with tempfile.TemporaryDirectory(prefix="deformpam-ceiling-") as tmp:
+        store = open_store(Path(tmp) / "sessions", create=True)
+        try:
+            rep = run_headless(task.name, "autonomous", store, trials=trials, steps=steps, seed=first_seed, method=method,
+                               n_candidates=n, choose=oracle_selector, on_step=on_step)
+            initial = [t.initial_metrics for t in store.trials(rep.session)]
+        finally:
+            store.close()
+    finals = []
+    for first, trial in zip(initial, rep.trials, strict=True):
+        done = [s.metrics for s in trial if s.metrics is not None]
+        m = done[-1] if done else first
+        finals.append(float(getattr(m, task.success_metric)) if m is not None else float("nan"))
+    mean, half = mean_ci(finals)
+    return {"trials": trials, "final": mean, "final_ci95": half, "finals": finals,
+            "success": sum(o == "success" for o in rep.outcomes) / max(1, len(rep.outcomes)),
+            "outcomes": rep.outcomes}
+
+
 def register(bsub: argparse._SubParsersAction, make) -> None:
     p = make(bsub, "selection", bench_selection_cmd, "how well scorers pick among SL candidates on unseen states",
              DESCRIPTION, raw=True)
@@ -156,6 +207,8 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
     p.add_argument("--draws", type=int, default=None, help="implicit-reward draws M (default: the product's)")
     p.add_argument("--paper-draws", action="store_true", help="also score each DPO model with the paper's 100 draws")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: robust on a shared machine)")
+    p.add_argument("--trials", type=int, default=0,
+                   help="also run this many whole trials with the oracle selector: the selection ceiling (default 0)")
     p.add_argument("--out", type=Path, default=None, help="also write the per-state data as JSON here")
 
 
@@ -183,9 +236,20 @@ def bench_selection_cmd(args: argparse.Namespace) -> int:
         bar = prog.add_task(f"{args.task}: scoring states", total=len(seeds) * args.steps)
         states = collect_states(args.task, sl, scorers, seeds, args.steps, args.candidates,
                                 progress=lambda: prog.advance(bar))
+        ceiling = None
+        if args.trials:
+            from hardware.tasks import get_task
+
+            total = args.trials * get_task(args.task).max_steps
+            bar2 = prog.add_task(f"{args.task}: oracle-selected trials (steps, at most)", total=total)
+            ceiling = selection_ceiling(args.task, args.sl, args.trials, args.candidates, args.first_seed,
+                                        on_step=lambda t, r: prog.advance(bar2))
+            prog.update(bar2, completed=total)
     result = {"task": args.task, "sl": str(args.sl), "seeds": args.seeds, "first_seed": args.first_seed,
               "steps": args.steps, "candidates": args.candidates, "states": len(states),
               "scorers": summarise(states)}
+    if ceiling is not None:
+        result["selection_ceiling"] = ceiling
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({**result, "per_state": [
@@ -207,4 +271,8 @@ def bench_selection_cmd(args: argparse.Namespace) -> int:
         t.add_row(name, cell(row, "pick_gain", ".4f"), cell(row, "spearman", ".2f"), cell(row, "top1", ".2f"),
                   cell(row, "recovered", ".2f"))
     Console().print(t)
+    if ceiling is not None:
+        Console().print(f"selection ceiling ({args.trials} trials, the oracle picks among {args.candidates} SL "
+                        f"candidates): final {ceiling['final']:.3f} ± {ceiling['final_ci95']:.3f}, "
+                        f"success {ceiling['success']:.0%}")
     return 0

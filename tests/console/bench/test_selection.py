@@ -3,8 +3,17 @@
 import numpy as np
 import pytest
 
-from console.bench.selection import SelectionState, collect_states, summarise
+from console.bench.selection import (
+    SelectionState,
+    collect_states,
+    oracle_selector,
+    selection_ceiling,
+    summarise,
+)
+from console.runtime.loop import Proposal
 from hardware.errors import UsageError
+from hardware.sim.registry import make_cell, make_expert
+from hardware.sim.vetted import lookahead_gain
 from policy.config import ModelConfig
 from policy.model import DiffusionPolicy
 
@@ -51,3 +60,22 @@ def test_a_scorer_that_ranks_the_first_candidate_first_picks_what_sl_executes():
     assert s["first"]["pick_gain"]["mean"] == pytest.approx(np.mean(first_gains))
     assert s["ranks-last"]["pick_gain"]["mean"] == pytest.approx(np.mean(last_gains))
     assert s["best"]["pick_gain"]["mean"] >= max(np.mean(first_gains), np.mean(last_gains))
+
+
+def test_the_oracle_selector_executes_the_candidate_with_the_best_lookahead_gain():
+    cell = make_cell("rope", 100001)
+    ann = make_expert("rope", vetted=False).annotate(cell, k=3, rng=np.random.default_rng(0))
+    cands = (*ann.auxiliary, ann.a0)
+    gains = [lookahead_gain(cell, a) for a in cands]
+    setup = type("Setup", (), {"sim": cell})()
+    choice = oracle_selector(setup, None, Proposal(cands, None, None, tuple(range(len(cands))), {}), None)
+    best = int(np.argmax(gains))
+    assert choice.action is cands[best] and choice.decision.candidate == best
+    assert [gains[i] for i in choice.fallbacks] == sorted(np.delete(gains, best), reverse=True)
+
+
+def test_selection_ceiling_runs_whole_trials_under_the_oracle(tmp_path):
+    DiffusionPolicy("rope", ModelConfig.tiny(), seed=0).save(tmp_path / "sl")
+    got = selection_ceiling("rope", tmp_path / "sl", trials=2, n=3, first_seed=100000, steps=2)
+    assert got["trials"] == 2 and len(got["finals"]) == 2 and all(np.isfinite(got["finals"]))
+    assert got["outcomes"] == ["cut_short", "cut_short"] and got["success"] == 0.0
