@@ -25,6 +25,7 @@ from sessions import (
     export_session,
     import_session,
 )
+from sessions.store import recording
 from tests.sessions.conftest import assert_same_step, record_n
 from tests.sessions.fixtures import make_store_v2 as v2
 
@@ -95,7 +96,7 @@ def test_a_crash_inside_end_trial_leaves_the_trial_open_and_its_final_blob_is_re
             raise KeyboardInterrupt
 
         with monkeypatch.context() as m:
-            m.setattr(SQLiteSessionStore, "_event", staticmethod(killed))
+            m.setattr(recording, "append_event", killed)  # the event end_trial writes last
             with pytest.raises(KeyboardInterrupt):
                 s.end_trial(sid, 0, "success", final=final_obs())
         blob = root / "blobs" / sid / "t0000-final.npz"
@@ -103,7 +104,7 @@ def test_a_crash_inside_end_trial_leaves_the_trial_open_and_its_final_blob_is_re
         [tr] = s.trials(sid)
         assert tr.is_open and tr.final is None  # rolled back: neither the end nor its final
         assert s.check().orphans == ()  # this store is the live writer: its final in flight is no debris
-        s._claims.pop(sid).release(clean=False)  # the writer dies (its lock says it was writing)
+        s.core.claims.pop(sid).release(clean=False)  # the writer dies (its lock says it was writing)
     with SQLiteSessionStore(root) as s:  # the next writable open recovers the dead writer's trial
         [i] = s.interrupted
         assert i.trial == 0 and f"blobs/{sid}/t0000-final.npz" in i.removed
@@ -258,7 +259,7 @@ def test_an_older_export_imports_and_a_later_one_adds_the_final(store, tmp_path)
         assert import_session(other, tmp_path / "exp").unchanged
     with SQLiteSessionStore(tmp_path / "third") as third:
         import_session(third, tmp_path / "exp")
-        third._conn.execute("UPDATE trial_finals SET blob_sha256 = 'x' WHERE trial = 0")  # another final
+        third.core.conn.execute("UPDATE trial_finals SET blob_sha256 = 'x' WHERE trial = 0")  # another final
         with pytest.raises(DuplicateError, match="trial 0: its final observation differs"):
             import_session(third, tmp_path / "exp")
 

@@ -200,8 +200,8 @@ def test_a_missing_store_is_not_created_for_reading(tmp_path):
 
 
 def test_the_database_uses_wal_and_foreign_keys(store):
-    assert store._query_one("PRAGMA journal_mode")[0] == "wal"
-    assert store._query_one("PRAGMA foreign_keys")[0] == 1
+    assert store.core.query_one("PRAGMA journal_mode")[0] == "wal"
+    assert store.core.query_one("PRAGMA foreign_keys")[0] == 1
     assert store.schema_version == SCHEMA_VERSION == 3
 
 
@@ -218,7 +218,7 @@ def test_a_truncated_database_is_refused(tmp_path):
         sid = s.create_session("rope", "guided", "bob").id
         s.start_trial(sid)
         record_n(s, sid, 30, n_points=100)
-        s._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        s.core.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     db = tmp_path / "sessions.db"
     data = db.read_bytes()
     db.write_bytes(data[: len(data) // 2])
@@ -275,9 +275,9 @@ def test_a_damaged_blob_is_detected_by_its_checksum(store, session):
 
 def test_a_malformed_row_is_reported_and_the_others_stay_readable(store, session):
     record_n(store, session.id, 3)
-    fields = json.loads(store._query_one("SELECT fields_json FROM steps WHERE idx = 1")[0])
+    fields = json.loads(store.core.query_one("SELECT fields_json FROM steps WHERE idx = 1")[0])
     fields["decision"] = {"kind": "teleport", "candidate": None, "action": None}
-    with store._tx() as c:
+    with store.core.tx() as c:
         c.execute("UPDATE steps SET fields_json = ? WHERE idx = 1", (json.dumps(fields),))
     with pytest.raises(CorruptRecordError, match="trial 0 step 1: its record does not decode"):
         store.read_step(StepKey(session.id, 0, 1))
@@ -432,8 +432,8 @@ def test_a_database_that_turns_read_only_mid_run_gives_a_message_not_sqlite_erro
     root = tmp_path / "s"
     _store_with_data(root)
     s = SQLiteSessionStore(root)
-    s._conn.close()  # what SQLite gives a writer whose file became read-only: writes fail, reads work
-    s._conn = sqlite3.connect((root / "sessions.db").resolve().as_uri() + "?mode=ro", uri=True,
+    s.core.conn.close()  # what SQLite gives a writer whose file became read-only: writes fail, reads work
+    s.core.conn = sqlite3.connect((root / "sessions.db").resolve().as_uri() + "?mode=ro", uri=True,
                               isolation_level=None, check_same_thread=False)
     with pytest.raises(StoreReadOnlyError, match=rf"store at {root} is read-only.*readonly database"):
         s.create_session("rope", "ranking", "bob")
