@@ -8,6 +8,9 @@ The public API is re-exported here; the modules behind it are implementation det
     store.record_step(info.id, StepRecord(trial=0, index=0, observation=..., decision=Decision.selected(2), ...))
     data = build_preference_dataset(store, Selection(task="rope"))
 
+``SessionStore`` is everything the store does; its consumers are typed with the narrow protocols of
+``sessions.protocols`` (the step loop: ``TrialRecorder``; dataset builders and exports: ``StoreReader``).
+
 A LeRobotDataset v3.0 export lives in ``sessions.lerobot`` (``export_lerobot``), imported where it is used
 (it reads parquet with pyarrow).
 """
@@ -41,6 +44,7 @@ from sessions.errors import (
 )
 from sessions.integrity import BlobProblem, IntegrityReport, Interruption, OpenTrial, RepairReport
 from sessions.portable import ExportReport, ImportReport, export_session, import_session
+from sessions.protocols import SessionLookup, SessionRecorder, StoreReader, TargetSource, TrialRecorder
 from sessions.records import (
     AnnotationKind,
     AnnotationRevision,
@@ -80,7 +84,8 @@ __all__ = [
     "RepairReport", "SessionBusyError", "CorruptBlobError", "CorruptRecordError", "Decision",
     "DecisionKind", "DuplicateError", "Event", "ExecutionRecord", "ExportFormatError", "ExportReport", "FinalInfo", "ImportReport",
     "InvalidRecordError", "MissingBlobError", "Observation", "PreferenceDataset", "PreferenceState", "ResumePoint",
-    "SafetyRecord", "SchemaVersionError", "Selection", "SessionInfo", "SessionMode", "SessionStore", "SessionStoreError",
+    "SafetyRecord", "SchemaVersionError", "Selection", "SessionInfo", "SessionLookup", "SessionMode", "SessionRecorder",
+    "SessionStore", "SessionStoreError", "StoreReader", "TargetSource", "TrialRecorder",
     "SLDataset", "SLState", "SQLiteSessionStore", "Stage1Annotation", "StepKey", "StepProblem", "StepRecord",
     "StoreCorruptError", "StoreLocationError", "StoreNotFoundError", "StoreReadOnlyError", "StoredStep", "TargetInfo", "TrialInfo", "TrialOutcome", "UnknownSessionError",
     "build_preference_dataset", "build_sl_dataset", "default_root", "export_session", "file_sha256", "import_session", "open_store",

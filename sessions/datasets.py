@@ -22,8 +22,8 @@ from hardware.annotation import RankingAnnotation
 from hardware.primitives import PrimitiveKind
 from sessions.codec import actions_array
 from sessions.errors import BlobError, InvalidRecordError
+from sessions.protocols import StoreReader
 from sessions.records import UNUSABLE_OUTCOMES, StepKey, StepProblem, StoredStep
-from sessions.store import SessionStore
 
 TRAIN = "train"
 VALIDATION = "validation"
@@ -149,7 +149,7 @@ def split_trials(trials: Iterable[tuple[str, int]], validation_fraction: float, 
     return frozenset(sorted(uniq, key=h)[:k])
 
 
-def _selected_steps(store: SessionStore, sel: Selection, problems: list[StepProblem]):
+def _selected_steps(store: StoreReader, sel: Selection, problems: list[StepProblem]):
     infos = store.list_sessions(task=sel.task, operator=sel.operator, since=sel.since, until=sel.until,
                                 session_ids=sel.sessions)
     if sel.sessions is not None:
@@ -166,7 +166,7 @@ def _selected_steps(store: SessionStore, sel: Selection, problems: list[StepProb
                 yield st
 
 
-def _load_points(store: SessionStore, step: StoredStep, problems: list[StepProblem]) -> np.ndarray | None:
+def _load_points(store: StoreReader, step: StoredStep, problems: list[StepProblem]) -> np.ndarray | None:
     try:
         return store.load_observation(step).cloud.points
     except BlobError as exc:
@@ -174,12 +174,12 @@ def _load_points(store: SessionStore, step: StoredStep, problems: list[StepProbl
         return None
 
 
-def _primitive(store: SessionStore, sel: Selection) -> PrimitiveKind | None:
+def _primitive(store: StoreReader, sel: Selection) -> PrimitiveKind | None:
     infos = store.list_sessions(task=sel.task, session_ids=sel.sessions)
     return infos[0].primitive if infos else None
 
 
-def build_sl_dataset(store: SessionStore, selection: Selection, *, validation_fraction: float = 0.1,
+def build_sl_dataset(store: StoreReader, selection: Selection, *, validation_fraction: float = 0.1,
                      split_seed: int = 0, use_ranking_a0: bool = False) -> SLDataset:
     """Every selected state with a stage-1 a0 (latest revision). With ``use_ranking_a0`` a state that
     has only a stage-2 a0 contributes it too (no auxiliary actions): the SL+SL baseline's data."""
@@ -203,7 +203,7 @@ def build_sl_dataset(store: SessionStore, selection: Selection, *, validation_fr
                      tuple(problems), tuple(states))
 
 
-def build_preference_dataset(store: SessionStore, selection: Selection, *, validation_fraction: float = 0.1,
+def build_preference_dataset(store: StoreReader, selection: Selection, *, validation_fraction: float = 0.1,
                              split_seed: int = 0) -> PreferenceDataset:
     """Every selected state whose latest ranking annotation is not retracted."""
     problems: list[StepProblem] = []

@@ -40,8 +40,8 @@ from policy.config import ModelConfig
 from policy.normalize import fixed_count
 from sessions.errors import DuplicateError, InvalidRecordError, UnknownSessionError
 from sessions.portable import _session_json
+from sessions.protocols import StoreReader
 from sessions.records import UNUSABLE_OUTCOMES, DecisionKind, SessionInfo, StoredStep, TrialInfo
-from sessions.store import SessionStore
 
 CODEBASE_VERSION = "v3.0"
 FORMAT = "deformpam-lerobot-export"
@@ -432,7 +432,7 @@ def _task_string(task: str) -> str:
     return spec.description if spec is not None and spec.description else task
 
 
-def _check_out(out: Path, store: SessionStore, force: bool) -> None:
+def _check_out(out: Path, store: StoreReader, force: bool) -> None:
     root = Path(store.root).resolve()
     if out.resolve() == root or out.resolve().is_relative_to(root):
         raise DuplicateError(f"export folder {out} lies inside the session store {root}: choose a folder outside it")
@@ -447,7 +447,7 @@ def _check_out(out: Path, store: SessionStore, force: bool) -> None:
                                  "--force replaces only an earlier LeRobot export; choose a new folder")
 
 
-def _select_sessions(store: SessionStore, sessions: Sequence[str] | None, task: str | None) -> tuple[list[SessionInfo], bool]:
+def _select_sessions(store: StoreReader, sessions: Sequence[str] | None, task: str | None) -> tuple[list[SessionInfo], bool]:
     """The sessions to export, and whether they were named (a named empty session is an error)."""
     if sessions:
         infos = []
@@ -468,7 +468,7 @@ def _select_sessions(store: SessionStore, sessions: Sequence[str] | None, task: 
     return infos, False
 
 
-def _plan(store: SessionStore, infos: list[SessionInfo], named: bool, cfg: LeRobotExportConfig):
+def _plan(store: StoreReader, infos: list[SessionInfo], named: bool, cfg: LeRobotExportConfig):
     """First pass, without loading any cloud: the episodes, the set sizes, and what is left out."""
     episodes: list[_Episode] = []
     skipped: list[str] = []
@@ -615,7 +615,7 @@ class _VideoWriter:
         return {k: [[[x]] for x in v] if k != "count" else v for k, v in self.moments.to_json().items()}
 
 
-def export_lerobot(store: SessionStore, directory: str | os.PathLike, *, sessions: Sequence[str] | None = None,
+def export_lerobot(store: StoreReader, directory: str | os.PathLike, *, sessions: Sequence[str] | None = None,
                    task: str | None = None, config: LeRobotExportConfig | None = None,
                    force: bool = False) -> LeRobotExportReport:
     """Write the trials of ``sessions`` (ids or unique prefixes; all of ``task``'s sessions when None) as
@@ -738,7 +738,7 @@ def _write_finals(pa, pq, path: Path, finals: list[tuple[int, np.ndarray, int]],
     })
 
 
-def _iter_steps(store: SessionStore, ep: _Episode) -> Iterable[StoredStep]:
+def _iter_steps(store: StoreReader, ep: _Episode) -> Iterable[StoredStep]:
     # Only the steps the plan counted: a trial still being recorded may have gained some since.
     return itertools.islice(store.steps(ep.info.id, trial=ep.trial.index, load_observation=True), ep.length)
 

@@ -21,8 +21,9 @@ from hardware.files import atomic_folder
 from hardware.version import code_version
 from sessions import codec
 from sessions.errors import DuplicateError, ExportFormatError, InvalidRecordError, UnknownSessionError
+from sessions.protocols import SessionStore, StoreReader
 from sessions.records import AnnotationKind, Observation, StepKey, StepRecord, StoredStep
-from sessions.store import SCHEMA_VERSION, SessionStore, check_session_id
+from sessions.store import SCHEMA_VERSION, check_session_id
 
 FORMAT = "deformpam-session-export"
 FORMAT_VERSION = 2  # 1: trials, steps, annotations, events; 2: + each trial's final observation (schema 3)
@@ -89,7 +90,7 @@ def _state_arrays(step: StoredStep) -> dict[str, np.ndarray]:
     return arrays
 
 
-def export_session(store: SessionStore, session_id: str, directory: str | os.PathLike) -> ExportReport:
+def export_session(store: StoreReader, session_id: str, directory: str | os.PathLike) -> ExportReport:
     """Write session ``session_id`` to ``directory`` (which must not exist or be empty).
 
     Built in a hidden sibling folder and renamed at the end, so an interrupted export leaves no

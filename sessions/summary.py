@@ -10,8 +10,8 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from sessions.codec import metrics_to_json
+from sessions.protocols import StoreReader
 from sessions.records import DecisionKind, SessionInfo, StepProblem
-from sessions.store import SessionStore
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class SessionSummary:
         }
 
 
-def summarize(store: SessionStore, session_id: str, check_blobs: bool = False) -> SessionSummary:
+def summarize(store: StoreReader, session_id: str, check_blobs: bool = False) -> SessionSummary:
     """One session's counts; ``check_blobs`` also reads every blob and reports the unreadable ones."""
     info = store.get_session(session_id)
     problems: list[StepProblem] = []
@@ -114,7 +114,7 @@ class TaskStats:
                 "decisions": self.decisions, "coverage": self.coverage.to_json(), "successes": self.successes}
 
 
-def stats(store: SessionStore, *, task: str | None = None, operator: str | None = None) -> list[TaskStats]:
+def stats(store: StoreReader, *, task: str | None = None, operator: str | None = None) -> list[TaskStats]:
     """Per-task totals, tasks in name order."""
     by_task: dict[str, list[SessionSummary]] = {}
     for info in store.list_sessions(task=task, operator=operator):
