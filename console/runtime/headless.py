@@ -19,7 +19,7 @@ from console.runtime.operators import ChooseFn, stand_in
 from console.runtime.wiring import build_cell_loop
 from hardware.errors import SegmentationError
 from hardware.tasks import get_task
-from sessions import SessionStore, TrialOutcome
+from sessions import SessionRecorder, TrialOutcome
 
 MAX_BLIND_TRIALS = 5  # trials in a row failing to see the object at their first step before a run gives up
 
@@ -42,7 +42,7 @@ class RunReport:
                 "errors": self.errors, "steps": steps}
 
 
-def run_headless(task: str, mode: str, store: SessionStore, *, steps: int | None = None, trials: int = 1,
+def run_headless(task: str, mode: str, store: SessionRecorder, *, steps: int | None = None, trials: int = 1,
                  seed: int = 0, proposer=None, scorer=None, method=None, n_candidates: int = 8,
                  choose: ChooseFn | None = None,
                  stop_on_success: bool = True, policy_ids: dict[str, str] | None = None,

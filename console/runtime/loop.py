@@ -32,10 +32,11 @@ from sessions import (
     Observation,
     SafetyRecord,
     SessionMode,
-    SessionStore,
     Stage1Annotation,
     StepRecord,
+    TargetSource,
     TrialOutcome,
+    TrialRecorder,
 )
 
 log = logging.getLogger(__name__)
@@ -168,7 +169,7 @@ class CellLoop:
     """
 
     task: TaskSpec
-    store: SessionStore
+    store: TrialRecorder  # all the loop writes: trials, steps, events
     session_id: str
     robot: Robot
     camera: Any
@@ -433,7 +434,7 @@ class CellLoop:
         return v <= t if self.task.success_metric == "emd" else v >= t
 
 
-def captured_target_metrics(store: SessionStore, task: TaskSpec, object_name: str | None = None
+def captured_target_metrics(store: TargetSource, task: TaskSpec, object_name: str | None = None
                             ) -> Callable[[PointCloud], Metrics]:
     """A ``metrics_fn`` for a real cell: score a segmented cloud against the latest target captured for
     ``object_name`` (default: the task's name) in ``store``, looked up at every call so a capture made

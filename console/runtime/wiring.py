@@ -16,7 +16,7 @@ from hardware.segmentation import Open3DSegmenter
 from hardware.sim.base import SimCell
 from hardware.sim.registry import make_cell
 from hardware.tasks import TaskSpec, get_task
-from sessions import SessionMode, SessionStore
+from sessions import SessionMode, SessionRecorder
 
 if TYPE_CHECKING:
     from hardware.metrics import Metrics
@@ -35,7 +35,7 @@ class SimSetup:
                 dev.disconnect()
 
 
-def build_cell_loop(task: TaskSpec | str, store: SessionStore, mode: SessionMode | str, *, seed: int = 0,
+def build_cell_loop(task: TaskSpec | str, store: SessionRecorder, mode: SessionMode | str, *, seed: int = 0,
                     proposer=None, scorer=None, method=None, n_candidates: int = 8, operator: str = "scripted",
                     cell: CellConfig | None = None, policy_ids: dict[str, str] | None = None,
                     record_frames: bool = False) -> SimSetup:

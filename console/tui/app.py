@@ -37,7 +37,15 @@ from console.tui.widgets import GREY, StatusLine, _fmt_params, fmt_timings, metr
 from hardware.annotation import RankingAnnotation
 from hardware.primitives import Action
 from hardware.safety.types import Verdict
-from sessions import Decision, SafetyRecord, SessionMode, Stage1Annotation, TargetInfo, TrialOutcome
+from sessions import (
+    Decision,
+    SafetyRecord,
+    SessionMode,
+    SessionStore,
+    Stage1Annotation,
+    TargetInfo,
+    TrialOutcome,
+)
 
 if TYPE_CHECKING:
     from console.viewer import PlanSketch, PlanSketcher
@@ -90,7 +98,11 @@ class ConsoleApp(App):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
+        if not isinstance(loop.store, SessionStore):
+            raise ValueError("the console needs the loop's whole session store (targets, mode switches, review), "
+                             f"not only a trial recorder; got {type(loop.store).__name__}")
         self.loop = loop
+        self.store: SessionStore = loop.store  # the loop's, beyond what the loop itself writes (TrialRecorder)
         self.viewer = viewer
         self.mode = SessionMode(mode)
         self.timeout_s = timeout_s
@@ -145,7 +157,7 @@ class ConsoleApp(App):
                                       self.viewer.on_ranking(self._viewer_ranked),
                                       self.viewer.on_frame(self._viewer_frame)]
         with contextlib.suppress(ValueError):
-            self.target = self.loop.store.latest_target(self.loop.task, self.object_name, load=False)
+            self.target = self.store.latest_target(self.loop.task, self.object_name, load=False)
         self.log_line(f"session {self.loop.session_id}: {self.loop.task.name}, mode {self.mode}")
         if self.viewer is not None:  # the URL stays on screen (status bar, title): the port may have moved
             self.sub_title = f"viewer {self.viewer.url}"
@@ -319,7 +331,7 @@ class ConsoleApp(App):
         """The trial's metrics: the initial state's (when recorded), then after each executed step."""
         if self.loop.trial is not None and self._init_key != (self.loop.session_id, self.loop.trial):
             self._init_key = (self.loop.session_id, self.loop.trial)
-            trials = self.loop.store.trials(self.loop.session_id)
+            trials = self.store.trials(self.loop.session_id)
             self._init_metrics = next((t.initial_metrics for t in trials if t.index == self.loop.trial), None)
         out = [self._init_metrics] if self._init_metrics is not None else []
         return out + [h.metrics for h in self.loop.history if h.metrics is not None]
@@ -989,7 +1001,7 @@ class ConsoleApp(App):
         if self.busy:
             self.refuse(f"mode: busy ({self.busy}); switch between steps")
             return None
-        loop, store = self.loop, self.loop.store
+        loop, store = self.loop, self.store
         old_mode, old_id = self.mode, loop.session_id
         old = store.get_session(old_id)
         last = self._last_metrics()
@@ -1042,7 +1054,7 @@ class ConsoleApp(App):
 
     def _capture(self, observed: Observed, step: int) -> None:
         try:
-            info = self.loop.store.save_target(
+            info = self.store.save_target(
                 self.loop.task, self.object_name, observed.cloud, session_id=self.loop.session_id,
                 note=f"captured in the console, session {self.loop.session_id} step {step}")
         except ValueError as exc:
@@ -1063,7 +1075,7 @@ class ConsoleApp(App):
     def action_review(self) -> None:
         if not self._may("review"):
             return
-        self._review = ReviewScreen(self.loop.store, self.viewer, status_line=self.status_line,
+        self._review = ReviewScreen(self.store, self.viewer, status_line=self.status_line,
                                     refresh_status=self._update_status, log=self.log_line,
                                     live_cloud=self._live_cloud)
 

@@ -21,7 +21,7 @@ from textual.screen import ModalScreen
 from textual.widgets import DataTable, Footer, Static
 
 from console.tui.widgets import GREY, StatusLine, _fmt_params
-from sessions import SessionInfo, StepKey, StoredStep
+from sessions import SessionInfo, StepKey, StoredStep, StoreReader
 
 if TYPE_CHECKING:
     from console.viewer import ViewerState
@@ -105,7 +105,7 @@ class ReviewScreen(ModalScreen[None]):
     BINDINGS = [Binding("space", "app.estop", "E-STOP"),  # the app's priority binding acts; this one shows it
                 Binding("v,q,escape", "close", "back to the cell")]
 
-    def __init__(self, store: Any, viewer: Any | None = None, *, status_line: Callable[[], str],
+    def __init__(self, store: StoreReader, viewer: Any | None = None, *, status_line: Callable[[], str],
                  refresh_status: Callable[[], None], log: Callable[[str], None],
                  live_cloud: Callable[[str, int], PointCloud | None]):
         super().__init__()
