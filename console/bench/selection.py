@@ -17,15 +17,17 @@ import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from console.choices import TASKS
-from console.experiments.report import _spearman, mean_ci
 from hardware.errors import UsageError
+
+if TYPE_CHECKING:  # numpy is imported where it is used: `deformpam --help` loads this module
+    import numpy as np
 
 DESCRIPTION = """\
 Selection quality on unseen states. From --seeds initial states (counting up from --first-seed, by
@@ -45,7 +47,7 @@ oracle executes the best of the SL candidates by lookahead: the selection ceilin
 reward would make of these proposals (final success metric and success rate)."""
 
 BASELINES = ("first", "mean", "best", "a0")
-Scorer = Callable[[np.ndarray, object, int], np.ndarray]  # (cloud points, candidates, seed) -> rewards
+Scorer = Callable[["np.ndarray", object, int], "np.ndarray"]  # (cloud points, candidates, seed) -> rewards
 
 
 @dataclass
@@ -62,6 +64,8 @@ class SelectionState:
 def collect_states(task_name: str, sl, scorers: dict[str, Scorer], seeds: Sequence[int], steps: int, n: int,
                    progress: Callable[[], None] | None = None) -> list[SelectionState]:
     """Run the SL policy from each seed for ``steps`` steps and score its candidates at every state."""
+    import numpy as np
+
     from hardware.cell import load_cell
     from hardware.errors import SegmentationError
     from hardware.segmentation import Open3DSegmenter
@@ -109,6 +113,11 @@ def collect_states(task_name: str, sl, scorers: dict[str, Scorer], seeds: Sequen
 
 def summarise(states: list[SelectionState]) -> dict:
     """Per scorer and baseline: pick gain, Spearman, top-1 and recovered share, mean ± 95 % interval."""
+    import numpy as np
+
+    # deferred: the report loads matplotlib and torch
+    from console.experiments.report import _spearman, mean_ci
+
     if not states:
         raise UsageError("no state could be scored (every trial failed to segment at its first step)")
     names = list(states[0].rewards)
@@ -148,6 +157,8 @@ def summarise(states: list[SelectionState]) -> dict:
 def oracle_selector(setup, observed, proposal, rng):
     """A stand-in operator that executes the candidate with the best one-step lookahead gain (the others
     as fallbacks in gain order): reward-guided selection with a perfect reward."""
+    import numpy as np
+
     from console.runtime.loop import Choice
     from hardware.sim.vetted import lookahead_gain
     from sessions import Decision
@@ -167,6 +178,7 @@ def selection_ceiling(task_name: str, sl_dir: Path, trials: int, n: int, first_s
     step limit than the task's (None)."""
     import tempfile
 
+    from console.experiments.report import mean_ci
     from console.runtime.headless import run_headless
     from hardware.tasks import get_task
     from policy.methods import build_method
@@ -213,6 +225,8 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
 
 
 def bench_selection_cmd(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from policy.bench_score import PAPER_DRAWS
     from policy.checkpoint import load_policy
     from policy.rewards import DEFAULT_DRAWS, ImplicitScorer
