@@ -1,0 +1,81 @@
+"""``deformpam bench selection``: the statistics, and one real scored state on the simulated cell."""
+
+import numpy as np
+import pytest
+
+from console.bench.selection import (
+    SelectionState,
+    collect_states,
+    oracle_selector,
+    selection_ceiling,
+    summarise,
+)
+from console.runtime.loop import Proposal
+from hardware.errors import UsageError
+from hardware.sim.registry import make_cell, make_expert
+from hardware.sim.vetted import lookahead_gain
+from policy.config import ModelConfig
+from policy.model import DiffusionPolicy
+
+
+def _state(gains, **rewards):
+    return SelectionState(0, 0, np.asarray(gains, dtype=float), 0.01, {k: np.asarray(v, float) for k, v in rewards.items()})
+
+
+def test_summary_figures_follow_their_definitions():
+    states = [
+        _state([0.0, 0.1, 0.2, 0.3], right=[0, 1, 2, 3], wrong=[3, 2, 1, 0]),
+        _state([0.4, 0.0, 0.2, np.nan], right=[9, 0, 5, 100], wrong=[0, 1, 2, 3]),  # a refused candidate is skipped
+    ]
+    s = summarise(states)
+    assert s["first"]["pick_gain"]["mean"] == pytest.approx(0.2)
+    assert s["mean"]["pick_gain"]["mean"] == pytest.approx((0.15 + 0.2) / 2)
+    assert s["best"]["pick_gain"]["mean"] == pytest.approx(0.35)
+    assert s["right"]["pick_gain"]["mean"] == pytest.approx(0.35)
+    assert s["right"]["spearman"]["mean"] == pytest.approx(1.0)
+    assert s["right"]["top1"]["mean"] == 1.0 and s["right"]["recovered"]["mean"] == pytest.approx(1.0)
+    assert s["wrong"]["pick_gain"]["mean"] == pytest.approx((0.0 + 0.2) / 2)
+    assert s["wrong"]["spearman"]["mean"] == pytest.approx(-0.75)  # -1 on the first state, -0.5 on the second
+    assert s["wrong"]["top1"]["mean"] == 0.0
+    assert s["wrong"]["recovered"]["mean"] == pytest.approx(((0.0 - 0.15) / 0.15 + 0.0) / 2)
+    with pytest.raises(UsageError, match="no state"):
+        summarise([])
+    with pytest.raises(UsageError, match="baseline"):
+        summarise([_state([0.0, 0.1], best=[0, 1])])
+
+
+def test_a_scorer_that_ranks_the_first_candidate_first_picks_what_sl_executes():
+    """One seed, two steps on the real simulated rope with a tiny untrained policy: the true gains come from
+    the cell's lookahead, and each scorer sees the same candidates."""
+    sl = DiffusionPolicy("rope", ModelConfig.tiny(), seed=0)
+    scorers = {"ranks-first": lambda cloud, cands, seed: -np.arange(len(cands.points)),
+               "ranks-last": lambda cloud, cands, seed: np.arange(len(cands.points))}
+    states = collect_states("rope", sl, scorers, [100000], steps=2, n=4)
+    assert len(states) == 2 and [s.step for s in states] == [0, 1]
+    assert all(s.gains.shape == (4,) and np.isfinite(s.gains).all() for s in states)
+    s = summarise(states)
+    first_gains = [st.gains[0] for st in states]
+    last_gains = [st.gains[-1] for st in states]
+    assert s["ranks-first"]["pick_gain"]["mean"] == pytest.approx(np.mean(first_gains))
+    assert s["first"]["pick_gain"]["mean"] == pytest.approx(np.mean(first_gains))
+    assert s["ranks-last"]["pick_gain"]["mean"] == pytest.approx(np.mean(last_gains))
+    assert s["best"]["pick_gain"]["mean"] >= max(np.mean(first_gains), np.mean(last_gains))
+
+
+def test_the_oracle_selector_executes_the_candidate_with_the_best_lookahead_gain():
+    cell = make_cell("rope", 100001)
+    ann = make_expert("rope", vetted=False).annotate(cell, k=3, rng=np.random.default_rng(0))
+    cands = (*ann.auxiliary, ann.a0)
+    gains = [lookahead_gain(cell, a) for a in cands]
+    setup = type("Setup", (), {"sim": cell})()
+    choice = oracle_selector(setup, None, Proposal(cands, None, None, tuple(range(len(cands))), {}), None)
+    best = int(np.argmax(gains))
+    assert choice.action is cands[best] and choice.decision.candidate == best
+    assert [gains[i] for i in choice.fallbacks] == sorted(np.delete(gains, best), reverse=True)
+
+
+def test_selection_ceiling_runs_whole_trials_under_the_oracle(tmp_path):
+    DiffusionPolicy("rope", ModelConfig.tiny(), seed=0).save(tmp_path / "sl")
+    got = selection_ceiling("rope", tmp_path / "sl", trials=2, n=3, first_seed=100000, steps=2)
+    assert got["trials"] == 2 and len(got["finals"]) == 2 and all(np.isfinite(got["finals"]))
+    assert got["outcomes"] == ["cut_short", "cut_short"] and got["success"] == 0.0
