@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # numpy is imported where it is used: `deformpam --help` load
 
 DESCRIPTION = """\
 Selection quality on unseen states. From --seeds initial states (counting up from --first-seed, by
-default the pipeline's evaluation seeds) the SL policy (--sl) runs --steps steps, executing its first
+default 200000: seeds that neither training nor the pipeline's evaluation uses) the SL policy (--sl) runs --steps steps, executing its first
 candidate each time; at every state it proposes -n candidates and the simulated cell's one-step
 lookahead measures each candidate's gain in the task's success metric. Every scorer ranks the same
 candidates: the implicit reward of each --dpo model against the SL model (M = --draws), and with
@@ -42,7 +42,7 @@ candidates: the implicit reward of each --dpo model against the SL model (M = --
   recovered   (pick_gain - mean) / (best - mean): the share of an oracle selector's advantage it gets.
 Baselines: first (what SL executes), mean (a random pick), best (an oracle selector), and the expert's
 a0 on the same states. States of one trial are correlated, so the intervals are optimistic.
-With --trials K, also K whole evaluation trials (the pipeline's seeds and step limit) in which the
+With --trials K, also K whole trials (from --first-seed, the task's step limit) in which the
 oracle executes the best of the SL candidates by lookahead: the selection ceiling, i.e. what a perfect
 reward would make of these proposals (final success metric and success rate)."""
 
@@ -213,7 +213,9 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
     p.add_argument("--dpo", type=Path, action="append", default=[], metavar="CKPT",
                    help="a DPO checkpoint of that SL model, scored by its implicit reward (repeatable)")
     p.add_argument("--seeds", type=int, default=10, help="initial states (default 10)")
-    p.add_argument("--first-seed", type=int, default=100000, help="first seed (default 100000, the evaluation seeds)")
+    p.add_argument("--first-seed", type=int, default=200000,
+                   help="first seed (default 200000: neither training nor the pipeline's evaluation seeds 100000+ "
+                        "use them, so choosing a model by this bench does not peek at its evaluation)")
     p.add_argument("--steps", type=int, default=4, help="states per trial along the SL trajectory (default 4)")
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per state (default 8)")
     p.add_argument("--draws", type=int, default=None, help="implicit-reward draws M (default: the product's)")

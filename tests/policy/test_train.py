@@ -189,6 +189,6 @@ def test_low_noise_weight_scales_the_x0_error_by_clamped_snr():
         t = torch.full(batch.actions.shape[:2], t_val)
         plain = sl_loss(pol.net, diffusion, batch, noise, t)
         weighted = sl_loss(pol.net, diffusion, batch, noise, t, low_noise_weight=20.0)
-        assert float(weighted) == pytest.approx(expect * float(plain), rel=1e-4)
+        assert float(weighted.detach()) == pytest.approx(expect * float(plain.detach()), rel=1e-4)
     with pytest.raises(ValueError, match="low_noise_weight"):
         TrainConfig(low_noise_weight=float("nan"))
