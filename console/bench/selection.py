@@ -35,7 +35,7 @@ default 200000: seeds that neither training nor the pipeline's evaluation uses) 
 candidate each time; at every state it proposes -n candidates and the simulated cell's one-step
 lookahead measures each candidate's gain in the task's success metric. Every scorer ranks the same
 candidates: the implicit reward of each --dpo model against the SL model (M = --draws), and with
---paper-draws the same with 100 draws. Reported per scorer, mean and 95 % interval over states:
+--paper-draws the same with 100 draws; each --reward explicit reward head by its own score. Reported per scorer, mean and 95 % interval over states:
   pick_gain   gain of the candidate the scorer ranks first,
   spearman    rank correlation of its rewards with the true gains,
   top1        share of states where it picks the best candidate,
@@ -212,6 +212,9 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
     p.add_argument("--sl", type=Path, required=True, metavar="CKPT", help="the SL checkpoint that proposes")
     p.add_argument("--dpo", type=Path, action="append", default=[], metavar="CKPT",
                    help="a DPO checkpoint of that SL model, scored by its implicit reward (repeatable)")
+    p.add_argument("--reward", type=Path, action="append", default=[], metavar="CKPT",
+                   help="an explicit reward head of that SL model (`deformpam train reward`), scored as the "
+                        "sl+explicit-ras baseline does (repeatable)")
     p.add_argument("--seeds", type=int, default=10, help="initial states (default 10)")
     p.add_argument("--first-seed", type=int, default=200000,
                    help="first seed (default 200000: neither training nor the pipeline's evaluation seeds 100000+ "
@@ -231,6 +234,7 @@ def bench_selection_cmd(args: argparse.Namespace) -> int:
 
     from policy.bench_score import PAPER_DRAWS
     from policy.checkpoint import load_policy
+    from policy.explicit import ExplicitScorer
     from policy.rewards import DEFAULT_DRAWS, ImplicitScorer
 
     if args.seeds < 2:
@@ -246,6 +250,12 @@ def bench_selection_cmd(args: argparse.Namespace) -> int:
         for m in (draws, PAPER_DRAWS) if args.paper_draws else (draws,):
             sc = ImplicitScorer(dpo, sl, draws=m)
             scorers[f"{label} M={m}"] = lambda cloud, cands, seed, sc=sc: sc.score(cloud, cands, seed=seed)
+    for path in args.reward:
+        ex = ExplicitScorer.from_checkpoint(path, device="cpu")
+        if ex.model.sl_model_id not in (None, sl.model_id):
+            raise UsageError(f"the reward head {path} was trained on SL model {ex.model.sl_model_id}, "
+                             f"not on --sl {args.sl} ({sl.model_id})")
+        scorers[f"{path.name} (explicit)"] = lambda cloud, cands, seed, ex=ex: ex.score(cloud, cands, seed=seed)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=Console(stderr=True), transient=args.json) as prog:

@@ -79,3 +79,27 @@ def test_selection_ceiling_runs_whole_trials_under_the_oracle(tmp_path):
     got = selection_ceiling("rope", tmp_path / "sl", trials=2, n=3, first_seed=100000, steps=2)
     assert got["trials"] == 2 and len(got["finals"]) == 2 and all(np.isfinite(got["finals"]))
     assert got["outcomes"] == ["cut_short", "cut_short"] and got["success"] == 0.0
+
+
+def test_an_explicit_reward_head_is_scored_beside_the_implicit_reward(tmp_path, capsys):
+    """`--reward` puts the sl+explicit-ras baseline's head into the same table; a head of another SL model is
+    refused before any state is simulated."""
+    import json
+
+    from console.cli import main
+    from policy.explicit import ExplicitRewardModel
+
+    sl = DiffusionPolicy("rope", ModelConfig.tiny(), seed=0)
+    sl.save(tmp_path / "sl")
+    ExplicitRewardModel.from_sl(sl, head_layers=1).save(tmp_path / "head")
+    other = DiffusionPolicy("rope", ModelConfig.tiny(), seed=1)
+    ExplicitRewardModel.from_sl(other, head_layers=1).save(tmp_path / "foreign")
+    base = ["bench", "selection", "--task", "rope", "--sl", str(tmp_path / "sl"), "--seeds", "2", "--steps", "1",
+            "-n", "3", "--first-seed", "100000", "--json"]
+    assert main([*base, "--reward", str(tmp_path / "foreign")]) == 2
+    assert "foreign" in capsys.readouterr().err
+    assert main([*base, "--reward", str(tmp_path / "head"), "--out", str(tmp_path / "sel.json")]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["states"] == 2 and "head (explicit)" in got["scorers"]
+    per_state = json.loads((tmp_path / "sel.json").read_text())["per_state"]
+    assert all(len(s["rewards"]["head (explicit)"]) == 3 for s in per_state)
