@@ -34,8 +34,9 @@ Selection quality on unseen states. From --seeds initial states (counting up fro
 default 200000: seeds that neither training nor the pipeline's evaluation uses) the SL policy (--sl) runs --steps steps, executing its first
 candidate each time; at every state it proposes -n candidates and the simulated cell's one-step
 lookahead measures each candidate's gain in the task's success metric. Every scorer ranks the same
-candidates: the implicit reward of each --dpo model against the SL model (M = --draws), and with
---paper-draws the same with 100 draws; each --reward explicit reward head by its own score. Reported per scorer, mean and 95 % interval over states:
+candidates: the implicit reward of each --dpo model against the SL model (M = --draws; repeat --draws
+to compare several M on the same states), with --paper-draws also with 100 draws, and each --reward
+explicit reward head by its own score. Reported per scorer, mean and 95 % interval over states:
   pick_gain   gain of the candidate the scorer ranks first,
   spearman    rank correlation of its rewards with the true gains,
   top1        share of states where it picks the best candidate,
@@ -221,7 +222,8 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
                         "use them, so choosing a model by this bench does not peek at its evaluation)")
     p.add_argument("--steps", type=int, default=4, help="states per trial along the SL trajectory (default 4)")
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per state (default 8)")
-    p.add_argument("--draws", type=int, default=None, help="implicit-reward draws M (default: the product's)")
+    p.add_argument("--draws", type=int, action="append", default=None,
+                   help="implicit-reward draws M (default: the product's; repeatable: one scorer per M)")
     p.add_argument("--paper-draws", action="store_true", help="also score each DPO model with the paper's 100 draws")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: robust on a shared machine)")
     p.add_argument("--trials", type=int, default=0,
@@ -243,11 +245,13 @@ def bench_selection_cmd(args: argparse.Namespace) -> int:
         raise UsageError("--steps must be at least 1 and --candidates at least 2")
     sl = load_policy(args.sl, device="cpu")
     scorers: dict[str, Scorer] = {}
-    draws = args.draws or DEFAULT_DRAWS
+    draws = list(dict.fromkeys(args.draws or [DEFAULT_DRAWS]))
+    if min(draws) < 1:
+        raise UsageError("--draws must be at least 1")
     for path in args.dpo:
         dpo = load_policy(path, device="cpu")
         label = path.name if path.name not in ("dpo",) else f"{path.parent.name}/{path.name}"
-        for m in (draws, PAPER_DRAWS) if args.paper_draws else (draws,):
+        for m in dict.fromkeys([*draws, PAPER_DRAWS] if args.paper_draws else draws):
             sc = ImplicitScorer(dpo, sl, draws=m)
             scorers[f"{label} M={m}"] = lambda cloud, cands, seed, sc=sc: sc.score(cloud, cands, seed=seed)
     for path in args.reward:

@@ -82,8 +82,9 @@ def test_selection_ceiling_runs_whole_trials_under_the_oracle(tmp_path):
 
 
 def test_an_explicit_reward_head_is_scored_beside_the_implicit_reward(tmp_path, capsys):
-    """`--reward` puts the sl+explicit-ras baseline's head into the same table; a head of another SL model is
-    refused before any state is simulated."""
+    """`--reward` puts the sl+explicit-ras baseline's head into the same table, and each `--draws` gives the
+    implicit reward one scorer on the same states; a head of another SL model is refused before any state
+    is simulated."""
     import json
 
     from console.cli import main
@@ -93,13 +94,20 @@ def test_an_explicit_reward_head_is_scored_beside_the_implicit_reward(tmp_path, 
     sl.save(tmp_path / "sl")
     ExplicitRewardModel.from_sl(sl, head_layers=1).save(tmp_path / "head")
     other = DiffusionPolicy("rope", ModelConfig.tiny(), seed=1)
+    other.save(tmp_path / "dpo")  # any policy of the same shape scores as a DPO model
     ExplicitRewardModel.from_sl(other, head_layers=1).save(tmp_path / "foreign")
     base = ["bench", "selection", "--task", "rope", "--sl", str(tmp_path / "sl"), "--seeds", "2", "--steps", "1",
             "-n", "3", "--first-seed", "100000", "--json"]
     assert main([*base, "--reward", str(tmp_path / "foreign")]) == 2
     assert "foreign" in capsys.readouterr().err
-    assert main([*base, "--reward", str(tmp_path / "head"), "--out", str(tmp_path / "sel.json")]) == 0
+    assert main([*base, "--draws", "0"]) == 2
+    assert "--draws" in capsys.readouterr().err
+    assert main([*base, "--reward", str(tmp_path / "head"), "--dpo", str(tmp_path / "dpo"), "--draws", "2",
+                 "--draws", "3", "--out", str(tmp_path / "sel.json")]) == 0
     got = json.loads(capsys.readouterr().out)
-    assert got["states"] == 2 and "head (explicit)" in got["scorers"]
+    m2, m3 = f"{tmp_path.name}/dpo M=2", f"{tmp_path.name}/dpo M=3"  # a folder named dpo is labelled by its parent
+    assert got["states"] == 2 and {"head (explicit)", m2, m3} <= set(got["scorers"])
     per_state = json.loads((tmp_path / "sel.json").read_text())["per_state"]
-    assert all(len(s["rewards"]["head (explicit)"]) == 3 for s in per_state)
+    assert all(len(s["rewards"][k]) == 3 for s in per_state for k in ("head (explicit)", m2, m3))
+    # the two M differ only in their draws: different rewards for the same candidates
+    assert any(s["rewards"][m2] != s["rewards"][m3] for s in per_state)
