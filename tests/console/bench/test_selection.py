@@ -88,13 +88,14 @@ def test_an_explicit_reward_head_is_scored_beside_the_implicit_reward(tmp_path, 
     import json
 
     from console.cli import main
+    from policy.bench_score import perturbed_copy
     from policy.explicit import ExplicitRewardModel
 
     sl = DiffusionPolicy("rope", ModelConfig.tiny(), seed=0)
     sl.save(tmp_path / "sl")
     ExplicitRewardModel.from_sl(sl, head_layers=1).save(tmp_path / "head")
     other = DiffusionPolicy("rope", ModelConfig.tiny(), seed=1)
-    other.save(tmp_path / "dpo")  # any policy of the same shape scores as a DPO model
+    perturbed_copy(sl, scale=0.05).save(tmp_path / "dpo")  # scores as a DPO model of sl would
     ExplicitRewardModel.from_sl(other, head_layers=1).save(tmp_path / "foreign")
     base = ["bench", "selection", "--task", "rope", "--sl", str(tmp_path / "sl"), "--seeds", "2", "--steps", "1",
             "-n", "3", "--first-seed", "100000", "--json"]
