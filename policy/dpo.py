@@ -59,10 +59,16 @@ from policy.train_sl import (  # stage 1's training-state files and torchrun set
 #: The paper's 200 DPO epochs are a GPU figure; on a CPU the default is shorter (docs/decisions/0050-dpo-beta-1-lr-1e-5.md).
 GPU_DEFAULT_EPOCHS = 200
 CPU_DEFAULT_EPOCHS = 40
-#: The paper's lr on every device: unlike stage 1 (training from scratch), finetuning from the SL model
-#: needs no larger CPU lr (measured on the toy: 1e-4 ranked no better and drifted more; docs/decisions/0050-dpo-beta-1-lr-1e-5.md).
+#: The paper's lr on CUDA. On the CPU's 40 epochs (a fifth of the paper's 200) it moves DPO too little from its
+#: reference: on the tasks' states 1e-4 with the timesteps in the reward's band ranks unseen rope and pile states
+#: better and T-shirt states no worse (docs/decisions/0083-cpu-dpo-defaults.md; on the toy of 0050, 1e-4
+#: alone had ranked no better).
 GPU_DEFAULT_LR = 1e-5
-CPU_DEFAULT_LR = 1e-5
+CPU_DEFAULT_LR = 1e-4
+#: Where DPO draws its timesteps: Diffusion-DPO's whole schedule on CUDA (the paper), the implicit reward's
+#: lowest 10 % on the CPU (0083).
+GPU_DEFAULT_T_FRACTION = 1.0
+CPU_DEFAULT_T_FRACTION = 0.1
 #: β of the loss. βT = 100 at T = 100 is the value the paper's code multiplied the ε-MSE difference by.
 DEFAULT_BETA = 1.0
 LOSS_FORMS = ("logsigmoid", "sigmoid")
@@ -74,15 +80,17 @@ class DPOConfig:
 
     epochs: passes over the training states; None = 200 on CUDA (the paper), ``CPU_DEFAULT_EPOCHS`` on CPU.
     batch_size: states per optimiser step; each state brings all its pairs (capped by ``pairs``).
-    lr: AdamW learning rate (warm-up then cosine); None = the paper's 1e-5 (on CPU too: measured).
+    lr: AdamW learning rate (warm-up then cosine); None = the paper's 1e-5 on CUDA, 1e-4 on the CPU's shorter
+        schedule (measured: docs/decisions/0083-cpu-dpo-defaults.md).
     beta: β of the loss and of the implicit reward (the margin is scaled by βT, T = train steps).
     loss: "logsigmoid" (−log σ(m), the method) or "sigmoid" (−σ(m), the paper's code).
     pairs: which pairs and how many per state (most distant first under a cap).
     augment: None = the task's stage-1 augmentation (rotation about z, shift, fling swap).
     val_fraction: share of trials held out (a ``split`` on every state is used as given).
-    t_fraction: draw the training timesteps from the lowest ``t_fraction`` of the schedule. 1 (default) is
+    t_fraction: draw the training timesteps from the lowest ``t_fraction`` of the schedule. 1 is
         Diffusion-DPO's uniform draw over all of it; the implicit reward reads only the lowest 10 %
         (``policy.rewards.LOW_NOISE_FRACTION``), so 0.1 spends every pair on the band the reward uses.
+        None = 1 on CUDA (the paper), 0.1 on the CPU (0083).
     train_encoder: finetune the point-cloud encoder too (the method; default). False keeps it bitwise the
         SL encoder, so scoring needs one encoder pass for both models (measured, docs/decisions/0051-implicit-reward-common-draws.md).
     save_every: epochs between saved training states (the last epoch is always saved).
@@ -101,7 +109,7 @@ class DPOConfig:
     grad_clip: float | None = 1.0
     val_fraction: float = 0.1
     train_encoder: bool = True
-    t_fraction: float = 1.0
+    t_fraction: float | None = None
     pairs: PairConfig | None = None
     augment: AugmentConfig | None = None
     seed: int = 0
@@ -115,7 +123,7 @@ class DPOConfig:
             raise ConfigError(f"loss must be one of {LOSS_FORMS}, got {self.loss!r}")
         if not self.beta > 0:
             raise ConfigError(f"beta must be positive, got {self.beta}")
-        if not 0 < self.t_fraction <= 1:
+        if self.t_fraction is not None and not 0 < self.t_fraction <= 1:
             raise ConfigError(f"t_fraction must be in (0, 1], got {self.t_fraction}")
 
     def resolved(self, policy: DiffusionPolicy, device: torch.device) -> DPOConfig:
@@ -123,6 +131,8 @@ class DPOConfig:
         return replace(self,
                        epochs=int(self.epochs if self.epochs is not None else (GPU_DEFAULT_EPOCHS if cuda else CPU_DEFAULT_EPOCHS)),
                        lr=float(self.lr if self.lr is not None else (GPU_DEFAULT_LR if cuda else CPU_DEFAULT_LR)),
+                       t_fraction=float(self.t_fraction if self.t_fraction is not None
+                                        else (GPU_DEFAULT_T_FRACTION if cuda else CPU_DEFAULT_T_FRACTION)),
                        pairs=self.pairs or PairConfig(), augment=self.augment or AugmentConfig.for_task(policy.task, policy.model_config.canonical_yaw))
 
 
@@ -402,14 +412,26 @@ def dpo_beta(policy: DiffusionPolicy) -> float | None:
     return training.get("beta") if training.get("stage") == "dpo" else None
 
 
+def dpo_t_fraction(policy: DiffusionPolicy) -> float | None:
+    """The timestep band a DPO checkpoint was trained on (1 for one from before the field; None when not DPO)."""
+    training = (policy.checkpoint_meta or {}).get("training") or {}
+    if training.get("stage") != "dpo":
+        return None
+    return float((training.get("config") or {}).get("t_fraction", 1.0))
+
+
 def evaluate_dpo(policy: DiffusionPolicy, reference: DiffusionPolicy, pref_states, *, beta: float | None = None,
                  loss: str = "logsigmoid", pairs: PairConfig | None = None, seed: int = 0,
-                 batch_size: int = 8) -> dict[str, float]:
+                 batch_size: int = 8, t_fraction: float | None = None) -> dict[str, float]:
     """DPO loss and implicit accuracy of ``policy`` against ``reference`` on every pair of ``pref_states``,
-    with fixed subsamples, noise and timesteps (no augmentation): log 2 and 0 when the two are equal."""
+    with fixed subsamples, noise and timesteps (no augmentation): log 2 and 0 when the two are equal.
+    Timesteps come from the lowest ``t_fraction`` of the schedule; None = the band ``policy`` was trained
+    on (all of it for a policy that is not a DPO checkpoint)."""
     states = list(getattr(pref_states, "states", pref_states))
+    if t_fraction is None:
+        t_fraction = dpo_t_fraction(policy) or 1.0
     cfg = DPOConfig(beta=beta if beta is not None else (dpo_beta(policy) or DEFAULT_BETA), loss=loss, pairs=pairs,
-                    seed=seed, batch_size=batch_size)
+                    seed=seed, batch_size=batch_size, t_fraction=t_fraction)
     prepared, _ = prepare_preference_states(states, reference.normalizer, pairs)
     res = _validate(policy.net, reference.net, reference.diffusion, prepared, list(range(len(prepared))), cfg,
                     reference.device, reference.normalizer.xy_scale, reference.task.primitive.ordered)

@@ -30,8 +30,10 @@ annotation gives no pair are skipped and counted. Writes OUT/policy.json + OUT/m
 policy checkpoint recording the SL model it was finetuned from), OUT/dpo.png (loss and implicit
 accuracy per epoch) and a resumable training state: rerunning the same command continues from the
 last saved epoch (more --epochs extend the run; another SL model, beta, loss, lr or data is refused).
-Defaults are DPOConfig's (docs/decisions/0050-dpo-beta-1-lr-1e-5.md): the paper's lr and 200 epochs on
-CUDA, a shorter schedule on CPU. Multi-GPU: torchrun --nproc-per-node G -m console.cli train dpo ..."""
+Defaults are DPOConfig's: on CUDA the paper's schedule (lr 1e-5, 200 epochs, timesteps over the whole
+schedule; docs/decisions/0050-dpo-beta-1-lr-1e-5.md); on the CPU 40 epochs at lr 1e-4 with the timesteps
+in the implicit reward's low-noise band, which ranks unseen states better there
+(docs/decisions/0083-cpu-dpo-defaults.md). Multi-GPU: torchrun --nproc-per-node G -m console.cli train dpo ..."""
 
 REWARD_DESCRIPTION = """\
 The explicit-reward baseline (sl+explicit-ras): a Bradley-Terry reward head on the SL network's
@@ -108,8 +110,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="logsigmoid (= method): −log σ(m), the method's loss (default); "
                         "sigmoid (= paper): −σ(m), as the paper's code")
     d.add_argument("--t-fraction", type=float, default=None, metavar="F",
-                   help="draw training timesteps from the lowest F of the schedule (default 1: all of it, as "
-                        "Diffusion-DPO; 0.1 = the band the implicit reward reads)")
+                   help="draw training timesteps from the lowest F of the schedule (1: all of it, as "
+                        "Diffusion-DPO; 0.1: the band the implicit reward reads; default 1 on CUDA, 0.1 on CPU)")
     d.add_argument("--frozen-encoder", action="store_true",
                    help="keep the point-cloud encoder bitwise the SL one (scoring then needs one encoder pass)")
     d.add_argument("--save-every", type=int, default=None, metavar="E", help="epochs between saved training states")

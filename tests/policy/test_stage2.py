@@ -16,11 +16,13 @@ from policy.data import AugmentConfig
 from policy.dpo import (
     CPU_DEFAULT_EPOCHS,
     CPU_DEFAULT_LR,
+    CPU_DEFAULT_T_FRACTION,
     DEFAULT_BETA,
     DPOConfig,
     dpo_loss,
     dpo_margin,
     dpo_reference_id,
+    dpo_t_fraction,
     evaluate_dpo,
     frozen_copy,
     pair_errors,
@@ -70,7 +72,8 @@ def test_dpo_loss_falls(stage2):
     sl, dpo, pref = stage2["sl_policy"], stage2["dpo_policy"], stage2["pref"]
     start = evaluate_dpo(sl, sl, pref)  # policy = reference: every margin is exactly zero
     assert start["loss"] == pytest.approx(math.log(2), abs=1e-7) and start["acc"] == 0.0
-    end = evaluate_dpo(dpo, sl, pref)
+    end = evaluate_dpo(dpo, sl, pref)  # on the timestep band the DPO model was trained on
+    assert dpo_t_fraction(dpo) == CPU_DEFAULT_T_FRACTION and dpo_t_fraction(sl) is None
     assert end["loss"] < math.log(2) - 0.05 and end["acc"] > 0.6, end
     hist = stage2["dpo"]["history"]
     assert np.mean([h["train_loss"] for h in hist[-10:]]) < np.mean([h["train_loss"] for h in hist[:10]])
@@ -208,8 +211,10 @@ def test_dpo_defaults_and_config_round_trip(stage2):
     sl = stage2["sl_policy"]
     cpu = DPOConfig().resolved(sl, torch.device("cpu"))
     assert cpu.lr == CPU_DEFAULT_LR and cpu.epochs == CPU_DEFAULT_EPOCHS and cpu.beta == DEFAULT_BETA
+    assert cpu.t_fraction == CPU_DEFAULT_T_FRACTION == 0.1  # the implicit reward's band (decision 0083)
     gpu = DPOConfig().resolved(sl, torch.device("cuda"))
-    assert gpu.lr == 1e-5 and gpu.epochs == 200  # the paper's schedule
+    assert gpu.lr == 1e-5 and gpu.epochs == 200 and gpu.t_fraction == 1.0  # the paper's schedule
+    assert DPOConfig(t_fraction=1.0).resolved(sl, torch.device("cpu")).t_fraction == 1.0
     assert DPOConfig(lr=3e-5).resolved(sl, torch.device("cpu")).lr == 3e-5
     assert from_dict(DPOConfig, json.loads(json.dumps(to_dict(cpu)))) == cpu
     with pytest.raises(ValueError, match="loss must be one of"):
