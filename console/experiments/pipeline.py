@@ -255,6 +255,12 @@ class Pipeline:
         self.log(f"{name}: {info['seconds']:.0f} s")
         return info
 
+    def _here(self, recorded: str) -> Path:
+        """A checkpoint folder a finished stage recorded, found in this run folder: stages write
+        ``<run>/<name>``, so a run folder that was moved or copied keeps using its own models."""
+        here = self.out / Path(recorded).name
+        return here if (here / "policy.json").exists() or (here / "reward.json").exists() else Path(recorded)
+
     def _on_step(self, label: str, total: int) -> Callable:
         done = [0]
 
@@ -367,7 +373,7 @@ class Pipeline:
                     "final_points": str(npz)}
 
         info = self._stage(key, run)
-        with np.load(info["final_points"]) as z:
+        with np.load(npz if npz.exists() else info["final_points"]) as z:
             finals = [z[k] for k in sorted(z.files, key=lambda s: int(s.split("_")[1]))]
         return MethodResult(name, info["session"], info["curves"], info["outcomes"], info["steps_to_success"],
                             finals, info["rewards"], info["eval_s"])
@@ -378,7 +384,7 @@ class Pipeline:
         c = self.cfg
         try:
             s1 = self._stage("stage1_collect", self.collect_stage1)
-            sl = Path(self._stage("train_sl", lambda: self.train_sl("sl", (s1["session"],), False))["checkpoint"])
+            sl = self._here(self._stage("train_sl", lambda: self.train_sl("sl", (s1["session"],), False))["checkpoint"])
             need = {r for m in c.methods for r in _roles(m)} | ({"dpo"} if c.sweep_ns else set())
             # stage 2 only when a stage-2 model is evaluated (an SL-only study skips it)
             s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl)) if need - {"sl"} else None
@@ -386,11 +392,12 @@ class Pipeline:
             raise UsageError(f"nothing to report in {self.out} yet: stage {exc} has not finished") from None
         ckpts: dict[str, Path] = {"sl": sl}
         trainers = {
-            "dpo": lambda: self._stage("train_dpo", lambda: self.train_dpo(sl, s2["session"]))["checkpoint"],
-            "reward": lambda: self._stage("train_reward", lambda: self.train_reward(sl, s2["session"]))["checkpoint"],
-            "sl+sl": lambda: self._stage("train_sl_sl", lambda: self.train_sl(
+            "dpo": lambda: self._here(self._stage("train_dpo", lambda: self.train_dpo(sl, s2["session"]))["checkpoint"]),
+            "reward": lambda: self._here(
+                self._stage("train_reward", lambda: self.train_reward(sl, s2["session"]))["checkpoint"]),
+            "sl+sl": lambda: self._here(self._stage("train_sl_sl", lambda: self.train_sl(
                 "sl_sl", (s1["session"], s2["session"]), True,
-                warm_from=sl if c.sl_sl_warm_start else None))["checkpoint"],
+                warm_from=sl if c.sl_sl_warm_start else None))["checkpoint"]),
         }
         methods: dict[str, MethodResult] = {}
         order = sorted(c.methods, key=lambda m: EVAL_ORDER.index(m))

@@ -75,6 +75,36 @@ def test_a_rerun_skips_finished_stages_and_other_settings_are_refused(quick_run)
         Pipeline(PipelineConfig.for_task("rope", quick=True, trials=3), quick_run)
 
 
+def test_a_moved_run_folder_continues_from_its_own_files(quick_run, tmp_path):
+    """stages.json records paths as the run wrote them; a run folder copied elsewhere (the original gone)
+    still finds its models and evaluations in itself, and reruns only what was removed."""
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(quick_run, moved)
+    stages = json.loads((moved / "stages.json").read_text())
+    assert str(quick_run) in stages["eval:sl"]["final_points"]  # recorded where it was written
+    del stages["eval:deformpam"]
+    (moved / "stages.json").write_text(json.dumps(stages))
+    hidden = quick_run.with_name("rope-hidden")
+    quick_run.rename(hidden)  # nothing at the recorded paths any more
+    try:
+        logs: list[str] = []
+        pipe = Pipeline(PipelineConfig.for_task("rope", quick=True), moved, log=logs.append)
+        try:
+            result = pipe.run()
+        finally:
+            pipe.close()
+    finally:
+        hidden.rename(quick_run)
+    rerun = [line for line in logs if "skipped" not in line]
+    assert any(r.startswith("eval:deformpam:") for r in rerun), logs
+    assert not any(r.startswith(("train_", "stage")) for r in rerun), logs
+    after = json.loads((moved / "stages.json").read_text())
+    assert str(moved) in after["eval:deformpam"]["final_points"]
+    assert result.methods["sl"].curves == stages["eval:sl"]["curves"]
+
+
 def test_curves_hold_the_last_value_when_a_step_executes_nothing(tmp_path):
     from console.runtime.headless import run_headless
 
