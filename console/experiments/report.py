@@ -35,6 +35,19 @@ def mean_ci(values: list[float], z: float = 1.96) -> tuple[float, float]:
     return float(v.mean()), float(half)
 
 
+def paired_ci(a: list[float], b: list[float], level: float = 0.95) -> tuple[float, float, int]:
+    """Mean of a − b over pairs (trial i of both evaluations starts from the same seed), the half-width
+    of its Student-t interval, and the number of pairs; (nan, nan, n) with fewer than two pairs."""
+    from scipy.stats import t as student_t
+
+    d = np.asarray([x - y for x, y in zip(a, b, strict=False)
+                    if x is not None and y is not None and math.isfinite(x) and math.isfinite(y)], dtype=float)
+    if len(d) < 2:
+        return float("nan"), float("nan"), len(d)
+    half = float(student_t.ppf(0.5 + level / 2, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d)))
+    return float(d.mean()), half, len(d)
+
+
 def better(task: TaskSpec, a: float, b: float) -> bool:
     """Is value ``a`` of the task's success metric better than ``b``?"""
     return a < b if task.success_metric == "emd" else a > b
@@ -81,9 +94,15 @@ def check_claims(result: PipelineResult, table: dict[str, dict[str, Any]]) -> li
     if {"deformpam", "sl"} <= mean.keys():
         q, v = better(task, mean["deformpam"], mean["sl"]), std["deformpam"] <= std["sl"]
         ok = True if q and v else ("partly" if q or v else False)
+        d, half, n = paired_ci(result.methods["deformpam"].final()[k], result.methods["sl"].final()[k])
+        if math.isfinite(half):
+            where = "excludes zero" if abs(d) > half else "includes zero"
+            pairs = f"; paired by seed ({n} trials) deformpam − sl {d:+.3f} ± {half:.3f}, an interval that {where}"
+        else:
+            pairs = ""
         add(1, "DeformPAM beats SL in final quality with less variance", ok,
             f"final {k}: deformpam {mean['deformpam']:.3f} (std {std['deformpam']:.3f}) vs sl {mean['sl']:.3f} "
-            f"(std {std['sl']:.3f})")
+            f"(std {std['sl']:.3f}){pairs}")
     if {"sl+sl", "sl", "deformpam"} <= mean.keys():
         gain_slsl, gain_pam = abs(mean["sl+sl"] - mean["sl"]), abs(mean["deformpam"] - mean["sl"])
         ok = gain_slsl < gain_pam or not better(task, mean["sl+sl"], mean["sl"])

@@ -216,8 +216,8 @@ def test_the_code_digest_covers_the_model_and_training_modules_only():
 def test_shipped_checkpoints_still_load_with_their_recorded_identity():
     from policy.shipped import shipped_checkpoints, shipped_tasks
 
-    assert {"tshirt", "rope"} <= set(shipped_tasks())
-    for task in ("tshirt", "rope"):
+    assert set(shipped_tasks()) == {"tshirt", "rope", "granular"}
+    for task in ("tshirt", "rope", "granular"):
         for d in shipped_checkpoints(task).values():
             recorded = json.loads((d / "policy.json").read_text())
             pol = load_policy(d, task, device="cpu")

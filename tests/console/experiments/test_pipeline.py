@@ -138,8 +138,22 @@ def test_summary_statistics_and_claims_from_known_numbers():
     assert table["sl"]["success_rate"] == 0.5 and table["deformpam"]["steps_to_success"][0] == 1.5
     claims = {c["claim"]: c["agrees"] for c in check_claims(result, table)}
     assert claims == {1: True, 2: True, 3: False, 5: True}
+    # claim 1 states the paired difference: trial i of both methods started from the same seed
+    # differences 0.5 and 0.15: mean 0.325, t(0.975, 1) = 12.706 times std/√2 = 0.175
+    assert "paired by seed (2 trials) deformpam − sl +0.325 ± 2.224, an interval that includes zero" in \
+        check_claims(result, table)[0]["measured"]
     methods["deformpam"] = res("deformpam", [0.4, 1.0], [1, 2])  # better mean, larger spread
     assert check_claims(result, summary_table(result))[0]["agrees"] == "partly"
+
+
+def test_paired_interval_of_two_evaluations():
+    from console.experiments.report import paired_ci
+
+    d, half, n = paired_ci([0.5, 0.6, 0.7, 0.8], [0.4, 0.45, 0.6, 0.65])  # differences .1 .15 .1 .15
+    assert (d, n) == (pytest.approx(0.125), 4)
+    assert half == pytest.approx(3.182446 * np.std([0.1, 0.15, 0.1, 0.15], ddof=1) / 2, rel=1e-5)
+    assert paired_ci([0.5, float("nan"), 0.7], [0.4, 0.2, 0.6])[2] == 2  # a pair with a missing value is left out
+    assert np.isnan(paired_ci([0.5], [0.4])[1])
 
 
 def test_settings_match_ignores_fields_a_stored_run_predates_only_at_their_defaults():
