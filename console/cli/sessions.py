@@ -56,6 +56,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--check-blobs", action="store_true", help="also read every observation file and report unreadable ones")
     s.add_argument("--json", action="store_true", help="print JSON instead of tables")
     s.set_defaults(func=cmd_show)
+    s = ssub.add_parser(
+        "compare", help="two evaluation sessions trial by trial: B − A with a 95 %% interval",
+        description="Pair the trials of sessions A and B by their initial seed (evaluate both from the same "
+                    "first seed, e.g. `deformpam run --headless --mode autonomous --trials 20 --seed 100020 "
+                    "--policy SL [--dpo DPO]`) and compare their final metric: the mean of B − A with its "
+                    "95 % Student-t interval, how many trials each side wins, and each side's successes. "
+                    "Pairing cancels the spread between initial states, so a smaller difference becomes "
+                    "visible than with two separate intervals. IDs may be unique prefixes.")
+    s.add_argument("a", metavar="A", help="the baseline session (e.g. sl)")
+    s.add_argument("b", metavar="B", help="the session compared with it (e.g. deformpam)")
+    s.add_argument("--metric", choices=("iou", "coverage", "emd"),
+                   help="final metric to compare (default: the task's success metric; EMD: lower is better)")
+    s.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    s.set_defaults(func=cmd_compare)
     s = ssub.add_parser("stats", help="totals per task: sessions, trials, steps, decisions, annotation coverage",
                         description="Totals per task over the store (or one task / operator).")
     s.add_argument("--task", help="only this task")
@@ -246,6 +260,31 @@ def cmd_show(args: argparse.Namespace) -> int:
     for p in s.problems:
         console.print(f"[red]unreadable:[/red] {p}")
     return 1 if s.problems else 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from console.experiments.compare import compare_sessions
+    from sessions import open_store
+
+    with open_store(args.sessions_root, create=False, read_only=True) as store:
+        c = compare_sessions(store, args.a, args.b, args.metric)
+    if args.json:
+        print(json.dumps(c.to_json()))
+        return 0
+    console = Console()
+    t = Table(title=f"{c.task}: final {c.metric}{' (lower is better)' if c.lower_is_better else ''}, "
+                    f"{len(c.seeds)} trials paired by seed")
+    for col in ("", "session", "mean", "successes", "trials better"):
+        t.add_column(col, justify="right")
+    n = len(c.seeds)
+    t.add_row("A", c.session_a, f"{sum(c.final_a) / n:.3f}", f"{c.success_a} of {n}", str(c.a_better))
+    t.add_row("B", c.session_b, f"{sum(c.final_b) / n:.3f}", f"{c.success_b} of {n}", str(c.b_better))
+    console.print(t)
+    half = "n/a" if c.half != c.half else f"{c.half:.3f}"
+    console.print(f"B − A: {c.diff:+.3f} ± {half} (95 %, paired): {c.verdict}")
+    if c.unpaired_a or c.unpaired_b:
+        console.print(f"left out: {c.unpaired_a} trial(s) of A and {c.unpaired_b} of B whose seed the other lacks")
+    return 0
 
 
 def cmd_stats(args: argparse.Namespace) -> int:

@@ -20,6 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from console.experiments.pipeline import PipelineResult  # noqa: E402
+from console.experiments.stats import paired_ci  # noqa: E402
 from hardware.tasks import TaskSpec, get_task  # noqa: E402
 from hardware.topdown import save_metric_bands  # noqa: E402
 
@@ -33,19 +34,6 @@ def mean_ci(values: list[float], z: float = 1.96) -> tuple[float, float]:
         return float("nan"), float("nan")
     half = z * v.std(ddof=1) / math.sqrt(len(v)) if len(v) > 1 else 0.0
     return float(v.mean()), float(half)
-
-
-def paired_ci(a: list[float], b: list[float], level: float = 0.95) -> tuple[float, float, int]:
-    """Mean of a − b over pairs (trial i of both evaluations starts from the same seed), the half-width
-    of its Student-t interval, and the number of pairs; (nan, nan, n) with fewer than two pairs."""
-    from scipy.stats import t as student_t
-
-    d = np.asarray([x - y for x, y in zip(a, b, strict=False)
-                    if x is not None and y is not None and math.isfinite(x) and math.isfinite(y)], dtype=float)
-    if len(d) < 2:
-        return float("nan"), float("nan"), len(d)
-    half = float(student_t.ppf(0.5 + level / 2, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d)))
-    return float(d.mean()), half, len(d)
 
 
 def better(task: TaskSpec, a: float, b: float) -> bool:

@@ -147,7 +147,7 @@ def test_summary_statistics_and_claims_from_known_numbers():
 
 
 def test_paired_interval_of_two_evaluations():
-    from console.experiments.report import paired_ci
+    from console.experiments.stats import paired_ci
 
     d, half, n = paired_ci([0.5, 0.6, 0.7, 0.8], [0.4, 0.45, 0.6, 0.65])  # differences .1 .15 .1 .15
     assert (d, n) == (pytest.approx(0.125), 4)
