@@ -342,8 +342,12 @@ def _resume(out: Path, net: torch.nn.Module, opt: torch.optim.Optimizer, identit
     if info.get("reference_model_id") != identity["reference_model_id"]:
         raise CheckpointError(f"{where} was finetuned from SL model {info.get('reference_model_id')}, not "
                               f"{identity['reference_model_id']} (start over with resume=False / --no-resume)")
-    for key in ("policy", "config", "data"):
-        compare(identity[key], info.get(key, {}), key, where)
+    try:
+        for key in ("policy", "config", "data"):
+            compare(identity[key], info.get(key, {}), key, where)
+    except CheckpointError as exc:  # e.g. a run started under other defaults (docs/decisions/0083-cpu-dpo-defaults.md)
+        raise CheckpointError(f"{exc}: continue it with the settings it was started with, start over with "
+                              "resume=False (--no-resume), or write to another folder") from None
     net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
     opt.load_state_dict(_unflatten_optimizer(tensors, info["optimizer"]))
     return PairProgress(history=info["history"], step=info["step"], wall_s=info["train_wall_s"],

@@ -85,7 +85,7 @@ def test_interrupted_then_resumed_equals_uninterrupted(sl_dir, pref, tmp_path, m
 def test_resume_refuses_another_run_and_no_resume_starts_over(sl_dir, pref, tmp_path):
     out = tmp_path / "dpo"
     train_dpo(sl_dir, pref, out, cfg(epochs=1))
-    with pytest.raises(CheckpointError, match=r"field 'config\.beta'"):
+    with pytest.raises(CheckpointError, match=r"field 'config\.beta'.*the settings it was started with"):
         train_dpo(sl_dir, pref, out, cfg(epochs=2, beta=2.0))
     with pytest.raises(CheckpointError, match=r"field 'data\.(states|pairs)_train'"):
         train_dpo(sl_dir, pref[:5], out, cfg(epochs=2))
