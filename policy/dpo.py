@@ -66,7 +66,8 @@ CPU_DEFAULT_EPOCHS = 40
 GPU_DEFAULT_LR = 1e-5
 CPU_DEFAULT_LR = 1e-4
 #: Where DPO draws its timesteps: Diffusion-DPO's whole schedule on CUDA (the paper), the implicit reward's
-#: lowest 10 % on the CPU (0083).
+#: lowest 10 % on the CPU (0083): ``policy.rewards.LOW_NOISE_FRACTION``, which imports this module, so the
+#: value is repeated here and a test keeps the two equal.
 GPU_DEFAULT_T_FRACTION = 1.0
 CPU_DEFAULT_T_FRACTION = 0.1
 #: β of the loss. βT = 100 at T = 100 is the value the paper's code multiplied the ε-MSE difference by.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from datetime import datetime
 from pathlib import Path
@@ -280,7 +281,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     t.add_row("A", c.session_a, f"{sum(c.final_a) / n:.3f}", f"{c.success_a} of {n}", str(c.a_better))
     t.add_row("B", c.session_b, f"{sum(c.final_b) / n:.3f}", f"{c.success_b} of {n}", str(c.b_better))
     console.print(t)
-    half = "n/a" if c.half != c.half else f"{c.half:.3f}"
+    half = f"{c.half:.3f}" if math.isfinite(c.half) else "n/a"
     console.print(f"B − A: {c.diff:+.3f} ± {half} (95 %, paired): {c.verdict}")
     if c.unpaired_a or c.unpaired_b:
         console.print(f"left out: {c.unpaired_a} trial(s) of A and {c.unpaired_b} of B whose seed the other lacks")
