@@ -31,7 +31,7 @@ from hardware.primitives import Action
 from policy.checkpoint import CheckpointError, load_policy
 from policy.method_specs import METHODS, ROLES, MethodSpec
 from policy.model import Candidates, DiffusionPolicy, EncodedState
-from policy.rewards import DEFAULT_DRAWS, ImplicitScorer, Scorer
+from policy.rewards import DEFAULT_DRAWS, ImplicitScorer, Prefetching, Scorer
 from policy.selection import RULES, SafetyCheck, SelectionResult, select, selection_order, selection_rng
 
 
@@ -98,12 +98,16 @@ class Method:
         reuses the proposer's encoding of the cloud."""
         seed = secrets.randbits(63) if seed is None else int(seed)
         t0 = time.perf_counter()
+        # A scorer that can encode ahead does so beside the proposal (its encoder pass is then free).
+        ahead = (self.scorer.prefetch(cloud, seed, have=self.proposer.model_id)
+                 if isinstance(self.scorer, Prefetching) else None)
         state = self.proposer.encode(cloud, seed)
         cands = propose_encoded(self.proposer, state, n, seed, steps=self.steps, eta=self.eta)
+        encoded = {self.proposer.model_id: state} | (ahead.result() if ahead is not None else {})
         t1 = time.perf_counter()
         rewards = None
         if self.scorer is not None:
-            rewards = np.asarray(self.scorer.score(cloud, cands, seed=seed, encoded={self.proposer.model_id: state}))
+            rewards = np.asarray(self.scorer.score(cloud, cands, seed=seed, encoded=encoded))
         t2 = time.perf_counter()
         order = selection_order(rewards, n, self.rule, temperature=self.temperature, rng=selection_rng(seed))
         return Scored(cands, rewards, order, seed, {"propose": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3})

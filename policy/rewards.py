@@ -9,10 +9,19 @@ network (both see the same normalised cloud). Two variance reductions, both unbi
 candidate shares the same M (ε, t) draws (common random numbers: RAS compares candidates, and
 shared draws cancel most of the noise in their differences), and the M timesteps are stratified
 over the low-noise band. Scores are a deterministic function of weights, cloud, candidates and seed.
+
+On a CPU with two or more cores the DPO model's half of the work (its encoder pass, its batched
+forward) runs on one worker thread beside the SL model's half: each half is a chain of small
+operations that one core runs at its per-operation overhead, so two chains on two cores take the
+time of one (measured ×1.3 on propose + score, docs/decisions/0085-reward-models-side-by-side.md).
+The rewards are bit for bit the serial ones; with a core taken by other work the two halves share
+the free one and cost what the serial path does, without the collapse of torch's own threads.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -20,6 +29,7 @@ import torch
 
 from hardware.cloud import PointCloud
 from hardware.errors import ConfigError
+from hardware.host import usable_cores
 from policy.checkpoint import CheckpointError, describe, load_policy
 from policy.dpo import DEFAULT_BETA, dpo_beta, dpo_reference_id
 from policy.model import Candidates, DiffusionPolicy, EncodedState
@@ -46,6 +56,16 @@ class Scorer(Protocol):
         seed: None = the proposal's own (``Candidates.seed``), else 0. encoded: optional encodings of
         this cloud with this seed, by model_id (``DiffusionPolicy.encode(cloud, seed)``), which a
         scorer may reuse instead of encoding again; it must not change the rewards."""
+        ...
+
+
+@runtime_checkable
+class Prefetching(Protocol):
+    """A scorer that can start encoding a state before the candidates exist (while they are proposed)."""
+
+    def prefetch(self, cloud, seed: int, *, have: str | None = None) -> Future[dict]:
+        """Encodings of ``cloud`` with ``seed`` by model_id, for ``score(encoded=...)``, computed in the
+        background; ``have``: the model_id the caller encodes itself (skipped)."""
         ...
 
 
@@ -90,6 +110,8 @@ class ImplicitScorer:
     draws: M noise draws per candidate (``DEFAULT_DRAWS``). beta: None = the β the DPO checkpoint
     was trained with (else ``DEFAULT_BETA``); it scales rewards, never their order. common_noise:
     share each draw's (ε, t) across the candidates (default; off = independent draws per candidate).
+    parallel: run the DPO model's encoder and forward on a worker thread beside the SL model's (None:
+    on a CPU with at least two usable cores); it changes no reward, only when each half runs.
 
     The cloud is subsampled exactly as ``propose(cloud, seed=s)`` does, so a caller that proposed
     with seed s can hand over that encoding (``encoded={model_id: EncodedState}``) and save an
@@ -99,7 +121,7 @@ class ImplicitScorer:
 
     def __init__(self, dpo: DiffusionPolicy, sl: DiffusionPolicy, *, draws: int = DEFAULT_DRAWS,
                  beta: float | None = None, t_fraction: float = LOW_NOISE_FRACTION, common_noise: bool = True,
-                 check_reference: bool = True):
+                 check_reference: bool = True, parallel: bool | None = None):
         if draws < 1:
             raise ConfigError(f"draws must be at least 1, got {draws}")
         if not 0 < t_fraction <= 1:
@@ -121,6 +143,43 @@ class ImplicitScorer:
         self.device = sl.device
         da, sa = dpo.net.encoder.state_dict(), sl.net.encoder.state_dict()
         self.shared_encoder = all(torch.equal(da[k], sa[k]) for k in sa)
+        self.parallel = bool(self.device.type == "cpu" and usable_cores() > 1) if parallel is None else bool(parallel)
+        self._pool: ThreadPoolExecutor | None = None
+
+    def _worker(self) -> ThreadPoolExecutor:
+        """The one worker thread the DPO model's half runs on (started on first use)."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="implicit-reward")
+        return self._pool
+
+    def _run(self, fn, *args) -> Future:
+        """``fn(*args)`` on the worker when parallel, else here and now (a finished future either way)."""
+        if self.parallel:
+            return self._worker().submit(fn, *args)
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # re-raised by result(), as a worker's would be
+            fut.set_exception(exc)
+        return fut
+
+    def prefetch(self, cloud, seed: int, *, have: str | None = None) -> Future[dict]:
+        """Start encoding ``cloud`` for the model the caller does not encode itself (``have``), so that
+        the encoder pass overlaps the proposal. Nothing to do when both models share one encoder."""
+        todo = [p for p in (self.dpo, self.sl) if p.model_id != have]
+        if self.shared_encoder and have in (self.dpo.model_id, self.sl.model_id):
+            todo = []
+
+        def encode_all() -> dict:
+            return {p.model_id: p.encode(cloud, int(seed)) for p in todo}
+
+        return self._run(encode_all) if todo else self._run(dict)
+
+    def close(self) -> None:
+        """Stop the worker thread (idempotent; a later score starts a new one)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     @classmethod
     def from_checkpoints(cls, dpo_dir, sl_dir, *, device="auto", **kw) -> ImplicitScorer:
@@ -134,21 +193,28 @@ class ImplicitScorer:
     def beta_t(self) -> float:
         return self.beta * self.sl.diffusion_config.train_steps
 
-    def _states(self, cloud, seed: int, encoded: dict | None) -> tuple[EncodedState, Context, Context]:
-        """The normalised cloud and one context per model, reusing what the caller already encoded."""
+    def _states(self, cloud, seed: int, encoded: dict | None) -> tuple[EncodedState, Callable[[], Context],
+                                                                          Callable[[], Context]]:
+        """The normalised cloud and, per model, how to get its context (SL, DPO): reusing what the caller
+        already encoded, else encoding when called, so each model's half can run on its own thread."""
         enc = encoded or {}
         st_sl, st_dpo = enc.get(self.sl.model_id), enc.get(self.dpo.model_id)
         if st_sl is None and st_dpo is None:
             st_sl = self.sl.encode(cloud, seed)
         base = st_sl or st_dpo
 
-        def ctx_for(pol: DiffusionPolicy, own: EncodedState | None, other: EncodedState | None) -> Context:
+        def ctx_for(pol: DiffusionPolicy, own: EncodedState | None, other: EncodedState | None) -> Callable[[], Context]:
             if own is not None:
-                return own.ctx
+                return lambda: own.ctx
             if self.shared_encoder and other is not None:  # same encoder weights: only the kv cache differs
-                return pol.net.denoiser.prepare(other.ctx.without_kv())
-            pol.net.eval()
-            return pol.net.encode(base.xyz)
+                return lambda: pol.net.denoiser.prepare(other.ctx.without_kv())
+
+            def encode() -> Context:
+                pol.net.eval()
+                with torch.no_grad():
+                    return pol.net.encode(base.xyz)
+
+            return encode
 
         return base, ctx_for(self.sl, st_sl, st_dpo), ctx_for(self.dpo, st_dpo, st_sl)
 
@@ -181,13 +247,18 @@ class ImplicitScorer:
         s = default_seed(candidates, seed)
         base, ctx_sl, ctx_dpo = self._states(cloud, s, encoded)
         x_t, t, eps, n = self._draws(base, candidates, s, m)
-        mse = []
-        for pol, ctx in ((self.dpo, ctx_dpo), (self.sl, ctx_sl)):
+
+        @torch.no_grad()  # grad mode is per thread: the worker's forward must not record a graph either
+        def errors(pol: DiffusionPolicy, context: Callable[[], Context]) -> np.ndarray:
+            ctx = context()
             pol.net.eval()
             pred = pol.net.denoiser(ctx, x_t, t, base.centre)
             err = (pred - eps).square().mean(dim=(-1, -2)) * pol.net.denoiser.error_weight(t)
-            mse.append(err[0].double().reshape(m, n).cpu().numpy())
-        return mse[0], mse[1]
+            return err[0].double().reshape(m, n).cpu().numpy()
+
+        dpo_half = self._run(errors, self.dpo, ctx_dpo)
+        sl_half = errors(self.sl, ctx_sl)  # here, while the worker runs the DPO half
+        return dpo_half.result(), sl_half
 
     def score_draws(self, cloud, candidates, *, seed: int | None = None, draws: int | None = None,
                     encoded: dict | None = None) -> np.ndarray:

@@ -115,7 +115,7 @@ def _child(arg: str) -> dict[str, Any]:
 
     why = f"torch's default: {torch.get_num_threads()} threads"
     if spec["product_policy"]:
-        why = apply_threads(choose_threads()).why
+        why = apply_threads(choose_threads(workload="decide")).why
     from console.bench.perf import _method, decision_latency, perf_models
 
     sl, dpo, _ = perf_models(perf)

@@ -15,6 +15,7 @@ from rich.table import Table
 from console.bench import learning, selection
 from console.choices import TASKS
 from console.experiments import command as experiment
+from console.runtime.threads import add_threads_option
 from hardware.errors import UsageError
 
 
@@ -77,7 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pol.add_argument("--no-paper", action="store_true", help="skip the paper-settings figures")
     pol.add_argument("--skip-score", action="store_true", help="skip the scoring and decision figures")
     pol.add_argument("--skip-train", action="store_true", help="skip the training-throughput figures")
-    pol.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
+    add_threads_option(pol)
     saf = _bench(bsub, "safety", bench_safety, "safety check, planned check and segmentation latency",
                  "Median ms to check one action whose straight move is safe (check_ms), one that needs OMPL "
                  "planning (check_planned_ms), and to segment one FakeCamera frame (segment_ms).")
@@ -99,14 +100,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     perf.add_argument("--size", default="default", choices=["default", "tiny"],
                       help="untrained models' size: the task's real network (default) or a tiny smoke-test one")
     perf.add_argument("-n", "--candidates", type=int, default=8, help="candidates per decision (default 8)")
-    perf.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
+    add_threads_option(perf, "decide")
     perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
     perf.add_argument("--no-paper", action="store_true",
                       help="skip propose + score at the paper's settings (100 DDIM steps, 100 draws) and its ratio")
     busy = _bench(bsub, "busy", bench_busy_cmd, "decision latency with cores kept busy by another process",
                   "Whole decisions on the simulated cell (capture to checked plan) with the viewer serving a "
                   "connected client, under torch's own thread count and OpenMP wait policy and under the "
-                  "product's (console.runtime.threads: one thread per free core, idle threads sleep), each quiet "
+                  "product's (console.runtime.threads: one intra-op thread for the decision loop, the reward's two "
+                  "models side by side, idle threads asleep), each quiet "
                   "and with --busy-cores spinning processes beside it. Each run is a fresh interpreter; the rounds "
                   "interleave the conditions. Read busy_over_quiet: about x2 is a fair share of 2 cores, far more "
                   "is a collapse.")

@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         if args.command in TORCH_COMMANDS:
-            args.thread_choice = apply_threads(choose_threads(getattr(args, "threads", None)))
+            args.thread_choice = apply_threads(choose_threads(getattr(args, "threads", None),
+                                                              workload=getattr(args, "workload", "compute")))
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

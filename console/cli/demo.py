@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from console.choices import MODES, TASKS
+from console.runtime.threads import add_threads_option
 from hardware.errors import UsageError
 
 if TYPE_CHECKING:
@@ -43,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per step (default 8)")
     p.add_argument("--host", default="127.0.0.1", help="viewer address (default 127.0.0.1; viser has no auth)")
     p.add_argument("--port", type=int, default=8080, help="viewer port (default 8080)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
+    add_threads_option(p, "decide")
     p.add_argument("--out", type=Path, default=Path("runs/demo"),
                    help="folder for the demo's sessions and pictures (default runs/demo)")
     p.set_defaults(func=run)

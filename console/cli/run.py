@@ -12,6 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from console.choices import MODES, SESSIONS_ENV, TASKS
+from console.runtime.threads import add_threads_option
 from hardware.errors import UsageError
 from policy.method_specs import METHODS
 
@@ -60,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record-frames", action="store_true",
                    help="also store each step's RGB-D frame (about 1 MB a step): the LeRobot export then "
                         "writes the colour frames as video")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
+    add_threads_option(p, "decide")
     p.add_argument("--json", action="store_true", help="print the run as JSON (session id and every step)")
     p.set_defaults(func=run)
 

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 from rich.console import Console
 
 from console.choices import PRESETS, SESSIONS_ENV, TASKS
+from console.runtime.threads import add_threads_option
 from hardware.errors import UsageError
 
 if TYPE_CHECKING:  # the store and the trainers load when a stage runs, not for --help
@@ -57,7 +58,7 @@ def _add_schedule(p: argparse.ArgumentParser, epochs_help: str) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="states per optimiser step")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random in training")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1, …")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
+    add_threads_option(p)
     p.add_argument("--json", action="store_true", help="print the training summary as JSON (progress goes to stderr)")
 
 

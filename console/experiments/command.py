@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from console.choices import PIPELINE_METHODS, TASKS
+from console.runtime.threads import add_threads_option
 
 if TYPE_CHECKING:  # the pipeline (numpy, the store; the step loop in its stages) loads when it runs
     from console.experiments.pipeline import PipelineConfig
@@ -66,7 +67,7 @@ def add_parser(sub: argparse._SubParsersAction, name: str, help: str = HELP) -> 
     p.add_argument("--low-noise-weight", type=float, default=None, metavar="W",
                    help="SL x0-MSE weighted by clamp(SNR, 1, W): more weight at low noise (default 1, plain)")
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and stage-2 trials")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core that other work leaves free; or $DEFORMPAM_THREADS)")
+    add_threads_option(p)
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, ...")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/pipeline/TASK[-quick])")
     p.add_argument("--report-only", action="store_true",

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass
 
 from hardware.errors import UsageError
+from hardware.host import usable_cores
 
 #: Environment variable that fixes the thread count for every deformpam program (like --threads).
 THREADS_ENV = "DEFORMPAM_THREADS"
@@ -45,14 +46,6 @@ def prepare_openmp() -> bool:
     whether the setting can still take effect (False when torch was already imported)."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return "torch" not in sys.modules
-
-
-def usable_cores() -> int:
-    """CPUs this process may run on (its affinity mask, which containers and taskset narrow)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):  # not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def _cpu_jiffies() -> tuple[int, int]:
@@ -90,12 +83,23 @@ def others_busy_cores(window_s: float = 0.3) -> float:
     return max(0.0, (b1 - b0 - (o1 - o0)) / total * ncpu)
 
 
-def choose_threads(requested: int | None = None, *, cores: int | None = None, load: float | None = None) -> ThreadChoice:
+#: What a run mostly does: "compute" (training, data collection: large tensors that intra-op threads
+#: split well) or "decide" (the step loop: chains of small operations, docs/decisions/0085).
+WORKLOADS = ("compute", "decide")
+
+
+def choose_threads(requested: int | None = None, *, cores: int | None = None, load: float | None = None,
+                   workload: str = "compute") -> ThreadChoice:
     """The thread count for this run: ``requested`` (a --threads option) wins, then $DEFORMPAM_THREADS,
-    else one thread per core that the rest of the machine leaves free (at least one). ``load``: how
-    many cores other processes keep busy (default: sampled now, ``others_busy_cores``)."""
+    else for ``workload="compute"`` one thread per core that the rest of the machine leaves free (at
+    least one), for ``"decide"`` one: a decision's operations are too small for torch to split, a
+    second intra-op thread only adds hand-offs (measured ×1.2 slower), and the implicit reward runs its
+    two models side by side on two threads of its own instead. ``load``: how many cores other
+    processes keep busy (default: sampled now, ``others_busy_cores``)."""
+    if workload not in WORKLOADS:
+        raise ValueError(f"workload must be one of {WORKLOADS}, got {workload!r}")
     cores = usable_cores() if cores is None else max(1, cores)
-    if requested is not None or os.environ.get(THREADS_ENV, "").strip():
+    if requested is not None or os.environ.get(THREADS_ENV, "").strip() or workload == "decide":
         others = 0.0 if load is None else load  # an explicit choice needs no sampling
     else:
         others = others_busy_cores() if load is None else max(0.0, load)
@@ -112,6 +116,9 @@ def choose_threads(requested: int | None = None, *, cores: int | None = None, lo
         if n < 1:
             raise UsageError(f"${THREADS_ENV} must be at least 1, got {n}")
         return ThreadChoice(n, cores, others, f"{n} from ${THREADS_ENV}")
+    if workload == "decide":
+        return ThreadChoice(1, cores, others, "1 for the decision loop: its operations are too small to split; "
+                                              "the reward's two models run side by side instead")
     busy = min(cores, math.floor(others + 0.5))  # cores other work keeps busy, rounded to the nearest
     n = max(1, cores - busy)
     why = (f"{n} of {cores} cores: the rest of the machine keeps about {busy} busy (load {others:.1f})" if busy
@@ -125,3 +132,15 @@ def apply_threads(choice: ThreadChoice) -> ThreadChoice:
 
     torch.set_num_threads(choice.threads)
     return choice
+
+
+def add_threads_option(parser, workload: str = "compute") -> None:
+    """The ``--threads`` option of a command that runs torch, and the workload its default follows
+    (``console.cli.main`` applies the choice before the command runs)."""
+    if workload not in WORKLOADS:
+        raise ValueError(f"workload must be one of {WORKLOADS}, got {workload!r}")
+    default = ("1 for the decision loop" if workload == "decide"
+               else "one per core that other work leaves free")
+    parser.add_argument("--threads", type=int, default=None,
+                        help=f"torch intra-op threads (default: {default}; or ${THREADS_ENV})")
+    parser.set_defaults(workload=workload)

@@ -4,6 +4,7 @@ an explicit head; the rewards must then rank knob-end candidates first on held-o
 import json
 import math
 import shutil
+import threading
 
 import numpy as np
 import pytest
@@ -136,6 +137,42 @@ def test_rewards_are_reproducible_with_a_seed_and_batching_changes_nothing(stage
     assert indep.shape == (8,) and not np.array_equal(indep, a)
     with pytest.raises(CheckpointError, match="finetuned from SL model"):
         ImplicitScorer(dpo, dpo)
+
+
+def test_the_dpo_half_runs_beside_the_sl_half_and_changes_no_reward(stage2):
+    sl, dpo = stage2["sl_policy"], stage2["dpo_policy"]
+    s = stage2["held"][2]
+    ran: dict[str, set[str]] = {"sl": set(), "dpo": set()}
+    hooks = [pol.net.denoiser.register_forward_hook(lambda *_, k=k: ran[k].add(threading.current_thread().name))
+             for k, pol in (("sl", sl), ("dpo", dpo))]
+    enc_hook = dpo.net.encoder.register_forward_hook(lambda *_: ran["dpo"].add("encoder:" + threading.current_thread().name))
+    try:
+        serial = ImplicitScorer(dpo, sl, draws=4, parallel=False)
+        beside = ImplicitScorer(dpo, sl, draws=4, parallel=True)
+        a = serial.score(s.points, s.candidates, seed=7)
+        assert ran["dpo"] == {"MainThread", "encoder:MainThread"}
+        ran["dpo"].clear()
+        np.testing.assert_array_equal(beside.score(s.points, s.candidates, seed=7), a)
+        assert ran["sl"] == {"MainThread"} and all("implicit-reward" in n for n in ran["dpo"])
+        # The method starts the DPO encoder pass before proposing; the rewards are those of the serial scorer.
+        ran["dpo"].clear()
+        method = build_method("deformpam", {"sl": sl, "dpo": dpo}, draws=4)
+        method.scorer.parallel = True
+        scored = method.propose_and_score(s.points, 8, seed=9)
+        assert any(n.startswith("encoder:implicit-reward") for n in ran["dpo"])
+        np.testing.assert_array_equal(scored.rewards, serial.score(s.points, scored.candidates))
+        # An error on the worker reaches the caller as itself.
+        def boom(*_):
+            raise RuntimeError("boom on " + threading.current_thread().name)
+
+        hooks.append(dpo.net.denoiser.register_forward_hook(boom))
+        with pytest.raises(RuntimeError, match="boom on implicit-reward"):
+            beside.score(s.points, s.candidates, seed=7)
+    finally:
+        for h in (*hooks, enc_hook):
+            h.remove()
+        beside.close()
+        method.scorer.close()
 
 
 def test_same_noise_and_timestep_for_winner_loser_policy_and_reference(stage2):

@@ -66,3 +66,26 @@ def test_a_spinning_process_is_seen_as_a_busy_core():
 
 def test_usable_cores_is_the_affinity_mask():
     assert 1 <= usable_cores() <= (os.cpu_count() or 1)
+
+
+def test_the_decision_loop_takes_one_thread_unless_told_otherwise(monkeypatch):
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    for cores, load in ((2, 0.0), (8, 0.0), (2, 5.0)):
+        c = choose_threads(cores=cores, load=load, workload="decide")
+        assert c.threads == 1 and "decision loop" in c.why
+    assert choose_threads(2, cores=8, workload="decide").threads == 2
+    monkeypatch.setenv(THREADS_ENV, "3")
+    assert choose_threads(cores=8, workload="decide").threads == 3
+    with pytest.raises(ValueError, match="workload"):
+        choose_threads(cores=2, load=0.0, workload="fast")
+
+
+def test_the_console_commands_decide_and_the_training_commands_compute():
+    from console.cli import build_parser
+
+    parser = build_parser()
+    workloads = {argv[0] + (" " + argv[1] if argv[0] == "bench" else ""): parser.parse_args(argv).workload
+                 for argv in (["demo"], ["run", "--task", "rope", "--mode", "guided"], ["bench", "perf"], ["bench", "policy"], ["train", "sl", "--task", "rope",
+                              "--data", "d", "--out", "o"], ["experiment", "--task", "rope"])}
+    assert workloads == {"demo": "decide", "run": "decide", "bench perf": "decide", "bench policy": "compute",
+                         "train": "compute", "experiment": "compute"}
