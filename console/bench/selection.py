@@ -32,7 +32,7 @@ if TYPE_CHECKING:  # numpy is imported where it is used: `deformpam --help` load
 DESCRIPTION = """\
 Selection quality on unseen states. From --seeds initial states (counting up from --first-seed, by
 default 200000: seeds that neither training nor the pipeline's evaluation uses) the SL policy (--sl) runs --steps steps, executing its first
-candidate each time; at every state it proposes -n candidates and the simulated cell's one-step
+candidate each time (--follow expert: the expert's a0 instead, so the states are those stage 1 trains on); at every state it proposes -n candidates and the simulated cell's one-step
 lookahead measures each candidate's gain in the task's success metric. Every scorer ranks the same
 candidates: the implicit reward of each --dpo model against the SL model (M = --draws; repeat --draws
 to compare several M on the same states), with --paper-draws also with 100 draws, and each --reward
@@ -62,9 +62,16 @@ class SelectionState:
     rewards: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+#: Whose actions move the cell from one scored state to the next: the SL policy's first candidate (its
+#: own trajectory, what the ``sl`` method visits) or the expert's a0 (the states stage 1 trains on).
+FOLLOW = ("sl", "expert")
+
+
 def collect_states(task_name: str, sl, scorers: dict[str, Scorer], seeds: Sequence[int], steps: int, n: int,
-                   progress: Callable[[], None] | None = None) -> list[SelectionState]:
-    """Run the SL policy from each seed for ``steps`` steps and score its candidates at every state."""
+                   progress: Callable[[], None] | None = None, follow: str = "sl") -> list[SelectionState]:
+    """From each seed for ``steps`` steps, score the SL policy's candidates at every state; between states
+    the cell executes ``follow``'s action (``FOLLOW``). Comparing the two says whether the proposals are
+    worse on the policy's own states than on the expert's (a distribution shift) or on both."""
     import numpy as np
 
     from hardware.cell import load_cell
@@ -75,6 +82,8 @@ def collect_states(task_name: str, sl, scorers: dict[str, Scorer], seeds: Sequen
     from hardware.sim.vetted import lookahead_gain
     from hardware.tasks import get_task
 
+    if follow not in FOLLOW:
+        raise ValueError(f"follow must be one of {FOLLOW}, got {follow!r}")
     task = get_task(task_name)
     expert = make_expert(task.name)
     segmenter = Open3DSegmenter(task, load_cell())
@@ -106,7 +115,7 @@ def collect_states(task_name: str, sl, scorers: dict[str, Scorer], seeds: Sequen
                 out.append(state)
                 if progress:
                     progress()
-                cell.step(actions[0], with_emd=False)
+                cell.step(a0 if follow == "expert" else actions[0], with_emd=False)
         finally:
             camera.disconnect()
     return out
@@ -220,7 +229,10 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
     p.add_argument("--first-seed", type=int, default=200000,
                    help="first seed (default 200000: neither training nor the pipeline's evaluation seeds 100000+ "
                         "use them, so choosing a model by this bench does not peek at its evaluation)")
-    p.add_argument("--steps", type=int, default=4, help="states per trial along the SL trajectory (default 4)")
+    p.add_argument("--steps", type=int, default=4, help="states per trial along the trajectory (default 4)")
+    p.add_argument("--follow", choices=FOLLOW, default="sl",
+                   help="whose action moves the cell between scored states: the SL policy's first candidate "
+                        "(default: its own trajectory) or the expert's a0 (the states stage 1 trains on)")
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per state (default 8)")
     p.add_argument("--draws", type=int, action="append", default=None,
                    help="implicit-reward draws M (default: the product's; repeatable: one scorer per M)")
@@ -265,7 +277,7 @@ def bench_selection_cmd(args: argparse.Namespace) -> int:
                   console=Console(stderr=True), transient=args.json) as prog:
         bar = prog.add_task(f"{args.task}: scoring states", total=len(seeds) * args.steps)
         states = collect_states(args.task, sl, scorers, seeds, args.steps, args.candidates,
-                                progress=lambda: prog.advance(bar))
+                                progress=lambda: prog.advance(bar), follow=args.follow)
         ceiling = None
         if args.trials:
             from hardware.tasks import get_task
@@ -276,7 +288,7 @@ def bench_selection_cmd(args: argparse.Namespace) -> int:
                                         on_step=lambda t, r: prog.advance(bar2))
             prog.update(bar2, completed=total)
     result = {"task": args.task, "sl": str(args.sl), "seeds": args.seeds, "first_seed": args.first_seed,
-              "steps": args.steps, "candidates": args.candidates, "states": len(states),
+              "steps": args.steps, "follow": args.follow, "candidates": args.candidates, "states": len(states),
               "scorers": summarise(states)}
     if ceiling is not None:
         result["selection_ceiling"] = ceiling

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from console.bench.selection import (
     SelectionState,
@@ -60,6 +61,22 @@ def test_a_scorer_that_ranks_the_first_candidate_first_picks_what_sl_executes():
     assert s["first"]["pick_gain"]["mean"] == pytest.approx(np.mean(first_gains))
     assert s["ranks-last"]["pick_gain"]["mean"] == pytest.approx(np.mean(last_gains))
     assert s["best"]["pick_gain"]["mean"] >= max(np.mean(first_gains), np.mean(last_gains))
+
+
+def test_following_the_expert_scores_the_states_the_policy_does_not_choose():
+    """--follow expert: the cell moves by the expert's a0, so two different SL models see the same states
+    (the same a0 gains), while on their own trajectories (the default) they part after the first step."""
+    models = [DiffusionPolicy("rope", ModelConfig.tiny(), seed=s) for s in (0, 1)]
+    with torch.no_grad():  # an untrained denoiser's output layer is zero: make the two models differ
+        for p in models[1].net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    expert = [collect_states("rope", m, {}, [100001], steps=3, n=3, follow="expert") for m in models]
+    own = [collect_states("rope", m, {}, [100001], steps=3, n=3) for m in models]
+    assert [s.a0_gain for s in expert[0]] == [s.a0_gain for s in expert[1]]
+    assert expert[0][0].a0_gain == own[0][0].a0_gain == own[1][0].a0_gain  # the same first state
+    assert [s.a0_gain for s in own[0]][1:] != [s.a0_gain for s in own[1]][1:]
+    with pytest.raises(ValueError, match="follow"):
+        collect_states("rope", models[0], {}, [100001], steps=1, n=2, follow="operator")
 
 
 def test_the_oracle_selector_executes_the_candidate_with_the_best_lookahead_gain():
