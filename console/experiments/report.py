@@ -79,15 +79,18 @@ def check_claims(result: PipelineResult, table: dict[str, dict[str, Any]]) -> li
     def add(i: int, text: str, agrees: bool | str | None, measured: str) -> None:
         claims.append({"claim": i, "text": text, "agrees": agrees, "measured": measured})
 
+    def paired(b: str, a: str) -> str:
+        """'; paired by seed (n trials) b − a d ± h, an interval that ...' (empty without pairs)."""
+        d, half, n = paired_ci(result.methods[b].final()[k], result.methods[a].final()[k])
+        if not math.isfinite(half):
+            return ""
+        where = "excludes zero" if abs(d) > half else "includes zero"
+        return f"; paired by seed ({n} trials) {b} − {a} {d:+.3f} ± {half:.3f}, an interval that {where}"
+
     if {"deformpam", "sl"} <= mean.keys():
         q, v = better(task, mean["deformpam"], mean["sl"]), std["deformpam"] <= std["sl"]
         ok = True if q and v else ("partly" if q or v else False)
-        d, half, n = paired_ci(result.methods["deformpam"].final()[k], result.methods["sl"].final()[k])
-        if math.isfinite(half):
-            where = "excludes zero" if abs(d) > half else "includes zero"
-            pairs = f"; paired by seed ({n} trials) deformpam − sl {d:+.3f} ± {half:.3f}, an interval that {where}"
-        else:
-            pairs = ""
+        pairs = paired("deformpam", "sl")
         add(1, "DeformPAM beats SL in final quality with less variance", ok,
             f"final {k}: deformpam {mean['deformpam']:.3f} (std {std['deformpam']:.3f}) vs sl {mean['sl']:.3f} "
             f"(std {std['sl']:.3f}){pairs}")
@@ -95,7 +98,8 @@ def check_claims(result: PipelineResult, table: dict[str, dict[str, Any]]) -> li
         gain_slsl, gain_pam = abs(mean["sl+sl"] - mean["sl"]), abs(mean["deformpam"] - mean["sl"])
         ok = gain_slsl < gain_pam or not better(task, mean["sl+sl"], mean["sl"])
         add(2, "SL+SL helps little (less than reward-guided selection)", ok,
-            f"final {k}: sl+sl {mean['sl+sl']:.3f}, sl {mean['sl']:.3f}, deformpam {mean['deformpam']:.3f}")
+            f"final {k}: sl+sl {mean['sl+sl']:.3f}, sl {mean['sl']:.3f}, deformpam {mean['deformpam']:.3f}"
+            + paired("sl+sl", "sl") + paired("deformpam", "sl+sl"))
     if {"dpo+implicit-ras", "deformpam"} <= mean.keys():
         ok = better(task, mean["deformpam"], mean["dpo+implicit-ras"])
         add(3, "DPO + implicit RAS is worse than DeformPAM", ok,

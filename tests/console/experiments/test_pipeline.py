@@ -142,6 +142,10 @@ def test_summary_statistics_and_claims_from_known_numbers():
     # differences 0.5 and 0.15: mean 0.325, t(0.975, 1) = 12.706 times std/√2 = 0.175
     assert "paired by seed (2 trials) deformpam − sl +0.325 ± 2.224, an interval that includes zero" in \
         check_claims(result, table)[0]["measured"]
+    # claim 2 states both paired differences: SL+SL over SL (0.1, -0.1) and DeformPAM over SL+SL (0.4, 0.25)
+    measured2 = check_claims(result, table)[1]["measured"]
+    assert "sl+sl − sl +0.000 ± 1.271, an interval that includes zero" in measured2
+    assert "deformpam − sl+sl +0.325 ± 0.953, an interval that includes zero" in measured2
     methods["deformpam"] = res("deformpam", [0.4, 1.0], [1, 2])  # better mean, larger spread
     assert check_claims(result, summary_table(result))[0]["agrees"] == "partly"
 
