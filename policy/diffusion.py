@@ -17,6 +17,10 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from hardware.errors import ConfigError
 from policy.config import DiffusionConfig
 
+#: The implicit reward reads the lowest-noise share of the T training steps (the paper: 10 %), and on the
+#: CPU Diffusion-DPO trains on the same band (docs/decisions/0083-cpu-dpo-defaults.md).
+LOW_NOISE_FRACTION = 0.1
+
 DenoiseFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 

@@ -30,7 +30,7 @@ from hardware.errors import ConfigError, UsageError
 from policy.checkpoint import CheckpointError, compare, describe, load_policy, read_meta, save_policy
 from policy.config import to_dict
 from policy.data import AugmentConfig
-from policy.diffusion import Diffusion
+from policy.diffusion import LOW_NOISE_FRACTION, Diffusion
 from policy.model import DiffusionPolicy, digest, weights_bytes
 from policy.pairs import PairConfig, count_pairs
 from policy.prefdata import (
@@ -66,10 +66,9 @@ CPU_DEFAULT_EPOCHS = 40
 GPU_DEFAULT_LR = 1e-5
 CPU_DEFAULT_LR = 1e-4
 #: Where DPO draws its timesteps: Diffusion-DPO's whole schedule on CUDA (the paper), the implicit reward's
-#: lowest 10 % on the CPU (0083): ``policy.rewards.LOW_NOISE_FRACTION``, which imports this module, so the
-#: value is repeated here and a test keeps the two equal.
+#: lowest-noise band on the CPU (0083), the same constant the reward reads.
 GPU_DEFAULT_T_FRACTION = 1.0
-CPU_DEFAULT_T_FRACTION = 0.1
+CPU_DEFAULT_T_FRACTION = LOW_NOISE_FRACTION
 #: β of the loss. βT = 100 at T = 100 is the value the paper's code multiplied the ε-MSE difference by.
 DEFAULT_BETA = 1.0
 LOSS_FORMS = ("logsigmoid", "sigmoid")
@@ -90,7 +89,7 @@ class DPOConfig:
     val_fraction: share of trials held out (a ``split`` on every state is used as given).
     t_fraction: draw the training timesteps from the lowest ``t_fraction`` of the schedule. 1 is
         Diffusion-DPO's uniform draw over all of it; the implicit reward reads only the lowest 10 %
-        (``policy.rewards.LOW_NOISE_FRACTION``), so 0.1 spends every pair on the band the reward uses.
+        (``policy.diffusion.LOW_NOISE_FRACTION``), so 0.1 spends every pair on the band the reward uses.
         None = 1 on CUDA (the paper), 0.1 on the CPU (0083).
     train_encoder: finetune the point-cloud encoder too (the method; default). False keeps it bitwise the
         SL encoder, so scoring needs one encoder pass for both models (measured, docs/decisions/0051-implicit-reward-common-draws.md).

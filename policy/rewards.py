@@ -31,6 +31,7 @@ from hardware.cloud import PointCloud
 from hardware.errors import ConfigError
 from hardware.host import usable_cores
 from policy.checkpoint import CheckpointError, describe, load_policy
+from policy.diffusion import LOW_NOISE_FRACTION
 from policy.dpo import DEFAULT_BETA, dpo_beta, dpo_reference_id
 from policy.model import Candidates, DiffusionPolicy, EncodedState
 from policy.network import Context
@@ -38,8 +39,6 @@ from policy.prefdata import generator
 
 #: Noise draws per candidate by default (chosen by a measured variance/latency trade-off, docs/decisions/0052-sixteen-reward-draws.md).
 DEFAULT_DRAWS = 16
-#: Timesteps are drawn from the lowest-noise share of the T training steps (the paper: 10 %).
-LOW_NOISE_FRACTION = 0.1
 
 
 @runtime_checkable

@@ -248,10 +248,7 @@ def test_dpo_defaults_and_config_round_trip(stage2):
     sl = stage2["sl_policy"]
     cpu = DPOConfig().resolved(sl, torch.device("cpu"))
     assert cpu.lr == CPU_DEFAULT_LR and cpu.epochs == CPU_DEFAULT_EPOCHS and cpu.beta == DEFAULT_BETA
-    assert cpu.t_fraction == CPU_DEFAULT_T_FRACTION == 0.1  # the implicit reward's band (decision 0083) ...
-    from policy.rewards import LOW_NOISE_FRACTION
-
-    assert CPU_DEFAULT_T_FRACTION == LOW_NOISE_FRACTION  # ... which must move with it
+    assert cpu.t_fraction == CPU_DEFAULT_T_FRACTION == 0.1  # the implicit reward's band (decision 0083)
     gpu = DPOConfig().resolved(sl, torch.device("cuda"))
     assert gpu.lr == 1e-5 and gpu.epochs == 200 and gpu.t_fraction == 1.0  # the paper's schedule
     assert DPOConfig(t_fraction=1.0).resolved(sl, torch.device("cpu")).t_fraction == 1.0
