@@ -66,6 +66,9 @@ def add_parser(sub: argparse._SubParsersAction, name: str, help: str = HELP) -> 
     p.add_argument("--reward-epochs", type=int, default=None, help="reward-head epochs (default 40)")
     p.add_argument("--low-noise-weight", type=float, default=None, metavar="W",
                    help="SL x0-MSE weighted by clamp(SNR, 1, W): more weight at low noise (default 1, plain)")
+    p.add_argument("--stage1-execute", choices=["a0", "mixture"], default=None,
+                   help="what the stage-1 expert executes: a0 (default, the paper's protocol) or a random one of "
+                        "its vetted labels (the same labels recorded; more kinds of state visited)")
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and stage-2 trials")
     add_threads_option(p)
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, ...")
@@ -84,6 +87,7 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
                               ("sl_epochs", args.sl_epochs), ("dpo_epochs", args.dpo_epochs),
                               ("reward_epochs", args.reward_epochs),
                               ("low_noise_weight", args.low_noise_weight),
+                              ("stage1_execute", args.stage1_execute),
                               ("stage1_states", args.stage1_states), ("stage2_states", args.stage2_states))
             if v is not None}
     over["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())

@@ -52,6 +52,9 @@ class PipelineConfig:
         SL run's) on stage-1 + stage-2 a0s: the CPU budget's choice; off (GPU default), it trains from
         scratch with the SL schedule, as the paper did.
     low_noise_weight: the SL trainers' x0-MSE weight clamp(SNR, 1, W) (``TrainConfig.low_noise_weight``).
+    stage1_execute: what the stage-1 expert executes after annotating a state: "a0" (the paper's
+        protocol) or "mixture" (a uniformly random one of its vetted labels, a0 included: trajectories of
+        the same quality, ``bench ceiling``, that visit more kinds of state). The labels recorded are the same.
     """
 
     task: str
@@ -71,6 +74,7 @@ class PipelineConfig:
     sl_sl_warm_start: bool = True
     sl_sl_epochs: int | None = None
     low_noise_weight: float = 1.0
+    stage1_execute: str = "a0"
     seed: int = 0
     device: str = "auto"
 
@@ -132,7 +136,8 @@ class PipelineConfig:
             args.append(f"--stage2-states {self.stage2_states}")
         flags = {"trials": "--trials", "sweep_trials": "--sweep-trials", "model": "--model",
                  "sl_epochs": "--sl-epochs", "dpo_epochs": "--dpo-epochs", "reward_epochs": "--reward-epochs",
-                 "low_noise_weight": "--low-noise-weight", "seed": "--seed", "device": "--device"}
+                 "low_noise_weight": "--low-noise-weight", "stage1_execute": "--stage1-execute", "seed": "--seed",
+                 "device": "--device"}
         for field_name, flag in flags.items():
             if getattr(self, field_name) != getattr(ref, field_name):
                 args.append(f"{flag} {getattr(self, field_name)}")
@@ -284,7 +289,7 @@ class Pipeline:
         from console.runtime.operators import expert_choice
 
         rep = run_headless(c.task, "guided", self.store, states=c.stage1_states, seed=c.seed,
-                           choose=expert_choice(c.k_aux),
+                           choose=expert_choice(c.k_aux, execute=c.stage1_execute),
                            on_step=self._on_step("stage 1: expert collection", c.stage1_states))
         return {"session": rep.session, "states": c.stage1_states, "trials": len(rep.trials)}
 

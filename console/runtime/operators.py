@@ -18,11 +18,23 @@ from sessions import Decision, SessionMode, Stage1Annotation
 ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
 
 
-def expert_choice(k_aux: int = 9) -> ChooseFn:
-    """Guided mode's stand-in operator: the expert's a0 is executed, a0 + K auxiliary are recorded."""
+#: What guided mode's stand-in executes after annotating: the expert's a0, or one of its labels at random.
+EXECUTE = ("a0", "mixture")
+
+
+def expert_choice(k_aux: int = 9, execute: str = "a0") -> ChooseFn:
+    """Guided mode's stand-in operator: a0 + K auxiliary are recorded; the expert's a0 is executed, or with
+    ``execute="mixture"`` a uniformly random one of those labels (a0 included)."""
+    if execute not in EXECUTE:
+        raise UsageError(f"execute must be one of {EXECUTE}, got {execute!r}")
+
     def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
         ann = make_expert(setup.sim.task.name).annotate(setup.sim, k=k_aux, rng=rng)
-        return Choice(Decision.overridden(ann.a0), ann.a0, stage1=Stage1Annotation(ann.a0, ann.auxiliary))
+        run = ann.a0
+        if execute == "mixture":
+            labels = (ann.a0, *ann.auxiliary)
+            run = labels[int(rng.integers(len(labels)))]
+        return Choice(Decision.overridden(run), run, stage1=Stage1Annotation(ann.a0, ann.auxiliary))
     return choose
 
 

@@ -217,6 +217,10 @@ def test_the_stage_sizes_can_be_given_and_the_command_remakes_them():
     assert (cfg.stage1_states, cfg.stage2_states) == (150, 300)
     again = config_from_args(build_parser().parse_args(shlex.split(cfg.command())[1:] + ["--device", "cpu"]))
     assert (again.stage1_states, again.stage2_states) == (150, 300)
+    mix = config_from_args(build_parser().parse_args(["experiment", "--task", "rope", "--device", "cpu",
+                                                      "--stage1-execute", "mixture"]))
+    assert mix.stage1_execute == "mixture" and cfg.stage1_execute == "a0"
+    assert mix.command() == "deformpam experiment --task rope --stage1-execute mixture"
 
 
 def test_an_sl_only_study_collects_no_stage_2(tmp_path, capsys):
