@@ -59,7 +59,19 @@ class ObjectPrior:
     multi_part: bool = False
 
     def matches(self, colors: np.ndarray) -> np.ndarray:
-        """Which colours (N, 3) uint8 RGB fall inside the prior's HSV box."""
+        """Which colours (N, 3) uint8 RGB fall inside the prior's HSV box.
+
+        8-bit colours are looked up in a table of all 2^24 answers (``colour_table``: built once per
+        prior and process from ``matches_hsv`` itself, so the answers are the same; the lookup is ~10×
+        faster than the HSV arithmetic on a frame's crop, issue 16); other inputs are computed."""
+        arr = np.asarray(colors)
+        if arr.dtype == np.uint8 and arr.ndim == 2 and arr.shape[1] == 3:
+            rgb = arr.astype(np.int32)
+            return colour_table(self)[(rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]]
+        return self.matches_hsv(arr)
+
+    def matches_hsv(self, colors: np.ndarray) -> np.ndarray:
+        """``matches`` by the HSV arithmetic (what the table holds)."""
         c = np.asarray(colors, dtype=np.float32) / 255.0
         mx, mn = c.max(axis=1), c.min(axis=1)
         delta = mx - mn
@@ -75,6 +87,25 @@ class ObjectPrior:
         lo, hi = self.hue
         ok[idx] = (hue >= lo) & (hue <= hi) if lo <= hi else (hue >= lo) | (hue <= hi)
         return ok
+
+
+_TABLES: dict[ObjectPrior, np.ndarray] = {}
+
+
+def colour_table(prior: ObjectPrior) -> np.ndarray:
+    """bool (2^24,): ``prior.matches_hsv`` of every 8-bit RGB colour, indexed r << 16 | g << 8 | b. 16 MB, built
+    on first use (about a second: 256 slices of 65,536 colours) and kept for the process."""
+    table = _TABLES.get(prior)
+    if table is None:
+        gb = np.arange(1 << 16, dtype=np.int32)
+        rows = np.empty((1 << 16, 3), dtype=np.uint8)
+        rows[:, 1], rows[:, 2] = gb >> 8, gb & 255
+        table = np.empty(1 << 24, dtype=bool)
+        for r in range(256):
+            rows[:, 0] = r
+            table[r << 16:(r + 1) << 16] = prior.matches_hsv(rows)
+        _TABLES[prior] = table
+    return table
 
 
 # Priors of the simulated objects (and of the paper's: brown nuts, a red rope, a blue shirt).

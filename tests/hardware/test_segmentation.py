@@ -204,6 +204,9 @@ def test_the_colour_test_is_the_hsv_box_on_every_colour(task):
     got = PRIORS[task].matches(colors)
     assert got.dtype == bool and np.array_equal(got, reference_matches(PRIORS[task], colors))
     assert got.any() and not got.all()
+    # The table lookup (8-bit colours) and the arithmetic (anything else) agree on every colour.
+    assert np.array_equal(PRIORS[task].matches_hsv(colors), got)
+    assert np.array_equal(PRIORS[task].matches(colors.astype(np.float64)), got)
 
 
 def test_the_crop_by_depth_is_the_world_box_test(segmenters):
