@@ -64,6 +64,14 @@ class TaskSpec:
         """The canonical target as points (M, 3) float32 on the table."""
         return self.target_fn()
 
+    def __reduce__(self):
+        """A registered task pickles by its name (its ``target_fn`` is a lambda, which pickle cannot carry),
+        so simulated cells, which hold their task, can be sent to worker processes."""
+        if TASKS.get(self.name) is not self:
+            raise TypeError(f"task spec '{self.name}' is not the registered one (a modified copy): only the "
+                            "registered tasks can be pickled, by name")
+        return (get_task, (self.name,))
+
     def validate_action(self, action: Action) -> Action:
         """Return ``action`` if it belongs to this task; raise a ``ValueError`` naming what is wrong."""
         if action.primitive is not self.primitive:

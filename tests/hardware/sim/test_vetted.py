@@ -69,3 +69,21 @@ def test_tshirt_labels_are_flings_the_two_arms_can_execute():
     for a in (ann.a0, *ann.auxiliary):
         assert checker.check(a).ok
     checker.close()
+
+
+@pytest.mark.parametrize("task", ["granular", "rope", "tshirt"])
+def test_a_cell_pickles_and_its_copy_looks_ahead_alike(task):
+    """Lookaheads are independent of each other, so they may run in worker processes: a cell must survive
+    pickling (its task by name) and give the same one-step gains as the original."""
+    import dataclasses
+    import pickle
+
+    from hardware.tasks import get_task
+
+    cell = make_cell(task, 5)
+    copy = pickle.loads(pickle.dumps(cell))
+    assert copy.task is get_task(task)
+    a0 = make_expert(task).annotate(cell, k=0, rng=np.random.default_rng(0)).a0
+    assert lookahead_gain(copy, a0) == lookahead_gain(cell, a0)
+    with pytest.raises(TypeError, match="not the registered one"):
+        pickle.dumps(dataclasses.replace(get_task(task), description="a modified copy"))
