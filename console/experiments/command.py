@@ -69,6 +69,12 @@ def add_parser(sub: argparse._SubParsersAction, name: str, help: str = HELP) -> 
     p.add_argument("--stage1-execute", choices=["a0", "mixture"], default=None,
                    help="what the stage-1 expert executes: a0 (default, the paper's protocol) or a random one of "
                         "its vetted labels (the same labels recorded; more kinds of state visited)")
+    p.add_argument("--sl-sl-from-scratch", action="store_true",
+                   help="train SL+SL from fresh weights for the full SL epochs (the paper's protocol; the default "
+                        "on CUDA) instead of a third of the epochs from the SL weights (the CPU default)")
+    p.add_argument("--stage1-workers", type=int, default=None, metavar="W",
+                   help="processes for the stage-1 expert's lookaheads (default 2 on two or more cores, 1 with "
+                        "--quick); the labels are the same, only faster")
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and stage-2 trials")
     add_threads_option(p)
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, ...")
@@ -87,12 +93,14 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
                               ("sl_epochs", args.sl_epochs), ("dpo_epochs", args.dpo_epochs),
                               ("reward_epochs", args.reward_epochs),
                               ("low_noise_weight", args.low_noise_weight),
-                              ("stage1_execute", args.stage1_execute),
+                              ("stage1_execute", args.stage1_execute), ("stage1_workers", args.stage1_workers),
                               ("stage1_states", args.stage1_states), ("stage2_states", args.stage2_states))
             if v is not None}
     over["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.no_sweep:
         over["sweep_ns"] = ()
+    if args.sl_sl_from_scratch:
+        over["sl_sl_warm_start"] = False
     return PipelineConfig.for_task(args.task, scale=args.scale, quick=args.quick, device=args.device,
                                    seed=args.seed, **over)
 

@@ -32,6 +32,8 @@ ALL_METHODS = ("sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam"
 SWEEP_NS = (1, 2, 4, 8, 16)
 SWEEP_METHODS = ("deformpam", "random")
 SELECTION_FIELDS = ("methods", "sweep_ns")
+#: Fields that change how fast a run goes, never what it records: a rerun may differ in them.
+SPEED_FIELDS = ("stage1_workers",)
 EVAL_ORDER = ("sl", "deformpam", "random", "dpo+implicit-ras", "sl+explicit-ras", "sl+sl")
 EVAL_SEED = 100_000  # evaluation trials start here; collection seeds count up from 0 and 50_000
 STAGE2_SEED = 50_000
@@ -55,6 +57,8 @@ class PipelineConfig:
     stage1_execute: what the stage-1 expert executes after annotating a state: "a0" (the paper's
         protocol) or "mixture" (a uniformly random one of its vetted labels, a0 included: trajectories of
         the same quality, ``bench ceiling``, that visit more kinds of state). The labels recorded are the same.
+    stage1_workers: processes for the stage-1 vetting's lookaheads (``LookaheadPool``; the labels are the
+        same); None = 2 where the machine has two or more cores, else 1. The quick preset uses 1.
     """
 
     task: str
@@ -75,6 +79,7 @@ class PipelineConfig:
     sl_sl_epochs: int | None = None
     low_noise_weight: float = 1.0
     stage1_execute: str = "a0"
+    stage1_workers: int | None = None
     seed: int = 0
     device: str = "auto"
 
@@ -88,7 +93,7 @@ class PipelineConfig:
         s1, s2 = PAPER_SIZES[spec.name]
         if quick:
             base = dict(stage1_states=12, stage2_states=6, k_aux=3, n_candidates=4, trials=2, max_steps=2,
-                        sweep_ns=(1, 4), sweep_trials=1, model="tiny", sl_epochs=4, dpo_epochs=2, reward_epochs=2)
+                        stage1_workers=1, sweep_ns=(1, 4), sweep_trials=1, model="tiny", sl_epochs=4, dpo_epochs=2, reward_epochs=2)
         else:
             from policy.model import resolve_device
 
@@ -108,6 +113,8 @@ class PipelineConfig:
         for name in ("stage1_states", "stage2_states", "trials", "n_candidates"):
             if getattr(self, name) < 1:
                 raise UsageError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.stage1_workers is not None and self.stage1_workers < 1:
+            raise UsageError(f"stage1_workers must be at least 1, got {self.stage1_workers}")
 
     @property
     def steps(self) -> int:
@@ -136,7 +143,8 @@ class PipelineConfig:
             args.append(f"--stage2-states {self.stage2_states}")
         flags = {"trials": "--trials", "sweep_trials": "--sweep-trials", "model": "--model",
                  "sl_epochs": "--sl-epochs", "dpo_epochs": "--dpo-epochs", "reward_epochs": "--reward-epochs",
-                 "low_noise_weight": "--low-noise-weight", "stage1_execute": "--stage1-execute", "seed": "--seed",
+                 "low_noise_weight": "--low-noise-weight", "stage1_execute": "--stage1-execute",
+                 "stage1_workers": "--stage1-workers", "seed": "--seed",
                  "device": "--device"}
         for field_name, flag in flags.items():
             if getattr(self, field_name) != getattr(ref, field_name):
@@ -145,6 +153,8 @@ class PipelineConfig:
             args.append("--methods " + ",".join(self.methods))
         if not self.sweep_ns and ref.sweep_ns:
             args.append("--no-sweep")
+        if ref.sl_sl_warm_start and not self.sl_sl_warm_start:
+            args.append("--sl-sl-from-scratch")
         if out is not None:
             args.append(f"--out {out}")
         return " ".join(["deformpam experiment --task", self.task, *args])
@@ -157,7 +167,7 @@ def same_settings(stored: dict[str, Any], config: PipelineConfig) -> bool:
     defaults = {f.name: f.default for f in dataclasses.fields(PipelineConfig)}
     current = config.to_dict()
     for key, value in current.items():
-        if key in SELECTION_FIELDS:
+        if key in SELECTION_FIELDS or key in SPEED_FIELDS:
             continue
         if key in stored:
             if stored[key] != value:
@@ -287,11 +297,20 @@ class Pipeline:
         c = self.cfg
         from console.runtime.headless import run_headless
         from console.runtime.operators import expert_choice
+        from hardware.host import usable_cores
+        from hardware.sim.vetted import LookaheadPool
 
-        rep = run_headless(c.task, "guided", self.store, states=c.stage1_states, seed=c.seed,
-                           choose=expert_choice(c.k_aux, execute=c.stage1_execute),
-                           on_step=self._on_step("stage 1: expert collection", c.stage1_states))
-        return {"session": rep.session, "states": c.stage1_states, "trials": len(rep.trials)}
+        workers = c.stage1_workers if c.stage1_workers is not None else (2 if usable_cores() > 1 else 1)
+        pool = LookaheadPool(workers) if workers > 1 else None
+        try:
+            rep = run_headless(c.task, "guided", self.store, states=c.stage1_states, seed=c.seed,
+                               choose=expert_choice(c.k_aux, execute=c.stage1_execute, pool=pool),
+                               on_step=self._on_step("stage 1: expert collection", c.stage1_states))
+        finally:
+            if pool is not None:
+                pool.close()
+        return {"session": rep.session, "states": c.stage1_states, "trials": len(rep.trials),
+                "lookahead_workers": workers}
 
     def train_sl(self, name: str, sessions: tuple[str, ...], with_stage2_a0: bool,
                  warm_from: Path | None = None) -> dict[str, Any]:

@@ -22,14 +22,15 @@ ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
 EXECUTE = ("a0", "mixture")
 
 
-def expert_choice(k_aux: int = 9, execute: str = "a0") -> ChooseFn:
+def expert_choice(k_aux: int = 9, execute: str = "a0", pool=None) -> ChooseFn:
     """Guided mode's stand-in operator: a0 + K auxiliary are recorded; the expert's a0 is executed, or with
-    ``execute="mixture"`` a uniformly random one of those labels (a0 included)."""
+    ``execute="mixture"`` a uniformly random one of those labels (a0 included). ``pool``: a
+    ``hardware.sim.vetted.LookaheadPool`` for the vetting's lookaheads (the labels are the same)."""
     if execute not in EXECUTE:
         raise UsageError(f"execute must be one of {EXECUTE}, got {execute!r}")
 
     def choose(setup: SimSetup, observed: Observed, proposal: Proposal, rng: np.random.Generator) -> Choice:
-        ann = make_expert(setup.sim.task.name).annotate(setup.sim, k=k_aux, rng=rng)
+        ann = make_expert(setup.sim.task.name, pool=pool).annotate(setup.sim, k=k_aux, rng=rng)
         run = ann.a0
         if execute == "mixture":
             labels = (ann.a0, *ann.auxiliary)

@@ -18,9 +18,10 @@ def make_cell(task_name: str, seed: int, **object_kwargs) -> SimCell:
     return SimCell(task, cls.random(task, seed, **object_kwargs), seed)
 
 
-def make_expert(task_name: str, vetted: bool = True) -> Expert:
+def make_expert(task_name: str, vetted: bool = True, pool=None) -> Expert:
     """The task's scripted expert. ``vetted`` (default): its auxiliary actions are the good alternatives
-    that one-step lookahead confirms (``hardware.sim.vetted``); False: the expert's raw ranked list."""
+    that one-step lookahead confirms (``hardware.sim.vetted``); False: the expert's raw ranked list.
+    ``pool``: a ``hardware.sim.vetted.LookaheadPool`` that runs the vetting's lookaheads side by side."""
     inner = _raw_expert(task_name)
     if not vetted:
         return inner
@@ -30,7 +31,7 @@ def make_expert(task_name: str, vetted: bool = True) -> Expert:
     task = get_task(task_name)
     # Fling labels must be executable by the two arms (the raw T-shirt expert's a0 failed the full
     # safety check in at least 9 of 40 crumpled states, on arm-arm distance): check them, as a person would.
-    return VettedExpert(inner, feasible=feasible(task) if task.min_grasp_separation > 0 else None)
+    return VettedExpert(inner, feasible=feasible(task) if task.min_grasp_separation > 0 else None, pool=pool)
 
 
 def _raw_expert(task_name: str) -> Expert:

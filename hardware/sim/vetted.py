@@ -35,6 +35,54 @@ def lookahead_gain(cell: SimCell, action: Action, base: float | None = None) -> 
     return primary_score(trial.step(action, with_emd=with_emd).metrics, task) - base
 
 
+def _gains_or_none(cell: SimCell, actions: list[Action], base: float) -> list[float | None]:
+    """One-step gains of ``actions`` from ``cell``; None where the task refuses one (a worker's job)."""
+    out: list[float | None] = []
+    for a in actions:
+        try:
+            out.append(lookahead_gain(cell, a, base))
+        except ValueError:
+            out.append(None)
+    return out
+
+
+class LookaheadPool:
+    """Worker processes that run a state's lookaheads side by side (they are independent of each other).
+
+    Stage-1 vetting simulates ~23 options a state; on two cores two workers make the pile's stage-1
+    collection ×1.4 faster (benchmarks/stage1_lookahead_pool.py, docs/BENCHMARKS.md). The cell goes to
+    the workers by pickle (a few ms), the workers are spawned (no fork of a process that holds torch or
+    PyBullet), and the gains are exactly the serial ones: the physics is deterministic given the state.
+    """
+
+    def __init__(self, workers: int = 2):
+        import multiprocessing as mp
+
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+        self.workers = int(workers)
+        self._pool = mp.get_context("spawn").Pool(self.workers)
+
+    def gains(self, cell: SimCell, actions: list[Action], base: float) -> list[float | None]:
+        """``_gains_or_none`` of every action, the actions dealt round-robin to the workers, in order."""
+        chunks = [actions[i::self.workers] for i in range(self.workers)]
+        parts = self._pool.starmap(_gains_or_none, [(cell, c, base) for c in chunks if c])
+        out: list[float | None] = [None] * len(actions)
+        for i, part in enumerate(parts):
+            out[i::self.workers] = part
+        return out
+
+    def close(self) -> None:
+        self._pool.close()
+        self._pool.join()
+
+    def __enter__(self) -> LookaheadPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def action_distance(a: np.ndarray, b: np.ndarray, unordered: bool) -> float:
     """Largest point-to-point distance (m) between two (2, 3) actions; either order for unordered ones."""
     d = float(np.linalg.norm(a - b, axis=1).max())
@@ -67,10 +115,12 @@ class VettingConfig:
 class VettedExpert:
     """An ``Expert`` whose auxiliary actions each make real progress, as the method assumes."""
 
-    def __init__(self, inner: Expert, config: VettingConfig | None = None, feasible: Feasible | None = None):
+    def __init__(self, inner: Expert, config: VettingConfig | None = None, feasible: Feasible | None = None,
+                 pool: LookaheadPool | None = None):
         self.inner = inner
         self.config = config or VettingConfig()
         self.feasible = feasible
+        self.pool = pool  # None: the lookaheads run here, one after the other
 
     def threshold(self, a0_gain: float) -> float:
         """The least gain an auxiliary action may have, given a0's."""
@@ -103,14 +153,11 @@ class VettedExpert:
                 pool = [a for a in pool if a is not a0]
         g0 = lookahead_gain(cell, a0, base)
         unordered = not task.primitive.ordered
-        scored: list[tuple[float, Action]] = []
-        for a in pool:
-            if self.feasible is not None and not self.feasible(a):
-                continue
-            try:
-                scored.append((lookahead_gain(cell, a, base), a))
-            except ValueError:  # the task refuses it (off the table): never a label
-                continue
+        options = [a for a in pool if self.feasible is None or self.feasible(a)]
+        gains = (self.pool.gains(cell, options, base) if self.pool is not None
+                 else _gains_or_none(cell, options, base))
+        # A refused option (off the table: None) is never a label.
+        scored = [(g, a) for g, a in zip(gains, options, strict=True) if g is not None]
         need = self.threshold(g0)
         chosen: list[tuple[float, Action]] = []
         kept = [a0.points]

@@ -10,6 +10,7 @@ import pytest
 from console.cli import main
 from console.experiments.pipeline import ALL_METHODS, Pipeline, PipelineConfig, curves_of
 from console.experiments.report import check_claims, mean_ci, summary_table
+from hardware.errors import UsageError
 from sessions import open_store
 
 
@@ -171,6 +172,8 @@ def test_settings_match_ignores_fields_a_stored_run_predates_only_at_their_defau
     assert not same_settings(stored, PipelineConfig.for_task("rope", quick=True, sl_sl_epochs=3))
     assert not same_settings(cfg.to_dict() | {"trials": 3}, cfg)
     assert not same_settings(cfg.to_dict() | {"unknown": 1}, cfg)
+    # how many lookahead workers stage 1 used changes no record: a rerun may use another count
+    assert same_settings(stored | {"stage1_workers": 2}, cfg)
     # evaluating more methods or N values extends a run
     assert same_settings(PipelineConfig.for_task("rope", quick=True, methods=("sl",), sweep_ns=()).to_dict(), cfg)
 
@@ -221,6 +224,16 @@ def test_the_stage_sizes_can_be_given_and_the_command_remakes_them():
                                                       "--stage1-execute", "mixture"]))
     assert mix.stage1_execute == "mixture" and cfg.stage1_execute == "a0"
     assert mix.command() == "deformpam experiment --task rope --stage1-execute mixture"
+    one = config_from_args(build_parser().parse_args(["experiment", "--task", "rope", "--device", "cpu",
+                                                      "--stage1-workers", "1"]))
+    assert one.stage1_workers == 1 and cfg.stage1_workers is None
+    assert one.command() == "deformpam experiment --task rope --stage1-workers 1"
+    scratch = config_from_args(build_parser().parse_args(["experiment", "--task", "granular", "--device", "cpu",
+                                                          "--sl-sl-from-scratch"]))
+    assert not scratch.sl_sl_warm_start and cfg.sl_sl_warm_start
+    assert scratch.command() == "deformpam experiment --task granular --sl-sl-from-scratch"
+    with pytest.raises(UsageError, match="stage1_workers must be at least 1"):
+        PipelineConfig.for_task("rope", device="cpu", stage1_workers=0)
 
 
 def test_an_sl_only_study_collects_no_stage_2(tmp_path, capsys):

@@ -87,3 +87,19 @@ def test_a_cell_pickles_and_its_copy_looks_ahead_alike(task):
     assert lookahead_gain(copy, a0) == lookahead_gain(cell, a0)
     with pytest.raises(TypeError, match="not the registered one"):
         pickle.dumps(dataclasses.replace(get_task(task), description="a modified copy"))
+
+
+def test_a_lookahead_pool_gives_the_serial_labels():
+    """The vetting's lookaheads in two spawned worker processes: the same a0, auxiliary actions and gains."""
+    from hardware.sim.vetted import LookaheadPool
+
+    with LookaheadPool(2) as pool:
+        for task in ("granular", "rope"):
+            cell = make_cell(task, 7)
+            serial = make_expert(task).annotate(cell, k=4, rng=np.random.default_rng(3))
+            parallel = make_expert(task, pool=pool).annotate(cell, k=4, rng=np.random.default_rng(3))
+            assert np.array_equal(serial.a0.points, parallel.a0.points) and serial.gains == parallel.gains
+            assert [a.points.tolist() for a in serial.auxiliary] == [a.points.tolist() for a in parallel.auxiliary]
+            assert len(serial.auxiliary) >= 1
+    with pytest.raises(ValueError, match="workers"):
+        LookaheadPool(0)
