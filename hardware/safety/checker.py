@@ -694,17 +694,33 @@ def _trapezoid_time(s: float, total: float, acc: float) -> float:
     return 2 * th - float(np.sqrt(max(2 * (total - s) / acc, 0.0)))
 
 
-def feasible(task: TaskSpec, cell=None):
+class LabelFeasibility:
     """A predicate for labels: True when ``precheck`` finds nothing and the full safety check of ``cell``
     (the default cell file when None; built on first use) accepts the action from home. Labels must be
-    executable; the pre-check alone is deliberately permissive (it only refuses what never passes)."""
-    holder: dict = {}
+    executable; the pre-check alone is deliberately permissive (it only refuses what never passes).
 
-    def ok(action) -> bool:
-        if precheck(action, task):
+    It pickles without its PyBullet world, so the stage-1 lookahead pool's workers can run it: each
+    process builds its own checker once (``cache_key`` says which checkers are interchangeable)."""
+
+    def __init__(self, task: TaskSpec, cell=None):
+        self.task = task
+        self.cell = cell
+        self._checker: SafetyChecker | None = None
+
+    def __call__(self, action) -> bool:
+        if precheck(action, self.task):
             return False
-        if "checker" not in holder:
-            holder["checker"] = SafetyChecker(cell or load_cell(), task)
-        return bool(holder["checker"].check(action).ok)
+        if self._checker is None:
+            self._checker = SafetyChecker(self.cell or load_cell(), self.task)
+        return bool(self._checker.check(action).ok)
 
-    return ok
+    def cache_key(self) -> tuple:
+        return ("label-feasibility", self.task.name, repr(self.cell))
+
+    def __getstate__(self) -> dict:
+        return {"task": self.task, "cell": self.cell, "_checker": None}
+
+
+def feasible(task: TaskSpec, cell=None) -> LabelFeasibility:
+    """The labels' feasibility predicate for ``task`` in ``cell`` (see ``LabelFeasibility``)."""
+    return LabelFeasibility(task, cell)

@@ -35,15 +35,33 @@ def lookahead_gain(cell: SimCell, action: Action, base: float | None = None) -> 
     return primary_score(trial.step(action, with_emd=with_emd).metrics, task) - base
 
 
-def _gains_or_none(cell: SimCell, actions: list[Action], base: float) -> list[float | None]:
-    """One-step gains of ``actions`` from ``cell``; None where the task refuses one (a worker's job)."""
+def _gains_or_none(cell: SimCell, actions: list[Action], base: float,
+                   feasible: Feasible | None = None) -> list[float | None]:
+    """One-step gains of ``actions`` from ``cell``; None where ``feasible`` refuses one or the task does
+    (off the table). A worker's job, and the serial path's."""
     out: list[float | None] = []
     for a in actions:
+        if feasible is not None and not feasible(a):
+            out.append(None)
+            continue
         try:
             out.append(lookahead_gain(cell, a, base))
         except ValueError:
             out.append(None)
     return out
+
+
+_WORKER_FEASIBLE: dict[tuple, Feasible] = {}
+
+
+def _worker_gains(cell: SimCell, actions: list[Action], base: float,
+                  feasible: Feasible | None) -> list[float | None]:
+    """``_gains_or_none`` in a pool worker, which keeps one feasibility checker (a PyBullet world) per
+    ``cache_key`` for its life instead of building one for every state it is sent."""
+    key = getattr(feasible, "cache_key", None)
+    if feasible is not None and key is not None:
+        feasible = _WORKER_FEASIBLE.setdefault(key(), feasible)
+    return _gains_or_none(cell, actions, base, feasible)
 
 
 class LookaheadPool:
@@ -63,10 +81,12 @@ class LookaheadPool:
         self.workers = int(workers)
         self._pool = mp.get_context("spawn").Pool(self.workers)
 
-    def gains(self, cell: SimCell, actions: list[Action], base: float) -> list[float | None]:
-        """``_gains_or_none`` of every action, the actions dealt round-robin to the workers, in order."""
+    def gains(self, cell: SimCell, actions: list[Action], base: float,
+              feasible: Feasible | None = None) -> list[float | None]:
+        """``_gains_or_none`` of every action, the actions dealt round-robin to the workers, in order.
+        ``feasible`` must pickle (``hardware.safety.checker.LabelFeasibility`` does)."""
         chunks = [actions[i::self.workers] for i in range(self.workers)]
-        parts = self._pool.starmap(_gains_or_none, [(cell, c, base) for c in chunks if c])
+        parts = self._pool.starmap(_worker_gains, [(cell, c, base, feasible) for c in chunks if c])
         out: list[float | None] = [None] * len(actions)
         for i, part in enumerate(parts):
             out[i::self.workers] = part
@@ -153,11 +173,11 @@ class VettedExpert:
                 pool = [a for a in pool if a is not a0]
         g0 = lookahead_gain(cell, a0, base)
         unordered = not task.primitive.ordered
-        options = [a for a in pool if self.feasible is None or self.feasible(a)]
-        gains = (self.pool.gains(cell, options, base) if self.pool is not None
-                 else _gains_or_none(cell, options, base))
-        # A refused option (off the table: None) is never a label.
-        scored = [(g, a) for g, a in zip(gains, options, strict=True) if g is not None]
+        # The feasibility check (a PyBullet safety check for flings) and the lookahead of every option,
+        # here or in the pool's workers; a refused option (infeasible or off the table: None) is no label.
+        gains = (self.pool.gains(cell, pool, base, self.feasible) if self.pool is not None
+                 else _gains_or_none(cell, pool, base, self.feasible))
+        scored = [(g, a) for g, a in zip(gains, pool, strict=True) if g is not None]
         need = self.threshold(g0)
         chosen: list[tuple[float, Action]] = []
         kept = [a0.points]

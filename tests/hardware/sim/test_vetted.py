@@ -90,11 +90,12 @@ def test_a_cell_pickles_and_its_copy_looks_ahead_alike(task):
 
 
 def test_a_lookahead_pool_gives_the_serial_labels():
-    """The vetting's lookaheads in two spawned worker processes: the same a0, auxiliary actions and gains."""
+    """The vetting's lookaheads in two spawned worker processes: the same a0, auxiliary actions and gains
+    (the T-shirt's workers also run the labels' PyBullet feasibility check, each in its own world)."""
     from hardware.sim.vetted import LookaheadPool
 
     with LookaheadPool(2) as pool:
-        for task in ("granular", "rope"):
+        for task in ("granular", "rope", "tshirt"):
             cell = make_cell(task, 7)
             serial = make_expert(task).annotate(cell, k=4, rng=np.random.default_rng(3))
             parallel = make_expert(task, pool=pool).annotate(cell, k=4, rng=np.random.default_rng(3))
