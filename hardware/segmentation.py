@@ -111,7 +111,7 @@ def colour_table(prior: ObjectPrior) -> np.ndarray:
 # Priors of the simulated objects (and of the paper's: brown nuts, a red rope, a blue shirt).
 PRIORS: dict[str, ObjectPrior] = {
     "granular": ObjectPrior("nuts", hue=(12.0, 45.0), saturation=(0.42, 0.80), value=(0.10, 0.88),
-                            min_color_fraction=0.6, min_points=30, max_height=0.10, multi_part=True),
+                            min_color_fraction=0.6, min_points=30, max_height=0.15, multi_part=True),
     "rope": ObjectPrior("rope", hue=(340.0, 15.0), saturation=(0.60, 1.0), value=(0.15, 1.0),
                         min_points=80, min_extent=0.15, max_height=0.08),
     "tshirt": ObjectPrior("T-shirt", hue=(205.0, 240.0), saturation=(0.55, 1.0), value=(0.12, 1.0),

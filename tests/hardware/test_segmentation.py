@@ -127,6 +127,29 @@ def test_something_that_is_not_the_object_is_not_returned(segmenters):
         segmenters["rope"].segment(frame)
 
 
+class Heaped:
+    """A pile's surface stretched upwards until its top stands ``top`` m above the table."""
+
+    def __init__(self, obj, top):
+        self.obj, self.top = obj, top
+
+    def surface_samples(self):
+        pts, cols = self.obj.surface_samples()
+        pts = pts.copy()
+        pts[:, 2] *= self.top / float(pts[:, 2].max())
+        return pts.astype(np.float32), cols
+
+
+def test_a_pile_swept_into_a_tall_heap_is_still_the_pile(segmenters):
+    """A sweep can heap the nuts above 12 cm (an SL + SL evaluation trial did, docs/BENCHMARKS.md): the
+    pile's prior must still take it for the pile, or the trial ends without its final observation."""
+    pile = make_cell("granular", 6).obj
+    frame, truth = capture(Heaped(pile, 0.15))
+    seg = segmenters["granular"].segment(frame)
+    assert (seg.mask & truth).sum() / (seg.mask | truth).sum() >= 0.9
+    assert float(np.asarray(seg.cloud.points)[:, 2].max()) > 0.13
+
+
 def test_errors_are_value_errors_and_priors_exist_for_every_task():
     assert issubclass(SegmentationError, ValueError)
     assert set(PRIORS) == set(TASKS)
