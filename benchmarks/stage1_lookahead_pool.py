@@ -11,6 +11,7 @@ same bit for bit, which they must be: the pool changes how fast stage 1 goes, ne
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import tempfile
@@ -29,12 +30,8 @@ def collect(task: str, states: int, workers: int) -> tuple[float, list]:
         store = open_store(Path(tmp) / "s", create=True)
         try:
             t0 = time.perf_counter()
-            pool = LookaheadPool(workers) if workers > 1 else None
-            try:
+            with LookaheadPool(workers) if workers > 1 else contextlib.nullcontext() as pool:
                 rep = run_headless(task, "guided", store, states=states, seed=0, choose=expert_choice(9, pool=pool))
-            finally:
-                if pool is not None:
-                    pool.close()
             seconds = time.perf_counter() - t0
             labels = [[a.points.tolist() for a in (s.record.stage1.a0, *s.record.stage1.auxiliary)]
                       for s in store.steps(rep.session)]

@@ -9,6 +9,7 @@ the same settings continues where an interrupted one stopped.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
@@ -301,14 +302,10 @@ class Pipeline:
         from hardware.sim.vetted import LookaheadPool
 
         workers = c.stage1_workers if c.stage1_workers is not None else (2 if usable_cores() > 1 else 1)
-        pool = LookaheadPool(workers) if workers > 1 else None
-        try:
+        with LookaheadPool(workers) if workers > 1 else contextlib.nullcontext() as pool:
             rep = run_headless(c.task, "guided", self.store, states=c.stage1_states, seed=c.seed,
                                choose=expert_choice(c.k_aux, execute=c.stage1_execute, pool=pool),
                                on_step=self._on_step("stage 1: expert collection", c.stage1_states))
-        finally:
-            if pool is not None:
-                pool.close()
         return {"session": rep.session, "states": c.stage1_states, "trials": len(rep.trials),
                 "lookahead_workers": workers}
 

@@ -93,14 +93,23 @@ class LookaheadPool:
         return out
 
     def close(self) -> None:
+        """Let the workers finish and exit (the normal end)."""
         self._pool.close()
+        self._pool.join()
+
+    def terminate(self) -> None:
+        """Stop the workers now: after an error or ctrl-c, when a worker may be mid-lookahead or gone."""
+        self._pool.terminate()
         self._pool.join()
 
     def __enter__(self) -> LookaheadPool:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.terminate()
 
 
 def action_distance(a: np.ndarray, b: np.ndarray, unordered: bool) -> float:

@@ -104,3 +104,15 @@ def test_a_lookahead_pool_gives_the_serial_labels():
             assert len(serial.auxiliary) >= 1
     with pytest.raises(ValueError, match="workers"):
         LookaheadPool(0)
+
+
+def test_an_error_inside_a_lookahead_pool_stops_its_workers():
+    """After an error (or ctrl-c) the workers are terminated, not waited for, and report how they ended."""
+    from hardware.sim.vetted import LookaheadPool
+
+    with pytest.raises(RuntimeError, match="operator stopped"), LookaheadPool(2) as pool:  # noqa: PT012
+        procs = list(pool._pool._pool)
+        assert all(p.is_alive() for p in procs)
+        raise RuntimeError("operator stopped stage 1")
+    assert len(procs) == 2 and not any(p.is_alive() for p in procs)
+    assert all(p.exitcode is not None and p.exitcode != 0 for p in procs)  # terminated, not a clean exit
