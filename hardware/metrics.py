@@ -12,7 +12,6 @@ from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
-import ot
 from scipy import ndimage
 
 from hardware.errors import ConfigError
@@ -88,6 +87,8 @@ def emd(a: np.ndarray, b: np.ndarray, max_points: int = 1000, seed: int = 0) -> 
         a = a[np.random.default_rng(seed).choice(len(a), max_points, replace=False)]
     if len(b) > max_points:
         b = b[np.random.default_rng(seed).choice(len(b), max_points, replace=False)]
+    import ot  # deferred: POT imports torch, scipy.stats and networkx (~3 s), which IoU and coverage never need
+
     cost = ot.dist(a, b, metric="euclidean")
     wa = np.full(len(a), 1.0 / len(a))
     wb = np.full(len(b), 1.0 / len(b))
