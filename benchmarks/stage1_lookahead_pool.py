@@ -4,9 +4,9 @@
 
 The vetted expert (K = 9) annotates and executes ``states`` states of seed 0 twice into throw-away
 stores, after a one-state warm-up: once with a two-worker ``LookaheadPool`` (its start-up included),
-once serial. Prints both wall
-times, their ratio, the load average, and whether the recorded labels (a0 and every auxiliary) are the
-same bit for bit, which they must be: the pool changes how fast stage 1 goes, never what it records.
+once serial. Prints both wall times, their ratio, the load average, and whether the recorded labels
+(a0 and every auxiliary) are the same bit for bit, which they must be: the pool changes how fast
+stage 1 goes, never what it records.
 """
 
 from __future__ import annotations

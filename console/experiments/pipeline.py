@@ -94,7 +94,8 @@ class PipelineConfig:
         s1, s2 = PAPER_SIZES[spec.name]
         if quick:
             base = dict(stage1_states=12, stage2_states=6, k_aux=3, n_candidates=4, trials=2, max_steps=2,
-                        stage1_workers=1, sweep_ns=(1, 4), sweep_trials=1, model="tiny", sl_epochs=4, dpo_epochs=2, reward_epochs=2)
+                        stage1_workers=1, sweep_ns=(1, 4), sweep_trials=1, model="tiny", sl_epochs=4,
+                        dpo_epochs=2, reward_epochs=2)
         else:
             from policy.model import resolve_device
 

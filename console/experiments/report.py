@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -149,7 +150,8 @@ def save_heatmaps(path: Path, result: PipelineResult, bins: int = 60) -> Path:
         ax.set_yticks([])
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
-    fig.suptitle(f"{task.name}: final states (grey: share of trials covering a cell) vs target (red)", fontsize=9)
+    title = f"{task.name}: final states (grey: share of trials covering a cell) vs target (red)"
+    fig.suptitle("\n".join(textwrap.wrap(title, width=40 * cols)), fontsize=9)  # one panel is narrow: wrap
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -13,6 +13,7 @@ from console.runtime.wiring import SimSetup
 from hardware.errors import UsageError
 from hardware.sim.annotator import LookaheadAnnotator
 from hardware.sim.registry import make_expert
+from hardware.sim.vetted import LookaheadPool
 from sessions import Decision, SessionMode, Stage1Annotation
 
 ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
@@ -22,7 +23,7 @@ ChooseFn = Callable[[SimSetup, Observed, Proposal, np.random.Generator], Choice]
 EXECUTE = ("a0", "mixture")
 
 
-def expert_choice(k_aux: int = 9, execute: str = "a0", pool=None) -> ChooseFn:
+def expert_choice(k_aux: int = 9, execute: str = "a0", pool: LookaheadPool | None = None) -> ChooseFn:
     """Guided mode's stand-in operator: a0 + K auxiliary are recorded; the expert's a0 is executed, or with
     ``execute="mixture"`` a uniformly random one of those labels (a0 included). ``pool``: a
     ``hardware.sim.vetted.LookaheadPool`` for the vetting's lookaheads (the labels are the same)."""

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from hardware.sim.base import Expert, SimCell
 from hardware.tasks import get_task
+
+if TYPE_CHECKING:
+    from hardware.sim.vetted import LookaheadPool
 
 
 def make_cell(task_name: str, seed: int, **object_kwargs) -> SimCell:
@@ -18,7 +23,7 @@ def make_cell(task_name: str, seed: int, **object_kwargs) -> SimCell:
     return SimCell(task, cls.random(task, seed, **object_kwargs), seed)
 
 
-def make_expert(task_name: str, vetted: bool = True, pool=None) -> Expert:
+def make_expert(task_name: str, vetted: bool = True, pool: LookaheadPool | None = None) -> Expert:
     """The task's scripted expert. ``vetted`` (default): its auxiliary actions are the good alternatives
     that one-step lookahead confirms (``hardware.sim.vetted``); False: the expert's raw ranked list.
     ``pool``: a ``hardware.sim.vetted.LookaheadPool`` that runs the vetting's lookaheads side by side."""

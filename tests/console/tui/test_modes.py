@@ -128,7 +128,8 @@ async def test_mode_switches_start_a_new_session_and_are_recorded(setup, store):
         assert app.mode == "ranking" and setup.loop.session_id == second and not app.auto_running
         await pilot.press("m", "y")
         third = setup.loop.session_id
-        assert app.mode == "autonomous" and third != second and app.ras_started  # RAS began (its first step may be over already)
+        # RAS began (its first step may be over already, so not "is running")
+        assert app.mode == "autonomous" and third != second and app.ras_started
         await wait_until(pilot, lambda: len(steps(store, app)) >= 1)
         await pilot.press("space")  # the E-STOP stops RAS whatever it is doing
         await wait_until(pilot, lambda: app.busy is None and not app.auto_running)
