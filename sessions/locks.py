@@ -27,6 +27,8 @@ LOCK_DIR = "locks"
 WRITING = "writing"
 RELEASED = "released"
 CLAIM_TIMEOUT_S = 30.0  # a recovering open holds a free lock for one transaction: wait at most that long
+OPENING_LOCK = ".opening.lock"  # not a session id (those never start with a dot)
+OPENING_TIMEOUT_S = 120.0  # an open creates or upgrades the schema: seconds, even on a busy machine
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,28 @@ def claim(root: Path, session_id: str, timeout_s: float | None = None) -> Sessio
                 "Wait for that run to end, or record into a new session."
             )
         time.sleep(0.01)
+
+
+@contextlib.contextmanager
+def opening(root: Path, timeout_s: float = OPENING_TIMEOUT_S):
+    """Hold the root's opening lock while a writer connects, switches to WAL and creates or upgrades
+    the schema. SQLite answers "database is locked" at once (no busy wait) to some of these steps when
+    several connections do them on a fresh file together; one opener at a time never meets that."""
+    path = root / LOCK_DIR / OPENING_LOCK
+    path.parent.mkdir(exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        end = time.monotonic() + timeout_s
+        while not _try_flock(fd, fcntl.LOCK_EX):
+            if time.monotonic() >= end:
+                raise SessionBusyError(
+                    f"another process has been opening the session store at {root} for {timeout_s:.0f} s "
+                    f"(it holds {path}): is it stuck? Stop it, or retry once it has finished."
+                )
+            time.sleep(0.01)
+        yield
+    finally:
+        os.close(fd)
 
 
 def _live_writer(info: WriterInfo | None) -> bool:

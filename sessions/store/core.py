@@ -117,6 +117,12 @@ class StoreCore:
                                    check_same_thread=False, timeout=30)
 
     def _open(self) -> sqlite3.Connection:
+        if self.read_only:
+            return self._open_unlocked()
+        with locks.opening(self.root):
+            return self._open_unlocked()
+
+    def _open_unlocked(self) -> sqlite3.Connection:
         try:
             conn = self._connect()
         except sqlite3.Error as exc:

@@ -329,6 +329,30 @@ def test_stores_opened_at_once_on_a_fresh_root_all_work(tmp_path):
         s.close()
 
 
+def test_a_writer_opens_only_while_no_other_opener_holds_the_root(tmp_path):
+    """The fix for CI's "database is locked" on a fresh root: writers connect, switch to WAL and create
+    the schema one at a time, under the root's opening lock."""
+    import threading
+
+    from sessions import locks
+    from sessions.errors import SessionBusyError
+
+    root = tmp_path / "fresh"
+    root.mkdir()
+    opened = []
+    with locks.opening(root):
+        with pytest.raises(SessionBusyError, match="opening the session store"):
+            with locks.opening(root, timeout_s=0.05):
+                pass
+        t = threading.Thread(target=lambda: opened.append(SQLiteSessionStore(root)))
+        t.start()
+        t.join(timeout=0.5)
+        assert opened == [] and not (root / "sessions.db").exists()  # waits: nothing touched yet
+    t.join(timeout=120)
+    assert len(opened) == 1 and opened[0].schema_version >= 3
+    opened[0].close()
+
+
 # --- places that cannot hold or write a store: messages naming the path, never tracebacks ---------------
 
 def _store_with_data(root):
