@@ -48,5 +48,10 @@ def save_policy(policy: DiffusionPolicy, directory, training: dict | None = None
 
 def load_policy(directory, task: TaskSpec | str | None = None, *, model: ModelConfig | None = None,
                 device: str | torch.device | None = "auto") -> DiffusionPolicy:
-    """Load a policy checkpoint folder. ``task``/``model``, when given, must match the checkpoint."""
+    """Load a stage-1 checkpoint folder: the paper's diffusion policy, or a heatmap head
+    (``policy.heatmap``; it proposes through the same calls). ``task``/``model``, when given, must match."""
+    from policy.heatmap import HeatmapPolicy, is_heatmap_checkpoint
+
+    if is_heatmap_checkpoint(directory):
+        return HeatmapPolicy.load(directory, task=task, device=device)  # type: ignore[return-value]
     return DiffusionPolicy.load(directory, task=task, model=model, device=device)

@@ -145,6 +145,8 @@ def propose_encoded(policy: DiffusionPolicy, state: EncodedState, n: int, seed: 
     same candidates; tested), so the scorer can reuse the proposer's encoding of the cloud."""
     if n < 1:
         raise ConfigError(f"n must be at least 1, got {n}")
+    if getattr(policy, "head", None) == "heatmap":  # another stage-1 head, its own sampler (policy.heatmap)
+        return policy.propose_state(state, n, seed)  # type: ignore[attr-defined]
     steps = policy.diffusion_config.inference_steps if steps is None else int(steps)
     eta = policy.diffusion_config.eta if eta is None else float(eta)
     gen = torch.Generator().manual_seed(int(seed))
@@ -167,7 +169,8 @@ def _load(role: str, value, device):
         from policy.explicit import ExplicitRewardModel
 
         return value if isinstance(value, ExplicitRewardModel) else ExplicitRewardModel.load(value, device=device)
-    return value if isinstance(value, DiffusionPolicy) else load_policy(value, device=device)
+    return value if isinstance(value, DiffusionPolicy) or hasattr(value, "propose_state") else load_policy(
+        value, device=device)
 
 
 def build_method(name: str, checkpoints: Mapping[str, Any], *, device="auto", draws: int = DEFAULT_DRAWS,
@@ -185,6 +188,10 @@ def build_method(name: str, checkpoints: Mapping[str, Any], *, device="auto", dr
     if missing:
         raise ConfigError(f"method {name!r} needs checkpoints for roles {list(spec.requires)}; missing: {missing}")
     models = {r: _load(r, checkpoints[r], device) for r in spec.requires}
+    heatmaps = [r for r, m in models.items() if getattr(m, "head", None) == "heatmap"]
+    if heatmaps and spec.scorer == "implicit":
+        raise ConfigError(f"method {name!r} scores with the implicit reward, which compares two diffusion models; "
+                          f"the {'/'.join(heatmaps)} checkpoint is a heatmap head (run it with method 'sl' or 'random')")
     scorer: Scorer | None = None
     if spec.scorer == "implicit":
         scorer = ImplicitScorer(models["dpo"], models["sl"], draws=draws, check_reference=check_reference)

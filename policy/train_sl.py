@@ -244,8 +244,9 @@ def load_train_state(out: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
 
 # -- plotting ----------------------------------------------------------------------------------------
 
-def plot_losses(history: list[dict], path: Path, title: str) -> None:
-    """Train and validation loss per epoch, log scale, as a PNG."""
+def plot_losses(history: list[dict], path: Path, title: str, *, ylabel: str | None = None, log: bool = True) -> None:
+    """Train and validation loss per epoch (log scale unless ``log=False``: a likelihood loss can go
+    below zero), as a PNG."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -257,9 +258,10 @@ def plot_losses(history: list[dict], path: Path, title: str) -> None:
     val = [(h["epoch"], h["val_loss"]) for h in history if h.get("val_loss") is not None]
     if val:
         ax.plot([v[0] for v in val], [v[1] for v in val], label="validation (held-out trials)")
-    ax.set_yscale("log")
+    if log:
+        ax.set_yscale("log")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("loss (ε-MSE, or x0-MSE for an x0 model)")
+    ax.set_ylabel(ylabel or "loss (ε-MSE, or x0-MSE for an x0 model)")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left")

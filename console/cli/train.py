@@ -44,6 +44,15 @@ model it sits on) and OUT/reward.png (loss and pair accuracy per epoch). Not res
 trains from the start and replaces OUT. Defaults are RewardConfig's (docs/decisions/0053-explicit-reward-head.md)."""
 
 
+HEATMAP_DESCRIPTION = """\
+Stage 1 with another head (not the paper's; issue 12): on the same encoder, a per-point heatmap picks
+the action's first point on the cloud and a mixture of Gaussians places the second relative to it. The
+same data as 'train sl' (states with a stage-1 a0 and their auxiliary actions), split by trial. Writes
+OUT/heatmap.json + OUT/heatmap.safetensors and OUT/heatmap.png. Run it with 'deformpam run --policy OUT'
+(method sl: the most likely of its N candidates first); the implicit reward needs diffusion models, so
+DPO and RAS stay with 'train sl'. Not resumable: a rerun trains from the start and replaces OUT."""
+
+
 def _add_selection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, choices=sorted(TASKS), help="the task whose states to train on")
     p.add_argument("--data", type=Path, default=None, metavar="DIR",
@@ -100,6 +109,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="weight the x0-MSE by clamp(SNR, 1, W), so low noise, where a sample's precision is "
                         "made, gets up to W times the weight (1 = plain x0-MSE; default: TrainConfig's)")
     s.set_defaults(func=train_sl)
+
+    h = tsub.add_parser("heatmap", help="stage 1, another head: per-point pick heatmap + relative place "
+                        "(not the paper's)", description=HEATMAP_DESCRIPTION,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_selection(h)
+    h.add_argument("--out", type=Path, required=True, help="checkpoint folder to write (replaced if it exists)")
+    _add_schedule(h, "passes over the data (default: HeatmapTrainConfig's 150)")
+    h.add_argument("--model", choices=list(PRESETS), default="small",
+                   help="encoder preset (default small, the CPU preset of 'deformpam experiment')")
+    h.add_argument("--temperature", type=float, default=None, metavar="TAU",
+                   help="proposals draw from the heatmap's softmax at this temperature (default: HeatmapConfig's)")
+    h.set_defaults(func=train_heatmap)
 
     d = tsub.add_parser("dpo", help="stage 2: Diffusion-DPO finetuning of the SL policy on ranked states",
                         description=DPO_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -183,6 +204,35 @@ def train_sl(args: argparse.Namespace) -> int:
         print(json.dumps(summary, default=str))
     else:
         console.print(f"checkpoint: {args.out}/policy.json   loss curve: {args.out}/loss.png")
+    return 0
+
+
+def train_heatmap(args: argparse.Namespace) -> int:
+    from hardware.tasks import get_task
+    from policy.config import ModelConfig
+    from policy.heatmap import HeatmapConfig, HeatmapTrainConfig
+    from policy.heatmap import train_heatmap as fit
+    from sessions import build_sl_dataset
+
+    console = Console(stderr=args.json)
+    store, sel = _selection(args)
+    data = build_sl_dataset(store, sel)
+    if not data.states:
+        raise UsageError(f"no annotated '{args.task}' states in {store.root} for this selection")
+    for problem in data.skipped:
+        console.print(f"[yellow]skipped[/] {problem}")
+    console.print(f"training the heatmap head on {len(data.states)} states ({len(data.train)} train / "
+                  f"{len(data.validation)} validation) from {len(data.trials)} trials")
+    task = get_task(args.task)
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size")
+    head = HeatmapConfig(**_given(args, temperature="temperature"))
+    cfg = HeatmapTrainConfig(seed=args.seed, device=args.device, model=ModelConfig.preset(args.model, task),
+                             head=head, **kw)
+    summary = fit(data, task, args.out, cfg)
+    if args.json:
+        print(json.dumps(summary, default=str))
+    else:
+        console.print(f"checkpoint: {args.out}/heatmap.json   loss curve: {args.out}/heatmap.png")
     return 0
 
 

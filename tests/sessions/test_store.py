@@ -341,9 +341,8 @@ def test_a_writer_opens_only_while_no_other_opener_holds_the_root(tmp_path):
     root.mkdir()
     opened = []
     with locks.opening(root):
-        with pytest.raises(SessionBusyError, match="opening the session store"):
-            with locks.opening(root, timeout_s=0.05):
-                pass
+        with pytest.raises(SessionBusyError, match="opening the session store"), locks.opening(root, timeout_s=0.05):
+            pass
         t = threading.Thread(target=lambda: opened.append(SQLiteSessionStore(root)))
         t.start()
         t.join(timeout=0.5)

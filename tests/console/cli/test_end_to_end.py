@@ -31,6 +31,27 @@ def test_collect_train_and_run(tmp_path, capsys):
     assert len(step.candidates) == 8 and step.safety
 
 
+def test_collect_train_a_heatmap_head_and_run_it(tmp_path, capsys):
+    """The other stage-1 head goes the same way: `train heatmap`, then `run --policy` proposes with it."""
+    root, ck = str(tmp_path / "s"), tmp_path / "hm"
+    assert main(["run", "--task", "rope", "--mode", "guided", "--headless", "--states", "3",
+                 "--sessions", root, "--json"]) == 0
+    capsys.readouterr()
+    assert main(["train", "heatmap", "--task", "rope", "--data", root, "--out", str(ck), "--epochs", "2",
+                 "--model", "tiny", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    meta = json.loads((ck / "heatmap.json").read_text())
+    assert summary["head"] == meta["head"] == "heatmap" and summary["steps"] == 2
+    assert meta["model"]["n_points"] == 256 and not (ck / "policy.json").exists()
+    assert main(["run", "--task", "rope", "--mode", "autonomous", "--policy", str(ck), "--headless", "--steps", "1",
+                 "--sessions", root, "--json"]) == 0
+    run = json.loads(capsys.readouterr().out)
+    store = open_store(root)
+    assert store.get_session(run["session"]).policy["sl"] == meta["model_id"]
+    step = next(iter(store.steps(run["session"]))).record
+    assert len(step.candidates) == 8 and step.safety
+
+
 def test_recorded_frames_become_the_exports_video(tmp_path, capsys):
     """`run --record-frames` keeps each step's RGB-D frame; the LeRobot export then writes them as video."""
     import pytest

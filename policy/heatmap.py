@@ -1,0 +1,403 @@
+"""A second stage-1 head beside the paper's diffusion head: a per-point heatmap for the first point of an
+action and a mixture density for the second, relative to the first (issue 12's "different head").
+
+Why: the diffusion head regresses both points from pooled features and, after every network change
+measured (docs/decisions/0041-0047), still lands a median 2-4 cm from its labels and generalises poorly
+to new states. A heatmap scores every cloud point with the same per-point function, so what it learns
+at one place of the object transfers to every other place (the translation equivariance of the grid
+U-Net reaches the output), and its first point always lies exactly on the observed cloud.
+
+- first point (pick, sweep start, left grasp): a softmax over the input cloud's points, trained with
+  cross-entropy against a soft target (a Gaussian of ``pick_sigma_m`` around each label's point,
+  every label of a state averaged: the K + 1 labels are modes, not noise);
+- second point (place, sweep end, right grasp): a mixture of ``mixtures`` axis-aligned Gaussians over its
+  offset from the first point, conditioned on the first point's own feature, the cloud's global feature
+  and (where the target is fixed on the table) the cloud's centre; trained by its likelihood with the
+  label's own first point (teacher forcing).
+
+Proposals: N first points drawn from the heatmap, each with the mean of one mixture component drawn from
+its weights, ordered by their joint log-likelihood (so ``sl``'s rule, "first", executes the most likely of
+the N). Checkpoint: ``heatmap.json`` + ``heatmap.safetensors``; ``policy.checkpoint.load_policy`` loads
+either kind of stage-1 model from a folder.
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+import time
+from dataclasses import dataclass, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hardware.cloud import PointCloud
+from hardware.errors import ConfigError, UsageError
+from hardware.tasks import TaskSpec, get_task
+from policy import checkpoint_io as ckpt
+from policy.checkpoint_io import CheckpointError
+from policy.config import ModelConfig, from_dict, read_config, to_dict
+from policy.data import AugmentConfig, check_state, collate, prepare_states, split_by_trial
+from policy.model import Candidates, EncodedState, resolve_device
+from policy.network import Context, PointCloudEncoder, fourier
+from policy.normalize import Normalizer
+
+FORMAT = "deformpam-heatmap"
+FORMAT_VERSION = 1
+META_FILE = "heatmap.json"
+WEIGHTS_FILE = "heatmap.safetensors"
+REQUIRED = ("task", "model", "heatmap", "normalization", "weights")
+HEAD = "heatmap"
+
+
+@dataclass(frozen=True)
+class HeatmapConfig:
+    """The heads on the shared point-cloud encoder (saved with the weights).
+
+    hidden: width of the per-point and mixture MLPs. mixtures: Gaussians of the second point's offset.
+    pick_sigma_m: width (m) of the soft target around a label's first point. min_sigma_m: the mixture's
+    smallest standard deviation (m), so one label cannot collapse a component to a point.
+    temperature: proposals draw first points and mixture components from the softmax of their logits
+    divided by this (1 = the learned distribution; lower concentrates the N draws on the modes).
+    """
+
+    hidden: int = 128
+    mixtures: int = 8
+    pick_sigma_m: float = 0.01
+    min_sigma_m: float = 0.003
+    temperature: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.mixtures < 1 or self.hidden < 1:
+            raise ConfigError(f"mixtures and hidden must be >= 1, got {self.mixtures}, {self.hidden}")
+        if not (self.pick_sigma_m > 0 and self.min_sigma_m > 0):
+            raise ConfigError(f"pick_sigma_m and min_sigma_m must be > 0, got {self.pick_sigma_m}, {self.min_sigma_m}")
+        if not self.temperature > 0:
+            raise ConfigError(f"temperature must be > 0, got {self.temperature}")
+
+
+class HeatmapNet(nn.Module):
+    """Encoder -> per-point logits (B, P) and, for given first points, the second point's mixture."""
+
+    def __init__(self, cfg: ModelConfig, head: HeatmapConfig, xy_scale: float):
+        super().__init__()
+        if not cfg.local_k:
+            raise ConfigError("the heatmap head needs per-point features: a model with local_k > 0")
+        self.cfg, self.head_cfg = cfg, head
+        d, h = cfg.d_model, head.hidden
+        self.encoder = PointCloudEncoder(cfg)
+        self.centre_proj = nn.Linear(2, d) if cfg.condition_on_centre else None
+        fdim = 3 + 6 * cfg.fourier_bands
+        self.point_in = nn.Linear(cfg.local_dim + fdim, d)
+        self.attend = nn.MultiheadAttention(d, cfg.n_heads, batch_first=True)
+        self.point_mlp = nn.Sequential(nn.LayerNorm(2 * d), nn.Linear(2 * d, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
+        self.logit = nn.Linear(h, 1)
+        k = head.mixtures
+        self.place = nn.Sequential(nn.Linear(h + d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, k * 7))
+        self.log_min_sigma = math.log(head.min_sigma_m / xy_scale)
+
+    def context(self, ctx: Context, centre: torch.Tensor | None) -> torch.Tensor:
+        g = ctx.pooled
+        if self.centre_proj is not None:
+            if centre is None:
+                raise ValueError("this model conditions on the cloud centre: pass centre (B, 2)")
+            g = g + self.centre_proj(centre)
+        return g
+
+    def point_hidden(self, ctx: Context, glob: torch.Tensor) -> torch.Tensor:
+        """(B, P, hidden): every point's local feature and position, after attending to the cloud tokens."""
+        q = self.point_in(torch.cat([ctx.point_feats, fourier(ctx.points, self.cfg.fourier_bands)], dim=-1))
+        att = self.attend(q, ctx.tokens, ctx.tokens, need_weights=False)[0]
+        both = torch.cat([q + att, glob[:, None, :].expand_as(q)], dim=-1)
+        return self.point_mlp(both)
+
+    def mixture(self, hidden_at: torch.Tensor, glob: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(log weights (B, A, K), means (B, A, K, 3), log sigmas (B, A, K, 3)) of the second point's offset."""
+        b, a, _ = hidden_at.shape
+        out = self.place(torch.cat([hidden_at, glob[:, None, :].expand(b, a, -1)], dim=-1))
+        out = out.reshape(b, a, self.head_cfg.mixtures, 7)
+        logw = torch.log_softmax(out[..., 0], dim=-1)
+        mean = out[..., 1:4]
+        log_sigma = self.log_min_sigma + F.softplus(out[..., 4:7])
+        return logw, mean, log_sigma
+
+    def forward(self, xyz: torch.Tensor, centre: torch.Tensor | None = None):
+        ctx = self.encoder(xyz)
+        glob = self.context(ctx, centre)
+        hid = self.point_hidden(ctx, glob)
+        return ctx, glob, hid, self.logit(hid)[..., 0]
+
+
+def mixture_log_prob(logw, mean, log_sigma, x: torch.Tensor) -> torch.Tensor:
+    """log p(x) under the diagonal mixture; x (B, A, 3) -> (B, A)."""
+    z = (x[:, :, None, :] - mean) / log_sigma.exp()
+    comp = -0.5 * z.square().sum(-1) - log_sigma.sum(-1) - 1.5 * math.log(2 * math.pi)
+    return torch.logsumexp(logw + comp, dim=-1)
+
+
+def _gather(hid: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """hid (B, P, H), idx (B, A) -> (B, A, H)."""
+    return torch.gather(hid, 1, idx[..., None].expand(-1, -1, hid.shape[-1]))
+
+
+def heatmap_loss(net: HeatmapNet, xyz: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor,
+                 centre: torch.Tensor | None, sigma: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """Cross-entropy of the first points' soft targets + the second points' negative log-likelihood
+    (normalised units), both averaged over the labelled actions."""
+    _, glob, hid, logits = net(xyz, centre)
+    first, second = actions[:, :, 0], actions[:, :, 1]
+    d2 = torch.cdist(first, xyz).square()  # (B, A, P)
+    target = torch.softmax(-d2 / (2.0 * sigma * sigma), dim=-1)
+    ce = -(target * torch.log_softmax(logits, dim=-1)[:, None, :]).sum(-1)
+    # the second point's mixture, conditioned on the cloud point nearest the label's first point
+    near = d2.argmin(-1)
+    logw, mean, log_sigma = net.mixture(_gather(hid, near), glob)
+    nll = -mixture_log_prob(logw, mean, log_sigma, second - first)
+    n = mask.sum().clamp(min=1.0)
+    pick, place = (ce * mask).sum() / n, (nll * mask).sum() / n
+    return pick + place, {"pick_ce": float(pick.detach()), "place_nll": float(place.detach())}
+
+
+class HeatmapPolicy:
+    """A trained heatmap head for one task: the same ``encode`` / ``propose`` as ``DiffusionPolicy``."""
+
+    head = HEAD
+
+    def __init__(self, task: TaskSpec | str, model: ModelConfig, head: HeatmapConfig | None = None, *,
+                 net: HeatmapNet | None = None, device="auto", seed: int = 0):
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.model_config, self.heatmap_config = model, head or HeatmapConfig()
+        self.normalizer = Normalizer.for_task(self.task, model.n_points, model.canonical_yaw)
+        self.device = resolve_device(device)
+        if net is None:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                net = HeatmapNet(model, self.heatmap_config, self.normalizer.xy_scale)
+        self.net = net.to(self.device).eval()
+        self._model_id: str | None = None
+        self.checkpoint_meta: dict | None = None
+        self.temperature = self.heatmap_config.temperature  # may be changed for one use (bench, sweeps)
+
+    @property
+    def model_id(self) -> str:
+        if self._model_id is None:
+            self._model_id = ckpt.digest(ckpt.weights_bytes(self.net))[:16]
+        return self._model_id
+
+    def refresh_id(self) -> None:
+        self._model_id = None
+
+    @torch.no_grad()
+    def encode(self, points: np.ndarray | PointCloud, seed: int = 0) -> EncodedState:
+        pts = points.require_points("policy input cloud").points if isinstance(points, PointCloud) else points
+        xyz_np, frame = self.normalizer.prepare(np.asarray(pts, dtype=np.float32), np.random.default_rng(seed))
+        xyz = torch.from_numpy(xyz_np)[None].to(self.device)
+        centre = None
+        if self.model_config.condition_on_centre:
+            centre = torch.from_numpy(frame.centre_feature())[None].to(self.device)
+        self.net.eval()
+        return EncodedState(ctx=self.net.encoder(xyz), frame=frame, centre=centre, xyz=xyz)
+
+    @torch.no_grad()
+    def sample_state(self, state: EncodedState, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """(normalised actions (n, 2, 3), joint log-likelihoods (n,)), most likely first."""
+        gen = torch.Generator().manual_seed(int(seed))
+        glob = self.net.context(state.ctx, state.centre)
+        hid = self.net.point_hidden(state.ctx, glob)
+        tau = self.temperature
+        logp = torch.log_softmax(self.net.logit(hid)[0, :, 0], dim=-1).cpu()
+        idx = torch.multinomial(torch.softmax(logp / tau, dim=-1), n, replacement=True, generator=gen)
+        logw, mean, _ = self.net.mixture(hid[:, idx.to(self.device)], glob)
+        logw, mean = logw[0].cpu(), mean[0].cpu()
+        comp = torch.multinomial(torch.softmax(logw / tau, dim=-1), 1, generator=gen)[:, 0]
+        rows = torch.arange(n)
+        first = state.xyz[0].cpu()[idx]
+        acts = torch.stack([first, first + mean[rows, comp]], dim=1)
+        score = logp[idx] + logw[rows, comp]
+        order = torch.argsort(score, descending=True, stable=True)
+        return acts[order].numpy(), score[order].numpy()
+
+    def propose_state(self, state: EncodedState, n: int, seed: int) -> Candidates:
+        if n < 1:
+            raise ConfigError(f"n must be at least 1, got {n}")
+        acts, _ = self.sample_state(state, n, seed)
+        world = self.task.clip_to_workspace(state.frame.to_world(acts))
+        return Candidates(points=world, primitive=self.task.primitive, task=self.task.name, model_id=self.model_id,
+                          seed=int(seed), steps=0, eta=0.0)
+
+    def propose(self, cloud, n: int = 8, seed: int | None = None, *, steps: int | None = None,
+                eta: float | None = None) -> Candidates:
+        """``n`` candidates for the state in ``cloud`` (world frame); ``steps`` / ``eta`` mean nothing here."""
+        seed = secrets.randbits(63) if seed is None else int(seed)
+        return self.propose_state(self.encode(cloud, seed), n, seed)
+
+    def save(self, directory, training: dict | None = None) -> str:
+        blob = ckpt.weights_bytes(self.net)
+        weights = ckpt.weights_record(self.net, blob, WEIGHTS_FILE)
+        meta = {
+            "format": FORMAT, "format_version": FORMAT_VERSION, "head": HEAD, "task": self.task.name,
+            "primitive": self.task.primitive.value, "model": to_dict(self.model_config),
+            "heatmap": to_dict(self.heatmap_config), "normalization": to_dict(self.normalizer),
+            "model_id": weights["sha256"][:16], "weights": weights, "training": training or {},
+            "code_version": ckpt.code_version().to_json(), "saved_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+        ckpt.write_checkpoint(directory, meta, blob, meta_file=META_FILE)
+        self._model_id = weights["sha256"][:16]
+        self.checkpoint_meta = meta
+        return self._model_id
+
+    @classmethod
+    def load(cls, directory, task: TaskSpec | str | None = None, *, device="auto") -> HeatmapPolicy:
+        """Load a heatmap checkpoint (JSON + safetensors only; size and sha256 checked first)."""
+        where = f"heatmap checkpoint {directory}"
+        meta = ckpt.read_meta(directory, meta_file=META_FILE, fmt=FORMAT, versions=(FORMAT_VERSION,),
+                              required=REQUIRED, kind="heatmap policy")
+        want = get_task(task) if isinstance(task, str) else task
+        try:
+            task_spec = want or get_task(meta["task"])
+            ckpt.check_compatible(meta, task_spec, None, where)
+            mcfg = read_config(ModelConfig, meta["model"], "model", legacy=False)[0]
+            hcfg = from_dict(HeatmapConfig, meta["heatmap"])
+        except (KeyError, ValueError, TypeError) as exc:
+            if isinstance(exc, CheckpointError):
+                raise
+            raise CheckpointError(f"{where}: {exc}") from None
+        net = HeatmapNet(mcfg, hcfg, Normalizer.for_task(task_spec, mcfg.n_points, mcfg.canonical_yaw).xy_scale)
+        ckpt.load_state_checked(net, ckpt.read_weights(directory, meta, default_file=WEIGHTS_FILE,
+                                                       meta_file=META_FILE), where)
+        policy = cls(task_spec, mcfg, hcfg, net=net, device=device)
+        policy._model_id = meta["weights"]["sha256"][:16]
+        policy.checkpoint_meta = meta
+        return policy
+
+
+def is_heatmap_checkpoint(directory) -> bool:
+    """A folder that holds a heatmap head (and no diffusion policy)."""
+    d = Path(directory)
+    return (d / META_FILE).is_file() and not (d / ckpt.META_FILE).is_file()
+
+
+# -- training ----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class HeatmapTrainConfig:
+    """Training of the heatmap head (AdamW, linear warm-up then cosine; batch = states, all their labels).
+
+    The same data, split, augmentation and network preset as stage-1 SL, so the two heads are compared on
+    equal terms. ``eval_every``: epochs between held-out sample-fidelity checks (0 = only at the end).
+    """
+
+    epochs: int = 150
+    batch_size: int = 30
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    grad_clip: float | None = 1.0
+    val_fraction: float = 0.1
+    seed: int = 0
+    device: str = "auto"
+    progress: bool = True
+    model: ModelConfig | None = None
+    head: HeatmapConfig | None = None
+    augment: AugmentConfig | None = None
+
+
+def _lr(step: int, total: int, cfg: HeatmapTrainConfig) -> float:
+    warm = min(cfg.warmup_steps, max(1, total // 20))
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+
+
+def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainConfig | None = None) -> dict[str, Any]:
+    """Train the heatmap head on stage-1 ``states`` (``SLState``s or an ``SLDataset``); writes
+    ``heatmap.json`` + ``heatmap.safetensors`` + ``heatmap.png`` into ``out_dir``; returns the summary."""
+    from policy.train_sl import plot_losses, progress_bar
+
+    states = list(getattr(states, "states", states))
+    if not states:
+        raise UsageError("no stage-1 states given: nothing to train the heatmap head on")
+    task = get_task(task) if isinstance(task, str) else task
+    cfg = config or HeatmapTrainConfig()
+    model = cfg.model or ModelConfig.preset("small", task)
+    cfg = replace(cfg, model=model, head=cfg.head or HeatmapConfig(),
+                  augment=cfg.augment or AugmentConfig.for_task(task, model.canonical_yaw))
+    dev = resolve_device(cfg.device)
+    for i, s in enumerate(states):
+        check_state(s, i)
+    policy = HeatmapPolicy(task, model, cfg.head, device=dev, seed=cfg.seed)
+    net, norm = policy.net, policy.normalizer
+    prepared = prepare_states(states, norm)
+    train_idx, val_idx = split_by_trial(states, cfg.val_fraction, cfg.seed)
+    if not train_idx:
+        raise UsageError("every state is in the validation split: nothing to train on")
+    sigma = cfg.head.pick_sigma_m / norm.xy_scale
+    ordered = task.primitive.ordered
+    per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
+    total = per_epoch * cfg.epochs
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+    rng = np.random.default_rng([cfg.seed, 11])
+    centre_of = (lambda b: b.centre) if model.condition_on_centre else (lambda b: None)
+
+    @torch.no_grad()
+    def validate() -> dict[str, float] | None:
+        if not val_idx:
+            return None
+        net.eval()
+        vrng = np.random.default_rng([cfg.seed, 12])
+        sums, n = {"pick_ce": 0.0, "place_nll": 0.0}, 0.0
+        for s in range(0, len(val_idx), cfg.batch_size):
+            b = collate([prepared[i] for i in val_idx[s:s + cfg.batch_size]], model.n_points, vrng, None,
+                        norm.xy_scale, ordered).to(dev)
+            _, parts = heatmap_loss(net, b.xyz, b.actions, b.mask, centre_of(b), sigma)
+            w = float(b.mask.sum())
+            sums = {k: v + parts[k] * w for k, v in sums.items()}
+            n += w
+        return {k: v / n for k, v in sums.items()}
+
+    history: list[dict[str, Any]] = []
+    step, t0 = 0, time.perf_counter()
+    with progress_bar(cfg.progress) as bar:
+        job = bar.add_task(f"train heatmap {task.name}", total=total, loss=float("nan"), val="-", its=0.0)
+        for epoch in range(cfg.epochs):
+            net.train()
+            order = rng.permutation(train_idx)
+            losses = []
+            for s in range(0, len(order), cfg.batch_size):
+                b = collate([prepared[i] for i in order[s:s + cfg.batch_size]], model.n_points, rng, cfg.augment,
+                            norm.xy_scale, ordered).to(dev)
+                for g in opt.param_groups:
+                    g["lr"] = _lr(step, total, cfg)
+                loss, _ = heatmap_loss(net, b.xyz, b.actions, b.mask, centre_of(b), sigma)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                opt.step()
+                losses.append(float(loss.detach()))
+                step += 1
+                bar.update(job, advance=1, loss=losses[-1], its=step / max(time.perf_counter() - t0, 1e-9))
+            val = validate()
+            val_total = None if val is None else val["pick_ce"] + val["place_nll"]
+            history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
+                            "val_loss": val_total, **({f"val_{k}": v for k, v in val.items()} if val else {})})
+            bar.update(job, val="-" if val_total is None else f"{val_total:.3f}")
+    net.eval()
+    wall = time.perf_counter() - t0
+    summary = {
+        "stage": "sl", "head": HEAD, "task": task.name, "epochs": cfg.epochs, "steps": step,
+        "states_train": len(train_idx), "states_val": len(val_idx),
+        "labels_train": int(sum(len(prepared[i].actions) for i in train_idx)),
+        "final_train_loss": history[-1]["train_loss"], "final_val_loss": history[-1]["val_loss"],
+        "train_wall_s": wall, "device": str(dev), "config": to_dict(cfg), "history": history,
+    }
+    out = Path(out_dir)
+    model_id = policy.save(out, training=summary)
+    plot_losses(history, out / "heatmap.png", f"heatmap head, {task.name}", log=False,
+                ylabel="loss (first-point cross-entropy + second-point NLL)")
+    return {**summary, "checkpoint": str(out), "model_id": model_id, "loss_plot": str(out / "heatmap.png")}

@@ -1,0 +1,82 @@
+"""The heatmap head (policy.heatmap): a second stage-1 head beside the diffusion head.
+
+Sized by counts (2 real rope states, 400 optimiser steps of the tiny network): a change that costs the
+head its precision fails here in seconds; the 10-state figure is in docs/BENCHMARKS.md."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hardware.errors import ConfigError
+from hardware.tasks import get_task
+from policy.bench_fit import collect_fit_states, sample_fidelity
+from policy.checkpoint import CheckpointError, load_policy
+from policy.config import ModelConfig
+from policy.heatmap import HeatmapConfig, HeatmapPolicy, HeatmapTrainConfig, train_heatmap
+from policy.methods import build_method
+
+
+@pytest.fixture(scope="module")
+def states():
+    return collect_fit_states("rope", 2, seed=0, per_trial=2)
+
+
+@pytest.fixture(scope="module")
+def trained(states, tmp_path_factory):
+    out = tmp_path_factory.mktemp("heatmap")
+    cfg = HeatmapTrainConfig(epochs=400, lr=3e-3, warmup_steps=10, device="cpu", progress=False,
+                             model=ModelConfig.preset("tiny", get_task("rope")))
+    return train_heatmap(states, "rope", out, cfg), out
+
+
+def test_tiny_head_learns_to_put_both_points_on_its_labels(states, trained):
+    summary, out = trained
+    untrained = sample_fidelity(HeatmapPolicy("rope", ModelConfig.preset("tiny", get_task("rope")), device="cpu"),
+                                states, n=32, seed=1000)
+    fit = sample_fidelity(load_policy(out, device="cpu"), states, n=32, seed=1000)
+    assert untrained.median_cm > 8
+    assert fit.median_cm < 2.5 and fit.within > 0.4, fit  # measured 1.5 cm, 0.73
+    assert summary["steps"] == 400 and summary["history"][-1]["train_loss"] < summary["history"][0]["train_loss"]
+    assert (out / "heatmap.png").stat().st_size > 0
+
+
+def test_first_points_lie_on_the_observed_cloud_and_proposals_repeat_from_their_seed(states, trained):
+    policy = load_policy(trained[1], device="cpu")
+    cloud = states[0].points
+    a = policy.propose(cloud, n=16, seed=7)
+    b = policy.propose(cloud, n=16, seed=7)
+    assert np.array_equal(a.points, b.points) and a.seed == 7 and a.model_id == policy.model_id
+    gap = np.linalg.norm(a.points[:, 0, None, :] - cloud[None], axis=-1).min(axis=1)
+    assert gap.max() <= get_task("rope").voxel_size * 1.8  # a cloud point (de-duplicated to its voxel)
+    assert not np.array_equal(a.points, policy.propose(cloud, n=16, seed=8).points)
+
+
+def test_loads_through_load_policy_and_proposes_through_method_sl(states, trained):
+    m = build_method("sl", {"sl": trained[1]}, device="cpu")
+    d = m.propose_and_select(states[0].points, n=8, seed=3, check=lambda action: (True, "safe"))
+    assert d.ok and d.index == 0 and len(d.candidates) == 8
+    with pytest.raises(ConfigError, match="heatmap head"):
+        build_method("deformpam", {"sl": trained[1], "dpo": trained[1]}, device="cpu")
+
+
+def test_a_tampered_weights_file_is_refused_before_use(trained, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(trained[1], bad)
+    w = bad / "heatmap.safetensors"
+    w.write_bytes(w.read_bytes()[:-8] + b"\0" * 8)
+    with pytest.raises(CheckpointError, match="sha256|size"):
+        load_policy(bad, device="cpu")
+    meta = json.loads((bad / "heatmap.json").read_text())
+    assert meta["head"] == "heatmap" and meta["task"] == "rope"
+    with pytest.raises(CheckpointError, match="tshirt|rope"):
+        HeatmapPolicy.load(trained[1], task="tshirt", device="cpu")
+
+
+def test_config_refuses_what_cannot_train():
+    with pytest.raises(ConfigError, match="temperature"):
+        HeatmapConfig(temperature=0)
+    with pytest.raises(ConfigError, match="local_k"):
+        HeatmapPolicy("rope", ModelConfig.preset("tiny", get_task("rope"), local_k=0), device="cpu")
