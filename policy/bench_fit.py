@@ -159,8 +159,9 @@ def sample_gains(policy: DiffusionPolicy, states, cells, n: int = 8, seed: int =
 def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, model: str = "small",
               out_dir: str | Path | None = None, seed: int = 0, n_samples: int = 32, eval_every: int = 0,
               train_overrides: dict[str, Any] | None = None, model_overrides: dict[str, Any] | None = None,
-              progress: bool = True, states=None) -> dict[str, Any]:
-    """Train on ``n_states`` states and measure sample fidelity on those same states (``deformpam bench fit``)."""
+              progress: bool = True, states=None, head: str = "diffusion") -> dict[str, Any]:
+    """Train on ``n_states`` states and measure sample fidelity on those same states (``deformpam bench fit``).
+    ``head``: "diffusion" (the paper's) or "heatmap" (``policy.heatmap``, the other stage-1 head)."""
     import tempfile
 
     from policy.train_sl import TrainConfig, train
@@ -184,6 +185,11 @@ def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, mo
             return {"within_2cm": f.within, "median_cm": f.median_cm}
         return None
 
+    if head == "heatmap":
+        return _bench_fit_heatmap(task, states, cells, mcfg, epochs, model, out_dir, tmp, seed, n_samples, on_epoch,
+                                  train_overrides, progress, collect_s, curve)
+    if head != "diffusion":
+        raise ValueError(f"head must be 'diffusion' or 'heatmap', got {head!r}")
     cfg = TrainConfig(epochs=epochs, batch_size=len(states), model=mcfg, seed=seed, progress=progress,
                       resume=False, save_every=max(epochs, 1), val_fraction=0.0)
     if train_overrides:
@@ -198,7 +204,8 @@ def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, mo
     if tmp is not None:
         tmp.cleanup()
     return {
-        "task": task.name, "states": len(states), "epochs": epochs, "steps": summary["steps"], "model": model,
+        "task": task.name, "head": "diffusion", "states": len(states), "epochs": epochs, "steps": summary["steps"],
+        "model": model,
         "within_2cm": fid.within, "median_cm": fid.median_cm, "point_median_cm": list(fid.point_median_cm),
         "roles": list(task.primitive.roles),
         "oracle_median_cm": oracle.median_cm, "oracle_within_2cm": oracle.within,
@@ -207,4 +214,32 @@ def bench_fit(task: TaskSpec | str, n_states: int = 10, *, epochs: int = 300, mo
         "timestep_spacing": policy.diffusion_config.timestep_spacing,
         "final_train_loss": summary["final_train_loss"], "collect_s": collect_s, "train_s": train_s,
         "curve": curve, **gains,
+    }
+
+
+def _bench_fit_heatmap(task, states, cells, mcfg, epochs, model, out_dir, tmp, seed, n_samples, on_epoch,
+                       train_overrides, progress, collect_s, curve) -> dict[str, Any]:
+    """``bench_fit`` for the heatmap head: the same states, budget (one step per epoch) and measures."""
+    from policy.heatmap import HeatmapPolicy, HeatmapTrainConfig, train_heatmap
+    from policy.heatmap import oracle_fidelity as heatmap_oracle
+
+    cfg = HeatmapTrainConfig(epochs=epochs, batch_size=len(states), model=mcfg, seed=seed, progress=progress,
+                             val_fraction=0.0, **(train_overrides or {}))
+    t1 = time.perf_counter()
+    summary = train_heatmap(states, task, out_dir, cfg, on_epoch=on_epoch)
+    train_s = time.perf_counter() - t1
+    policy = HeatmapPolicy.load(out_dir, task=task, device="cpu")
+    fid = sample_fidelity(policy, states, n=n_samples, seed=seed + 1000)
+    oracle = heatmap_oracle(policy, states, seed=seed + 1000)
+    gains = sample_gains(policy, states, cells, seed=seed + 2000) if cells else {}
+    if tmp is not None:
+        tmp.cleanup()
+    return {
+        "task": task.name, "head": "heatmap", "states": len(states), "epochs": epochs, "steps": summary["steps"],
+        "model": model, "within_2cm": fid.within, "median_cm": fid.median_cm,
+        "point_median_cm": list(fid.point_median_cm), "roles": list(task.primitive.roles),
+        "oracle_median_cm": oracle.median_cm, "oracle_within_2cm": oracle.within,
+        "labels_per_state": float(np.mean([len(state_actions(s)) for s in states])),
+        "temperature": policy.temperature, "final_train_loss": summary["final_train_loss"],
+        "collect_s": collect_s, "train_s": train_s, "curve": curve, **gains,
     }

@@ -64,6 +64,9 @@ class HeatmapConfig:
     smallest standard deviation (m), so one label cannot collapse a component to a point.
     temperature: proposals draw first points and mixture components from the softmax of their logits
     divided by this (1 = the learned distribution; lower concentrates the N draws on the modes).
+    max_refine_m: each point also predicts an offset (at most this far, m) from itself to the first point
+    of a label near it, so the first point is not limited to the input cloud's spacing (about 1 cm on
+    the rope at 1,024 points); 0 = none (the first checkpoints of this head).
     """
 
     hidden: int = 128
@@ -71,12 +74,15 @@ class HeatmapConfig:
     pick_sigma_m: float = 0.01
     min_sigma_m: float = 0.003
     temperature: float = 0.1
+    max_refine_m: float = 0.03
 
     def __post_init__(self) -> None:
         if self.mixtures < 1 or self.hidden < 1:
             raise ConfigError(f"mixtures and hidden must be >= 1, got {self.mixtures}, {self.hidden}")
         if not (self.pick_sigma_m > 0 and self.min_sigma_m > 0):
             raise ConfigError(f"pick_sigma_m and min_sigma_m must be > 0, got {self.pick_sigma_m}, {self.min_sigma_m}")
+        if not self.max_refine_m >= 0:
+            raise ConfigError(f"max_refine_m must be >= 0, got {self.max_refine_m}")
         if not self.temperature > 0:
             raise ConfigError(f"temperature must be > 0, got {self.temperature}")
 
@@ -97,6 +103,8 @@ class HeatmapNet(nn.Module):
         self.attend = nn.MultiheadAttention(d, cfg.n_heads, batch_first=True)
         self.point_mlp = nn.Sequential(nn.LayerNorm(2 * d), nn.Linear(2 * d, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
         self.logit = nn.Linear(h, 1)
+        self.max_refine = head.max_refine_m / xy_scale
+        self.refine = nn.Linear(h, 3) if head.max_refine_m > 0 else None
         k = head.mixtures
         self.place = nn.Sequential(nn.Linear(h + d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, k * 7))
         self.log_min_sigma = math.log(head.min_sigma_m / xy_scale)
@@ -115,6 +123,12 @@ class HeatmapNet(nn.Module):
         att = self.attend(q, ctx.tokens, ctx.tokens, need_weights=False)[0]
         both = torch.cat([q + att, glob[:, None, :].expand_as(q)], dim=-1)
         return self.point_mlp(both)
+
+    def refined(self, xyz_at: torch.Tensor, hidden_at: torch.Tensor) -> torch.Tensor:
+        """The first point chosen at cloud points ``xyz_at`` (..., 3), moved by their bounded offsets."""
+        if self.refine is None:
+            return xyz_at
+        return xyz_at + self.max_refine * torch.tanh(self.refine(hidden_at))
 
     def mixture(self, hidden_at: torch.Tensor, glob: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(log weights (B, A, K), means (B, A, K, 3), log sigmas (B, A, K, 3)) of the second point's offset."""
@@ -156,11 +170,19 @@ def heatmap_loss(net: HeatmapNet, xyz: torch.Tensor, actions: torch.Tensor, mask
     ce = -(target * torch.log_softmax(logits, dim=-1)[:, None, :]).sum(-1)
     # the second point's mixture, conditioned on the cloud point nearest the label's first point
     near = d2.argmin(-1)
-    logw, mean, log_sigma = net.mixture(_gather(hid, near), glob)
+    at = _gather(hid, near)
+    logw, mean, log_sigma = net.mixture(at, glob)
     nll = -mixture_log_prob(logw, mean, log_sigma, second - first)
     n = mask.sum().clamp(min=1.0)
     pick, place = (ce * mask).sum() / n, (nll * mask).sum() / n
-    return pick + place, {"pick_ce": float(pick.detach()), "place_nll": float(place.detach())}
+    parts = {"pick_ce": float(pick.detach()), "place_nll": float(place.detach())}
+    loss = pick + place
+    if net.refine is not None:  # the nearest point's offset onto the label's first point, in units of sigma
+        err = (net.refined(torch.gather(xyz, 1, near[..., None].expand(-1, -1, 3)), at) - first).square().sum(-1)
+        refine = (err / (2.0 * sigma * sigma) * mask).sum() / n
+        loss = loss + refine
+        parts["refine"] = float(refine.detach())
+    return loss, parts
 
 
 class HeatmapPolicy:
@@ -216,7 +238,7 @@ class HeatmapPolicy:
         logw, mean = logw[0].cpu(), mean[0].cpu()
         comp = torch.multinomial(torch.softmax(logw / tau, dim=-1), 1, generator=gen)[:, 0]
         rows = torch.arange(n)
-        first = state.xyz[0].cpu()[idx]
+        first = self.net.refined(state.xyz[:, idx.to(self.device)], hid[:, idx.to(self.device)])[0].cpu()
         acts = torch.stack([first, first + mean[rows, comp]], dim=1)
         score = logp[idx] + logw[rows, comp]
         order = torch.argsort(score, descending=True, stable=True)
@@ -276,6 +298,33 @@ class HeatmapPolicy:
         return policy
 
 
+def oracle_fidelity(policy: HeatmapPolicy, states, seed: int = 0):
+    """The precision the head's form allows a perfect network: every label with its first point moved to
+    the nearest point of the policy's own input cloud (the only places a heatmap can choose) and from
+    there by the refinement offset (up to its bound), its second point exact; measured like
+    ``policy.bench_fit.sample_fidelity``."""
+    from policy.bench_fit import Fidelity, nearest_label
+    from policy.data import state_actions
+
+    d, per = [], []
+    for i, st in enumerate(states):
+        labels = state_actions(st)
+        xyz, frame = policy.normalizer.prepare(np.asarray(st.points, np.float32), np.random.default_rng(seed + i))
+        norm = frame.to_norm(labels)
+        near = xyz[np.linalg.norm(norm[:, None, 0] - xyz[None], axis=-1).argmin(axis=1)]
+        gap = norm[:, 0] - near  # what a perfect refinement offset covers, up to its bound
+        reach = policy.net.max_refine if policy.net.refine is not None else 0.0
+        size = np.linalg.norm(gap, axis=-1, keepdims=True)
+        near = near + gap * np.minimum(1.0, reach / np.maximum(size, 1e-12))
+        snapped = np.stack([near, near + norm[:, 1] - norm[:, 0]], axis=1)
+        got = nearest_label(policy.task.clip_to_workspace(frame.to_world(snapped)), labels, policy.task.primitive.ordered)
+        d.append(got[0])
+        per.append(got[1])
+    dd, pp = np.concatenate(d), np.concatenate(per)
+    return Fidelity(float(np.mean(dd <= 0.02)), float(np.median(dd) * 100), len(dd),
+                    (float(np.median(pp[:, 0]) * 100), float(np.median(pp[:, 1]) * 100)))
+
+
 def is_heatmap_checkpoint(directory) -> bool:
     """A folder that holds a heatmap head (and no diffusion policy)."""
     d = Path(directory)
@@ -314,9 +363,11 @@ def _lr(step: int, total: int, cfg: HeatmapTrainConfig) -> float:
     return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
 
 
-def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainConfig | None = None) -> dict[str, Any]:
+def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainConfig | None = None,
+                  on_epoch=None) -> dict[str, Any]:
     """Train the heatmap head on stage-1 ``states`` (``SLState``s or an ``SLDataset``); writes
-    ``heatmap.json`` + ``heatmap.safetensors`` + ``heatmap.png`` into ``out_dir``; returns the summary."""
+    ``heatmap.json`` + ``heatmap.safetensors`` + ``heatmap.png`` into ``out_dir``; returns the summary.
+    ``on_epoch(epoch, policy)``: as for ``policy.train_sl.train`` (sample fidelity beside the loss)."""
     from policy.train_sl import plot_losses, progress_bar
 
     states = list(getattr(states, "states", states))
@@ -350,7 +401,7 @@ def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainCon
             return None
         net.eval()
         vrng = np.random.default_rng([cfg.seed, 12])
-        sums, n = {"pick_ce": 0.0, "place_nll": 0.0}, 0.0
+        sums, n = {k: 0.0 for k in ("pick_ce", "place_nll", "refine")[:3 if net.refine is not None else 2]}, 0.0
         for s in range(0, len(val_idx), cfg.batch_size):
             b = collate([prepared[i] for i in val_idx[s:s + cfg.batch_size]], model.n_points, vrng, None,
                         norm.xy_scale, ordered).to(dev)
@@ -383,9 +434,12 @@ def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainCon
                 step += 1
                 bar.update(job, advance=1, loss=losses[-1], its=step / max(time.perf_counter() - t0, 1e-9))
             val = validate()
-            val_total = None if val is None else val["pick_ce"] + val["place_nll"]
+            val_total = None if val is None else sum(val.values())
             history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
                             "val_loss": val_total, **({f"val_{k}": v for k, v in val.items()} if val else {})})
+            if on_epoch is not None:
+                policy.refresh_id()
+                history[-1].update(on_epoch(epoch + 1, policy) or {})
             bar.update(job, val="-" if val_total is None else f"{val_total:.3f}")
     net.eval()
     wall = time.perf_counter() - t0

@@ -39,7 +39,9 @@ state. within_2cm is the share of samples whose two points both lie within 2 cm 
 action of that state; median_cm the median distance to the nearest one (the larger of the two point
 distances); oracle_median_cm the same for the sampler driven by the exact denoiser of the
 annotations (the precision the schedule allows a perfect network). With --eval-every the fidelity is
-measured during training too and plotted next to the loss (OUT/fit.png)."""
+measured during training too and plotted next to the loss (OUT/fit.png). --head heatmap measures the
+other stage-1 head (policy/heatmap.py) the same way; its oracle_median_cm is the error of the labels
+with their first point moved to the nearest input cloud point (the only places a heatmap can choose)."""
 
 
 def register(bsub: argparse._SubParsersAction, make) -> None:
@@ -59,6 +61,9 @@ def register(bsub: argparse._SubParsersAction, make) -> None:
     f.add_argument("--epochs", type=int, default=None, help="epochs = optimiser steps (default: the preset's fit budget)")
     f.add_argument("--model", default="small", choices=["default", "small", "tiny"], help="network preset (default small)")
     f.add_argument("--samples", type=int, default=32, help="proposals per state (default 32)")
+    f.add_argument("--head", default="diffusion", choices=["diffusion", "heatmap"],
+                   help="stage-1 head: diffusion (the paper's, default) or heatmap (per-point first point + "
+                        "relative second point; 'train heatmap')")
     f.add_argument("--eval-every", type=int, default=0, help="also measure fidelity every N epochs (0 = only at the end)")
     f.add_argument("--threads", type=int, default=1, help="torch threads (default 1: robust on a shared machine)")
     f.add_argument("--seed", type=int, default=0, help="seed of the states, the training and the samples")
@@ -117,6 +122,8 @@ def bench_ceiling(args: argparse.Namespace) -> int:
 
 #: One optimiser step per epoch in ``bench fit``; this many fit in about 10 minutes of one CPU thread.
 FIT_EPOCHS = {"default": 800, "small": 1500, "tiny": 400}
+#: The heatmap head's steps are cheaper (no noise draws): this many take about as long on the small preset.
+FIT_EPOCHS_HEATMAP = {"default": 1000, "small": 1500, "tiny": 400}
 
 
 def bench_fit_cmd(args: argparse.Namespace) -> int:
@@ -124,22 +131,25 @@ def bench_fit_cmd(args: argparse.Namespace) -> int:
 
     if args.states < 1:
         raise UsageError("--states must be at least 1")
-    epochs = args.epochs or FIT_EPOCHS[args.model]
+    epochs = args.epochs or (FIT_EPOCHS_HEATMAP if args.head == "heatmap" else FIT_EPOCHS)[args.model]
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
     result = bench_fit(args.task, args.states, epochs=epochs, model=args.model, out_dir=args.out, seed=args.seed,
-                       n_samples=args.samples, eval_every=args.eval_every, progress=not args.json)
+                       n_samples=args.samples, eval_every=args.eval_every, progress=not args.json, head=args.head)
     if args.out is not None and result["curve"]:
         result["plot"] = str(plot_fit(result, args.out / "fit.png"))
     if args.json:
         print(json.dumps(result))
         return 0
     t = Table(title=f"sample fidelity on {result['states']} training states, {result['task']} "
-                    f"({result['model']} network, {result['epochs']} epochs, {result['train_s']:.0f} s)")
+                    f"({result['head']} head, {result['model']} network, {result['epochs']} epochs, "
+                    f"{result['train_s']:.0f} s)")
     for c in ("figure", "value"):
         t.add_column(c, justify="right")
     for k in ("within_2cm", "median_cm", "oracle_median_cm", "oracle_within_2cm", "labels_per_state",
-              "final_train_loss", "ddim_steps", "timestep_spacing"):
+              "final_train_loss", "ddim_steps", "timestep_spacing", "temperature"):
+        if k not in result:
+            continue
         v = result[k]
         t.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
     Console().print(t)

@@ -13,7 +13,7 @@ from hardware.tasks import get_task
 from policy.bench_fit import collect_fit_states, sample_fidelity
 from policy.checkpoint import CheckpointError, load_policy
 from policy.config import ModelConfig
-from policy.heatmap import HeatmapConfig, HeatmapPolicy, HeatmapTrainConfig, train_heatmap
+from policy.heatmap import HeatmapConfig, HeatmapPolicy, HeatmapTrainConfig, oracle_fidelity, train_heatmap
 from policy.methods import build_method
 
 
@@ -41,15 +41,24 @@ def test_tiny_head_learns_to_put_both_points_on_its_labels(states, trained):
     assert (out / "heatmap.png").stat().st_size > 0
 
 
-def test_first_points_lie_on_the_observed_cloud_and_proposals_repeat_from_their_seed(states, trained):
+def test_first_points_lie_at_the_observed_cloud_and_proposals_repeat_from_their_seed(states, trained):
     policy = load_policy(trained[1], device="cpu")
     cloud = states[0].points
     a = policy.propose(cloud, n=16, seed=7)
     b = policy.propose(cloud, n=16, seed=7)
     assert np.array_equal(a.points, b.points) and a.seed == 7 and a.model_id == policy.model_id
     gap = np.linalg.norm(a.points[:, 0, None, :] - cloud[None], axis=-1).min(axis=1)
-    assert gap.max() <= get_task("rope").voxel_size * 1.8  # a cloud point (de-duplicated to its voxel)
+    reach = policy.heatmap_config.max_refine_m + 1.8 * get_task("rope").voxel_size
+    assert gap.max() <= reach  # a cloud point (de-duplicated to its voxel), moved by its bounded offset
     assert not np.array_equal(a.points, policy.propose(cloud, n=16, seed=8).points)
+
+
+def test_the_heads_form_allows_exact_actions_where_a_label_is_near_the_cloud(states, trained):
+    policy = load_policy(trained[1], device="cpu")
+    assert oracle_fidelity(policy, states).median_cm < 0.01
+    unrefined = HeatmapPolicy("rope", ModelConfig.preset("tiny", get_task("rope")), HeatmapConfig(max_refine_m=0),
+                              device="cpu")
+    assert 0.3 < oracle_fidelity(unrefined, states).median_cm < 3  # the cloud's spacing at 256 points
 
 
 def test_loads_through_load_policy_and_proposes_through_method_sl(states, trained):
