@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-ROLES = ("sl", "dpo", "sl+sl", "reward")
+ROLES = ("sl", "dpo", "sl+sl", "reward", "heatmap")
 
 
 @dataclass(frozen=True)
@@ -36,4 +36,6 @@ METHODS: dict[str, MethodSpec] = {m.name: m for m in (
     MethodSpec("sl+explicit-ras", "sl", "explicit", "argmax", "SL proposes, Bradley-Terry reward head selects"),
     MethodSpec("deformpam", "sl", "implicit", "argmax", "SL proposes, implicit reward (DPO vs SL) selects"),
     MethodSpec("random", "sl", "none", "random", "SL proposes, one candidate chosen at random"),
+    MethodSpec("heatmap", "heatmap", "none", "first",
+               "stage-1 heatmap head alone (not the paper's; policy/heatmap.py): its most likely sample first"),
 )}

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from console.choices import PIPELINE_METHODS, TASKS
+from console.choices import EXTRA_PIPELINE_METHODS, PIPELINE_METHODS, TASKS
 from console.runtime.threads import add_threads_option
 
 if TYPE_CHECKING:  # the pipeline (numpy, the store; the step loop in its stages) loads when it runs
@@ -58,7 +58,9 @@ def add_parser(sub: argparse._SubParsersAction, name: str, help: str = HELP) -> 
     p.add_argument("--trials", type=int, default=None, help="evaluation trials per method (default 20)")
     p.add_argument("--sweep-trials", type=int, default=None, help="trials per N of the N sweep (default 10)")
     p.add_argument("--no-sweep", action="store_true", help="skip the final-coverage-against-N sweep")
-    p.add_argument("--methods", default=",".join(PIPELINE_METHODS), help="comma-separated methods to evaluate")
+    p.add_argument("--methods", default=",".join(PIPELINE_METHODS),
+                   help="comma-separated methods to evaluate (default: the paper's; also "
+                        f"{', '.join(EXTRA_PIPELINE_METHODS)}: the heatmap head, policy/heatmap.py)")
     p.add_argument("--model", choices=["small", "default", "tiny"], default=None,
                    help="network preset (default: small on CPU, the paper-sized default on CUDA)")
     p.add_argument("--sl-epochs", type=int, default=None, help="SL epochs (default: the trainer's for the device)")

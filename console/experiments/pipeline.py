@@ -30,12 +30,15 @@ if TYPE_CHECKING:  # the step loop (PyBullet, torch) is imported by the stages t
 #: (stage-1 states, stage-2 preference states) of the paper (Sec. IV); K = 9 auxiliary actions.
 PAPER_SIZES = {"granular": (400, 200), "rope": (200, 100), "tshirt": (200, 146)}
 ALL_METHODS = ("sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random")
+#: Methods beside the paper's, run only when asked for (--methods): the heatmap head (policy/heatmap.py).
+EXTRA_METHODS = ("heatmap",)
+KNOWN_METHODS = ALL_METHODS + EXTRA_METHODS
 SWEEP_NS = (1, 2, 4, 8, 16)
 SWEEP_METHODS = ("deformpam", "random")
 SELECTION_FIELDS = ("methods", "sweep_ns")
 #: Fields that change how fast a run goes, never what it records: a rerun may differ in them.
 SPEED_FIELDS = ("stage1_workers",)
-EVAL_ORDER = ("sl", "deformpam", "random", "dpo+implicit-ras", "sl+explicit-ras", "sl+sl")
+EVAL_ORDER = ("sl", "deformpam", "heatmap", "random", "dpo+implicit-ras", "sl+explicit-ras", "sl+sl")
 EVAL_SEED = 100_000  # evaluation trials start here; collection seeds count up from 0 and 50_000
 STAGE2_SEED = 50_000
 
@@ -107,9 +110,9 @@ class PipelineConfig:
         return cls(task=spec.name, device=device, **base)
 
     def __post_init__(self) -> None:
-        unknown = sorted(set(self.methods) - set(ALL_METHODS))
+        unknown = sorted(set(self.methods) - set(KNOWN_METHODS))
         if unknown:
-            raise UsageError(f"unknown method(s) {unknown}; choose from {list(ALL_METHODS)}")
+            raise UsageError(f"unknown method(s) {unknown}; choose from {list(KNOWN_METHODS)}")
         if self.model not in ("small", "default", "tiny"):
             raise UsageError(f"model must be small, default or tiny, got {self.model!r}")
         for name in ("stage1_states", "stage2_states", "trials", "n_candidates"):
@@ -330,6 +333,18 @@ class Pipeline:
         self.progress(f"training {name}", 1, 1)
         return {"checkpoint": str(self.out / name), "states": len(data.states), "summary": summary}
 
+    def train_heatmap(self, session: str) -> dict[str, Any]:
+        """The heatmap head (not the paper's) on the same stage-1 states, network preset and seed as SL."""
+        from policy.heatmap import HeatmapTrainConfig, train_heatmap
+
+        data = build_sl_dataset(self.store, Selection(task=self.cfg.task, sessions=(session,)))
+        kw = {"epochs": self.cfg.sl_epochs} if self.cfg.sl_epochs is not None else {}
+        self.progress("training heatmap", 0, 1)
+        summary = train_heatmap(data, self.cfg.task, self.out / "heatmap", HeatmapTrainConfig(
+            model=self.cfg.model_config(), seed=self.cfg.seed, device=self.cfg.device, progress=False, **kw))
+        self.progress("training heatmap", 1, 1)
+        return {"checkpoint": str(self.out / "heatmap"), "states": len(data.states), "summary": summary}
+
     def collect_stage2(self, sl_dir: Path) -> dict[str, Any]:
         from console.runtime.headless import run_headless
         from console.runtime.operators import oracle_choice
@@ -409,7 +424,7 @@ class Pipeline:
             sl = self._here(self._stage("train_sl", lambda: self.train_sl("sl", (s1["session"],), False))["checkpoint"])
             need = {r for m in c.methods for r in _roles(m)} | ({"dpo"} if c.sweep_ns else set())
             # stage 2 only when a stage-2 model is evaluated (an SL-only study skips it)
-            s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl)) if need - {"sl"} else None
+            s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl)) if need - {"sl", "heatmap"} else None
         except NotFinished as exc:
             raise UsageError(f"nothing to report in {self.out} yet: stage {exc} has not finished") from None
         ckpts: dict[str, Path] = {"sl": sl}
@@ -417,6 +432,8 @@ class Pipeline:
             "dpo": lambda: self._here(self._stage("train_dpo", lambda: self.train_dpo(sl, s2["session"]))["checkpoint"]),
             "reward": lambda: self._here(
                 self._stage("train_reward", lambda: self.train_reward(sl, s2["session"]))["checkpoint"]),
+            "heatmap": lambda: self._here(self._stage("train_heatmap", lambda: self.train_heatmap(s1["session"]))[
+                "checkpoint"]),
             "sl+sl": lambda: self._here(self._stage("train_sl_sl", lambda: self.train_sl(
                 "sl_sl", (s1["session"], s2["session"]), True,
                 warm_from=sl if c.sl_sl_warm_start else None))["checkpoint"]),

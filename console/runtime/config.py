@@ -27,9 +27,9 @@ class RunConfig:
     """One run of the cell loop on the simulated cell.
 
     task: the task's name. mode: the session's mode (a ``SessionMode`` or its value). policy, dpo,
-    reward, sl_sl: checkpoint folders by role (SL proposer, DPO model, explicit reward head, SL+SL);
-    method: the paper's method by name (default: deformpam with ``dpo``, sl+explicit-ras with
-    ``reward``, sl+sl with only ``sl_sl``, else sl). seed: the first trial's initial state.
+    reward, sl_sl, heatmap: checkpoint folders by role (SL proposer, DPO model, explicit reward head, SL+SL,
+    the heatmap head); method: the method by name (default: deformpam with ``dpo``, sl+explicit-ras with
+    ``reward``, sl+sl with only ``sl_sl``, heatmap with only ``heatmap``, else sl). seed: the first trial's initial state.
     n_candidates: proposals per step. sessions: the store's root (None: the default root).
     host, port: the viewer's address. object_name: the object whose target the console's ``t``
     captures (default: the task's name). record_frames: store each step's RGB-D frame as well as its
@@ -41,6 +41,7 @@ class RunConfig:
     dpo: Path | None = None
     reward: Path | None = None
     sl_sl: Path | None = None
+    heatmap: Path | None = None
     method: str | None = None
     seed: int = 0
     n_candidates: int = 8
@@ -71,7 +72,8 @@ class RunConfig:
     @property
     def checkpoints(self) -> dict[str, Path]:
         """The checkpoint folders given, by ``policy.methods`` role."""
-        ckpts = {"sl": self.policy, "dpo": self.dpo, "reward": self.reward, "sl+sl": self.sl_sl}
+        ckpts = {"sl": self.policy, "dpo": self.dpo, "reward": self.reward, "sl+sl": self.sl_sl,
+                 "heatmap": self.heatmap}
         return {k: v for k, v in ckpts.items() if v is not None}
 
     @property
@@ -80,6 +82,8 @@ class RunConfig:
         ckpts = self.checkpoints
         if not ckpts:
             return None
+        if self.method is None and set(ckpts) == {"heatmap"}:
+            return "heatmap"
         return self.method or ("deformpam" if "dpo" in ckpts else "sl+explicit-ras" if "reward" in ckpts else
                                "sl+sl" if "sl" not in ckpts else "sl")
 

@@ -109,7 +109,8 @@ def tiny_models():
 
 def test_the_paper_methods_are_selectable_by_name(tiny_models):
     sl, dpo = tiny_models
-    assert sorted(METHODS) == sorted(["sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random"])
+    assert sorted(METHODS) == sorted(["sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random",
+                                      "heatmap"])  # the paper's six, and the heatmap head beside them
     assert method_spec("deformpam").requires == ("sl", "dpo")
     assert method_spec("sl+explicit-ras").requires == ("sl", "reward")
     assert method_spec("sl+sl").requires == ("sl+sl",)

@@ -87,7 +87,7 @@ def test_pybullet_loads_without_its_banner():
 
 def test_the_cli_choices_match_the_packages_tables():
     from console import choices
-    from console.experiments.pipeline import ALL_METHODS
+    from console.experiments.pipeline import ALL_METHODS, EXTRA_METHODS
     from console.tui.app import MODES
     from hardware.tasks import TASKS
     from policy.config import PRESETS
@@ -96,9 +96,9 @@ def test_the_cli_choices_match_the_packages_tables():
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     assert tuple(sub.choices) == choices.COMMANDS  # what ``deformpam bench cli`` times
     cli = {"tasks": choices.TASKS, "presets": choices.PRESETS, "methods": choices.PIPELINE_METHODS,
-           "env": choices.SESSIONS_ENV, "modes": choices.MODES}
-    assert cli == {"tasks": tuple(TASKS), "presets": PRESETS, "methods": ALL_METHODS, "env": ENV_VAR,
-                   "modes": tuple(m.value for m in MODES)}
+           "extra": choices.EXTRA_PIPELINE_METHODS, "env": choices.SESSIONS_ENV, "modes": choices.MODES}
+    assert cli == {"tasks": tuple(TASKS), "presets": PRESETS, "methods": ALL_METHODS, "extra": EXTRA_METHODS,
+                   "env": ENV_VAR, "modes": tuple(m.value for m in MODES)}
 
 
 def test_bench_cli_reports_a_median_per_command_and_the_load():

@@ -244,3 +244,21 @@ def test_an_sl_only_study_collects_no_stage_2(tmp_path, capsys):
     assert list(report["methods"]) == ["sl"] and report["claims"] == []
     stages = json.loads((out / "stages.json").read_text())
     assert set(stages) == {"stage1_collect", "train_sl", "eval:sl"}
+
+
+def test_the_heatmap_head_runs_beside_sl_without_a_stage_2(tmp_path, capsys):
+    """An extra method, asked for by name: trained on the same stage-1 session, evaluated on the same seeds."""
+    out = tmp_path / "rope"
+    assert main(["experiment", "--task", "rope", "--quick", "--methods", "sl,heatmap", "--no-sweep",
+                 "--out", str(out), "--json"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert list(report["methods"]) == ["sl", "heatmap"]
+    stages = json.loads((out / "stages.json").read_text())
+    assert {"train_heatmap", "eval:heatmap"} <= set(stages) and "stage2_collect" not in stages
+    assert (out / "heatmap" / "heatmap.json").is_file()
+    store = open_store(out / "sessions", create=False)
+    try:
+        info = store.get_session(stages["eval:heatmap"]["session"])
+        assert info.policy["method"] == "heatmap" and set(info.policy) >= {"heatmap"}
+    finally:
+        store.close()
