@@ -260,6 +260,13 @@ def plot_losses(history: list[dict], path: Path, title: str, *, ylabel: str | No
         ax.plot([v[0] for v in val], [v[1] for v in val], label="validation (held-out trials)")
     if log:
         ax.set_yscale("log")
+    else:  # a linear scale would spend itself on the first epochs: frame the rest of the run
+        rest = [h[k] for h in history[max(1, len(history) // 20):] for k in ("train_loss", "val_loss")
+                if h.get(k) is not None]
+        if rest:
+            lo, hi = min(rest), max(rest)
+            pad = 0.1 * (hi - lo) + 1e-6
+            ax.set_ylim(lo - pad, hi + pad)
     ax.set_xlabel("epoch")
     ax.set_ylabel(ylabel or "loss (ε-MSE, or x0-MSE for an x0 model)")
     ax.set_title(title)
