@@ -67,6 +67,9 @@ class HeatmapConfig:
     max_refine_m: each point also predicts an offset (at most this far, m) from itself to the first point
     of a label near it, so the first point is not limited to the input cloud's spacing (about 1 cm on
     the rope at 1,024 points); 0 = none (the first checkpoints of this head).
+    second: how the second point is chosen: "mixture" (an offset mixture; it may leave the cloud: a place,
+    a sweep's end) or "points" (a second heatmap over the cloud's points, conditioned on the first point:
+    both grasps of a fling lie on the cloth). ``for_task`` picks it from the primitive.
     """
 
     hidden: int = 128
@@ -75,6 +78,12 @@ class HeatmapConfig:
     min_sigma_m: float = 0.003
     temperature: float = 0.1
     max_refine_m: float = 0.03
+    second: str = "mixture"
+
+    @classmethod
+    def for_task(cls, task: TaskSpec, **overrides) -> HeatmapConfig:
+        """Points for a primitive whose two points are interchangeable grasps (the fling), else the mixture."""
+        return cls(**{"second": "mixture" if task.primitive.ordered else "points", **overrides})
 
     def __post_init__(self) -> None:
         if self.mixtures < 1 or self.hidden < 1:
@@ -83,6 +92,8 @@ class HeatmapConfig:
             raise ConfigError(f"pick_sigma_m and min_sigma_m must be > 0, got {self.pick_sigma_m}, {self.min_sigma_m}")
         if not self.max_refine_m >= 0:
             raise ConfigError(f"max_refine_m must be >= 0, got {self.max_refine_m}")
+        if self.second not in ("mixture", "points"):
+            raise ConfigError(f"second must be 'mixture' or 'points', got {self.second!r}")
         if not self.temperature > 0:
             raise ConfigError(f"temperature must be > 0, got {self.temperature}")
 
@@ -107,6 +118,11 @@ class HeatmapNet(nn.Module):
         self.refine = nn.Linear(h, 3) if head.max_refine_m > 0 else None
         k = head.mixtures
         self.place = nn.Sequential(nn.Linear(h + d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, k * 7))
+        self.points_second = head.second == "points"
+        if self.points_second:  # the second grasp's logit at every point, given the first grasp
+            self.pair_at, self.pair_from = nn.Linear(h, 64), nn.Linear(h, 64)
+            self.pair_offset = nn.Linear(4, 64)
+            self.pair_out = nn.Sequential(nn.GELU(), nn.Linear(64, 64), nn.GELU(), nn.Linear(64, 1))
         self.log_min_sigma = math.log(head.min_sigma_m / xy_scale)
 
     def context(self, ctx: Context, centre: torch.Tensor | None) -> torch.Tensor:
@@ -129,6 +145,14 @@ class HeatmapNet(nn.Module):
         if self.refine is None:
             return xyz_at
         return xyz_at + self.max_refine * torch.tanh(self.refine(hidden_at))
+
+    def second_logits(self, xyz: torch.Tensor, hid: torch.Tensor, first: torch.Tensor,
+                      hidden_first: torch.Tensor) -> torch.Tensor:
+        """(B, A, P) logits of the second point at every cloud point, for A first points (B, A, 3)."""
+        off = xyz[:, None, :, :] - first[:, :, None, :]  # (B, A, P, 3)
+        geo = torch.cat([off, off.norm(dim=-1, keepdim=True)], dim=-1)
+        z = self.pair_at(hid)[:, None] + self.pair_from(hidden_first)[:, :, None] + self.pair_offset(geo)
+        return self.pair_out(z)[..., 0]
 
     def mixture(self, hidden_at: torch.Tensor, glob: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(log weights (B, A, K), means (B, A, K, 3), log sigmas (B, A, K, 3)) of the second point's offset."""
@@ -171,14 +195,23 @@ def heatmap_loss(net: HeatmapNet, xyz: torch.Tensor, actions: torch.Tensor, mask
     # the second point's mixture, conditioned on the cloud point nearest the label's first point
     near = d2.argmin(-1)
     at = _gather(hid, near)
-    logw, mean, log_sigma = net.mixture(at, glob)
-    nll = -mixture_log_prob(logw, mean, log_sigma, second - first)
+    d2b = torch.cdist(second, xyz).square()
+    if net.points_second:  # cross-entropy of the second point's soft target, given the label's first point
+        target2 = torch.softmax(-d2b / (2.0 * sigma * sigma), dim=-1)
+        nll = -(target2 * torch.log_softmax(net.second_logits(xyz, hid, first, at), dim=-1)).sum(-1)
+    else:
+        logw, mean, log_sigma = net.mixture(at, glob)
+        nll = -mixture_log_prob(logw, mean, log_sigma, second - first)
     n = mask.sum().clamp(min=1.0)
     pick, place = (ce * mask).sum() / n, (nll * mask).sum() / n
     parts = {"pick_ce": float(pick.detach()), "place_nll": float(place.detach())}
     loss = pick + place
     if net.refine is not None:  # the nearest point's offset onto the label's first point, in units of sigma
         err = (net.refined(torch.gather(xyz, 1, near[..., None].expand(-1, -1, 3)), at) - first).square().sum(-1)
+        if net.points_second:  # the second grasp is refined from its nearest point the same way
+            near2 = d2b.argmin(-1)
+            err = err + (net.refined(torch.gather(xyz, 1, near2[..., None].expand(-1, -1, 3)), _gather(hid, near2))
+                         - second).square().sum(-1)
         refine = (err / (2.0 * sigma * sigma) * mask).sum() / n
         loss = loss + refine
         parts["refine"] = float(refine.detach())
@@ -193,7 +226,7 @@ class HeatmapPolicy:
     def __init__(self, task: TaskSpec | str, model: ModelConfig, head: HeatmapConfig | None = None, *,
                  net: HeatmapNet | None = None, device="auto", seed: int = 0):
         self.task = get_task(task) if isinstance(task, str) else task
-        self.model_config, self.heatmap_config = model, head or HeatmapConfig()
+        self.model_config, self.heatmap_config = model, head or HeatmapConfig.for_task(self.task)
         self.normalizer = Normalizer.for_task(self.task, model.n_points, model.canonical_yaw)
         self.device = resolve_device(device)
         if net is None:
@@ -234,13 +267,23 @@ class HeatmapPolicy:
         tau = self.temperature
         logp = torch.log_softmax(self.net.logit(hid)[0, :, 0], dim=-1).cpu()
         idx = torch.multinomial(torch.softmax(logp / tau, dim=-1), n, replacement=True, generator=gen)
-        logw, mean, _ = self.net.mixture(hid[:, idx.to(self.device)], glob)
-        logw, mean = logw[0].cpu(), mean[0].cpu()
-        comp = torch.multinomial(torch.softmax(logw / tau, dim=-1), 1, generator=gen)[:, 0]
+        at = idx.to(self.device)
+        first = self.net.refined(state.xyz[:, at], hid[:, at])[0].cpu()
         rows = torch.arange(n)
-        first = self.net.refined(state.xyz[:, idx.to(self.device)], hid[:, idx.to(self.device)])[0].cpu()
-        acts = torch.stack([first, first + mean[rows, comp]], dim=1)
-        score = logp[idx] + logw[rows, comp]
+        if self.net.points_second:
+            logp2 = torch.log_softmax(self.net.second_logits(state.xyz, hid, state.xyz[:, at], hid[:, at])[0],
+                                      dim=-1).cpu()
+            idx2 = torch.multinomial(torch.softmax(logp2 / tau, dim=-1), 1, generator=gen)[:, 0]
+            at2 = idx2.to(self.device)
+            second = self.net.refined(state.xyz[:, at2], hid[:, at2])[0].cpu()
+            score = logp[idx] + logp2[rows, idx2]
+        else:
+            logw, mean, _ = self.net.mixture(hid[:, at], glob)
+            logw, mean = logw[0].cpu(), mean[0].cpu()
+            comp = torch.multinomial(torch.softmax(logw / tau, dim=-1), 1, generator=gen)[:, 0]
+            second = first + mean[rows, comp]
+            score = logp[idx] + logw[rows, comp]
+        acts = torch.stack([first, second], dim=1)
         order = torch.argsort(score, descending=True, stable=True)
         return acts[order].numpy(), score[order].numpy()
 
@@ -298,11 +341,19 @@ class HeatmapPolicy:
         return policy
 
 
+def _reach_from_cloud(target: np.ndarray, xyz: np.ndarray, reach: float) -> np.ndarray:
+    """The nearest cloud point to each target (n, 3), moved towards it by a perfect offset of at most ``reach``."""
+    near = xyz[np.linalg.norm(target[:, None] - xyz[None], axis=-1).argmin(axis=1)]
+    gap = target - near
+    size = np.linalg.norm(gap, axis=-1, keepdims=True)
+    return near + gap * np.minimum(1.0, reach / np.maximum(size, 1e-12))
+
+
 def oracle_fidelity(policy: HeatmapPolicy, states, seed: int = 0):
-    """The precision the head's form allows a perfect network: every label with its first point moved to
-    the nearest point of the policy's own input cloud (the only places a heatmap can choose) and from
-    there by the refinement offset (up to its bound), its second point exact; measured like
-    ``policy.bench_fit.sample_fidelity``."""
+    """The precision the head's form allows a perfect network: every label with its first point (and, with
+    ``second="points"``, its second) moved to the nearest point of the policy's own input cloud (the only
+    places a heatmap can choose) and from there by the refinement offset (up to its bound), a mixture's
+    second point exact; measured like ``policy.bench_fit.sample_fidelity``."""
     from policy.bench_fit import Fidelity, nearest_label
     from policy.data import state_actions
 
@@ -311,12 +362,11 @@ def oracle_fidelity(policy: HeatmapPolicy, states, seed: int = 0):
         labels = state_actions(st)
         xyz, frame = policy.normalizer.prepare(np.asarray(st.points, np.float32), np.random.default_rng(seed + i))
         norm = frame.to_norm(labels)
-        near = xyz[np.linalg.norm(norm[:, None, 0] - xyz[None], axis=-1).argmin(axis=1)]
-        gap = norm[:, 0] - near  # what a perfect refinement offset covers, up to its bound
         reach = policy.net.max_refine if policy.net.refine is not None else 0.0
-        size = np.linalg.norm(gap, axis=-1, keepdims=True)
-        near = near + gap * np.minimum(1.0, reach / np.maximum(size, 1e-12))
-        snapped = np.stack([near, near + norm[:, 1] - norm[:, 0]], axis=1)
+
+        first = _reach_from_cloud(norm[:, 0], xyz, reach)
+        second = _reach_from_cloud(norm[:, 1], xyz, reach) if policy.net.points_second else first + norm[:, 1] - norm[:, 0]
+        snapped = np.stack([first, second], axis=1)
         got = nearest_label(policy.task.clip_to_workspace(frame.to_world(snapped)), labels, policy.task.primitive.ordered)
         d.append(got[0])
         per.append(got[1])
@@ -376,7 +426,7 @@ def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainCon
     task = get_task(task) if isinstance(task, str) else task
     cfg = config or HeatmapTrainConfig()
     model = cfg.model or ModelConfig.preset("small", task)
-    cfg = replace(cfg, model=model, head=cfg.head or HeatmapConfig(),
+    cfg = replace(cfg, model=model, head=cfg.head or HeatmapConfig.for_task(task),
                   augment=cfg.augment or AugmentConfig.for_task(task, model.canonical_yaw))
     dev = resolve_device(cfg.device)
     for i, s in enumerate(states):

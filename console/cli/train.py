@@ -225,7 +225,7 @@ def train_heatmap(args: argparse.Namespace) -> int:
                   f"{len(data.validation)} validation) from {len(data.trials)} trials")
     task = get_task(args.task)
     kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size")
-    head = HeatmapConfig(**_given(args, temperature="temperature"))
+    head = HeatmapConfig.for_task(task, **_given(args, temperature="temperature"))
     cfg = HeatmapTrainConfig(seed=args.seed, device=args.device, model=ModelConfig.preset(args.model, task),
                              head=head, **kw)
     summary = fit(data, task, args.out, cfg)

@@ -89,3 +89,22 @@ def test_config_refuses_what_cannot_train():
         HeatmapConfig(temperature=0)
     with pytest.raises(ConfigError, match="local_k"):
         HeatmapPolicy("rope", ModelConfig.preset("tiny", get_task("rope"), local_k=0), device="cpu")
+
+
+def test_a_flings_second_grasp_is_a_second_heatmap_on_the_cloth(tmp_path):
+    """Both grasps of a fling lie on the cloth: the second is chosen among the cloud's points, given the first."""
+    tshirt = collect_fit_states("tshirt", 2, seed=0, per_trial=1)
+    cfg = HeatmapTrainConfig(epochs=200, lr=3e-3, warmup_steps=10, device="cpu", progress=False,
+                             model=ModelConfig.preset("tiny", get_task("tshirt")))
+    summary = train_heatmap(tshirt, "tshirt", tmp_path, cfg)
+    policy = load_policy(tmp_path, device="cpu")
+    assert policy.heatmap_config.second == "points" and summary["config"]["head"]["second"] == "points"
+    assert HeatmapConfig.for_task(get_task("rope")).second == "mixture"
+    cloud = tshirt[0].points
+    c = policy.propose(cloud, n=16, seed=2)
+    gap = np.linalg.norm(c.points[:, :, None, :] - cloud[None, None], axis=-1).min(axis=-1)
+    assert gap.max() <= policy.heatmap_config.max_refine_m + 2 * get_task("tshirt").voxel_size
+    assert oracle_fidelity(policy, tshirt).median_cm < 0.01
+    fit = sample_fidelity(policy, tshirt, n=32, seed=5)
+    untrained = sample_fidelity(HeatmapPolicy("tshirt", policy.model_config, device="cpu"), tshirt, n=32, seed=5)
+    assert fit.median_cm < 0.5 * untrained.median_cm, (fit, untrained)
