@@ -13,5 +13,5 @@ TASKS = ("granular", "rope", "tshirt")  # hardware.tasks.TASKS
 MODES = ("guided", "ranking", "autonomous")  # sessions.SessionMode's interactive modes (deformpam run --mode)
 PRESETS = ("default", "small", "tiny")  # policy.config.PRESETS
 PIPELINE_METHODS = ("sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random")  # console.experiments.pipeline.ALL_METHODS
-EXTRA_PIPELINE_METHODS = ("heatmap",)  # console.experiments.pipeline.EXTRA_METHODS
+EXTRA_PIPELINE_METHODS = ("heatmap", "heatmap-pam")  # console.experiments.pipeline.EXTRA_METHODS
 SESSIONS_ENV = "DEFORMPAM_SESSIONS"  # sessions.store.ENV_VAR

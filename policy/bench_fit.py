@@ -138,6 +138,37 @@ def oracle_fidelity(policy: DiffusionPolicy, states, n: int = 32, seed: int = 0,
     return _summarise(dists)
 
 
+def _reach_from_cloud(target: np.ndarray, xyz: np.ndarray, reach: float) -> np.ndarray:
+    """The nearest cloud point to each target (n, 3), moved towards it by a perfect offset of at most ``reach``."""
+    near = xyz[np.linalg.norm(target[:, None] - xyz[None], axis=-1).argmin(axis=1)]
+    gap = target - near
+    size = np.linalg.norm(gap, axis=-1, keepdims=True)
+    return near + gap * np.minimum(1.0, reach / np.maximum(size, 1e-12))
+
+
+def heatmap_oracle_fidelity(policy, states, seed: int = 0) -> Fidelity:
+    """The precision the head's form allows a perfect network: every label with its first point (and, with
+    ``second="points"``, its second) moved to the nearest point of the policy's own input cloud (the only
+    places a heatmap can choose) and from there by the refinement offset (up to its bound), a mixture's
+    second point exact; measured like ``policy.bench_fit.sample_fidelity``."""
+    d, per = [], []
+    for i, st in enumerate(states):
+        labels = state_actions(st)
+        xyz, frame = policy.normalizer.prepare(np.asarray(st.points, np.float32), np.random.default_rng(seed + i))
+        norm = frame.to_norm(labels)
+        reach = policy.net.max_refine if policy.net.refine is not None else 0.0
+
+        first = _reach_from_cloud(norm[:, 0], xyz, reach)
+        second = _reach_from_cloud(norm[:, 1], xyz, reach) if policy.net.points_second else first + norm[:, 1] - norm[:, 0]
+        snapped = np.stack([first, second], axis=1)
+        got = nearest_label(policy.task.clip_to_workspace(frame.to_world(snapped)), labels, policy.task.primitive.ordered)
+        d.append(got[0])
+        per.append(got[1])
+    dd, pp = np.concatenate(d), np.concatenate(per)
+    return Fidelity(float(np.mean(dd <= WITHIN_M)), float(np.median(dd) * 100), len(dd),
+                    (float(np.median(pp[:, 0]) * 100), float(np.median(pp[:, 1]) * 100)))
+
+
 def sample_gains(policy: DiffusionPolicy, states, cells, n: int = 8, seed: int = 0) -> dict[str, float]:
     """Mean one-step lookahead gain (the task's success metric) of the policy's samples and of the labelled
     a0 on the same simulated states: what the fidelity figures mean for the task."""
@@ -221,7 +252,6 @@ def _bench_fit_heatmap(task, states, cells, mcfg, epochs, model, out_dir, tmp, s
                        train_overrides, progress, collect_s, curve) -> dict[str, Any]:
     """``bench_fit`` for the heatmap head: the same states, budget (one step per epoch) and measures."""
     from policy.heatmap import HeatmapPolicy, HeatmapTrainConfig, train_heatmap
-    from policy.heatmap import oracle_fidelity as heatmap_oracle
 
     cfg = HeatmapTrainConfig(epochs=epochs, batch_size=len(states), model=mcfg, seed=seed, progress=progress,
                              val_fraction=0.0, **(train_overrides or {}))
@@ -230,7 +260,7 @@ def _bench_fit_heatmap(task, states, cells, mcfg, epochs, model, out_dir, tmp, s
     train_s = time.perf_counter() - t1
     policy = HeatmapPolicy.load(out_dir, task=task, device="cpu")
     fid = sample_fidelity(policy, states, n=n_samples, seed=seed + 1000)
-    oracle = heatmap_oracle(policy, states, seed=seed + 1000)
+    oracle = heatmap_oracle_fidelity(policy, states, seed=seed + 1000)
     gains = sample_gains(policy, states, cells, seed=seed + 2000) if cells else {}
     if tmp is not None:
         tmp.cleanup()

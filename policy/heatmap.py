@@ -183,39 +183,50 @@ def _gather(hid: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(hid, 1, idx[..., None].expand(-1, -1, hid.shape[-1]))
 
 
-def heatmap_loss(net: HeatmapNet, xyz: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor,
-                 centre: torch.Tensor | None, sigma: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """Cross-entropy of the first points' soft targets + the second points' negative log-likelihood
-    (normalised units), both averaged over the labelled actions."""
-    _, glob, hid, logits = net(xyz, centre)
+def action_terms(net: HeatmapNet, xyz: torch.Tensor, hid: torch.Tensor, glob: torch.Tensor, logits: torch.Tensor,
+                 actions: torch.Tensor, sigma: float) -> dict[str, torch.Tensor]:
+    """Each action's loss terms (B, A): the first point's cross-entropy against its soft target, the second
+    point's (mixture NLL or cross-entropy), and the refinement error in units of sigma (when refined).
+    Their negated sum is the head's log-likelihood score of the action (stage 2 compares it)."""
     first, second = actions[:, :, 0], actions[:, :, 1]
     d2 = torch.cdist(first, xyz).square()  # (B, A, P)
     target = torch.softmax(-d2 / (2.0 * sigma * sigma), dim=-1)
-    ce = -(target * torch.log_softmax(logits, dim=-1)[:, None, :]).sum(-1)
-    # the second point's mixture, conditioned on the cloud point nearest the label's first point
+    terms = {"pick_ce": -(target * torch.log_softmax(logits, dim=-1)[:, None, :]).sum(-1)}
+    # the second point, conditioned on the cloud point nearest the action's first point
     near = d2.argmin(-1)
     at = _gather(hid, near)
     d2b = torch.cdist(second, xyz).square()
-    if net.points_second:  # cross-entropy of the second point's soft target, given the label's first point
+    if net.points_second:  # cross-entropy of the second point's soft target
         target2 = torch.softmax(-d2b / (2.0 * sigma * sigma), dim=-1)
-        nll = -(target2 * torch.log_softmax(net.second_logits(xyz, hid, first, at), dim=-1)).sum(-1)
+        terms["place_nll"] = -(target2 * torch.log_softmax(net.second_logits(xyz, hid, first, at), dim=-1)).sum(-1)
     else:
         logw, mean, log_sigma = net.mixture(at, glob)
-        nll = -mixture_log_prob(logw, mean, log_sigma, second - first)
-    n = mask.sum().clamp(min=1.0)
-    pick, place = (ce * mask).sum() / n, (nll * mask).sum() / n
-    parts = {"pick_ce": float(pick.detach()), "place_nll": float(place.detach())}
-    loss = pick + place
-    if net.refine is not None:  # the nearest point's offset onto the label's first point, in units of sigma
+        terms["place_nll"] = -mixture_log_prob(logw, mean, log_sigma, second - first)
+    if net.refine is not None:  # the nearest point's offset onto the action's first point
         err = (net.refined(torch.gather(xyz, 1, near[..., None].expand(-1, -1, 3)), at) - first).square().sum(-1)
         if net.points_second:  # the second grasp is refined from its nearest point the same way
             near2 = d2b.argmin(-1)
             err = err + (net.refined(torch.gather(xyz, 1, near2[..., None].expand(-1, -1, 3)), _gather(hid, near2))
                          - second).square().sum(-1)
-        refine = (err / (2.0 * sigma * sigma) * mask).sum() / n
-        loss = loss + refine
-        parts["refine"] = float(refine.detach())
-    return loss, parts
+        terms["refine"] = err / (2.0 * sigma * sigma)
+    return terms
+
+
+def action_scores(net: HeatmapNet, xyz: torch.Tensor, actions: torch.Tensor, centre: torch.Tensor | None,
+                  sigma: float) -> torch.Tensor:
+    """The head's log-likelihood score (B, A) of ``actions`` (normalised) on clouds ``xyz``: minus its training
+    loss, action by action (what Diffusion-DPO's ELBO is for the diffusion head, here exact)."""
+    _, glob, hid, logits = net(xyz, centre)
+    return -sum(action_terms(net, xyz, hid, glob, logits, actions, sigma).values())
+
+
+def heatmap_loss(net: HeatmapNet, xyz: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor,
+                 centre: torch.Tensor | None, sigma: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """The training loss: every term of ``action_terms`` averaged over the labelled actions."""
+    _, glob, hid, logits = net(xyz, centre)
+    n = mask.sum().clamp(min=1.0)
+    terms = {k: (v * mask).sum() / n for k, v in action_terms(net, xyz, hid, glob, logits, actions, sigma).items()}
+    return sum(terms.values()), {k: float(v.detach()) for k, v in terms.items()}
 
 
 class HeatmapPolicy:
@@ -287,6 +298,21 @@ class HeatmapPolicy:
         order = torch.argsort(score, descending=True, stable=True)
         return acts[order].numpy(), score[order].numpy()
 
+    @property
+    def sigma(self) -> float:
+        """The soft target's width in normalised units (what the scores are measured with)."""
+        return self.heatmap_config.pick_sigma_m / self.normalizer.xy_scale
+
+    @torch.no_grad()
+    def log_likelihood(self, state: EncodedState, points: np.ndarray) -> np.ndarray:
+        """The head's log-likelihood score (n,) of actions ``points`` (n, 2, 3), world frame, on ``state``."""
+        x = torch.from_numpy(state.frame.to_norm(np.asarray(points, np.float32)).astype(np.float32))[None]
+        glob = self.net.context(state.ctx, state.centre)
+        hid = self.net.point_hidden(state.ctx, glob)
+        terms = action_terms(self.net, state.xyz, hid, glob, self.net.logit(hid)[..., 0], x.to(self.device),
+                             self.sigma)
+        return (-sum(terms.values()))[0].cpu().numpy().astype(np.float32)
+
     def propose_state(self, state: EncodedState, n: int, seed: int) -> Candidates:
         if n < 1:
             raise ConfigError(f"n must be at least 1, got {n}")
@@ -341,40 +367,6 @@ class HeatmapPolicy:
         return policy
 
 
-def _reach_from_cloud(target: np.ndarray, xyz: np.ndarray, reach: float) -> np.ndarray:
-    """The nearest cloud point to each target (n, 3), moved towards it by a perfect offset of at most ``reach``."""
-    near = xyz[np.linalg.norm(target[:, None] - xyz[None], axis=-1).argmin(axis=1)]
-    gap = target - near
-    size = np.linalg.norm(gap, axis=-1, keepdims=True)
-    return near + gap * np.minimum(1.0, reach / np.maximum(size, 1e-12))
-
-
-def oracle_fidelity(policy: HeatmapPolicy, states, seed: int = 0):
-    """The precision the head's form allows a perfect network: every label with its first point (and, with
-    ``second="points"``, its second) moved to the nearest point of the policy's own input cloud (the only
-    places a heatmap can choose) and from there by the refinement offset (up to its bound), a mixture's
-    second point exact; measured like ``policy.bench_fit.sample_fidelity``."""
-    from policy.bench_fit import Fidelity, nearest_label
-    from policy.data import state_actions
-
-    d, per = [], []
-    for i, st in enumerate(states):
-        labels = state_actions(st)
-        xyz, frame = policy.normalizer.prepare(np.asarray(st.points, np.float32), np.random.default_rng(seed + i))
-        norm = frame.to_norm(labels)
-        reach = policy.net.max_refine if policy.net.refine is not None else 0.0
-
-        first = _reach_from_cloud(norm[:, 0], xyz, reach)
-        second = _reach_from_cloud(norm[:, 1], xyz, reach) if policy.net.points_second else first + norm[:, 1] - norm[:, 0]
-        snapped = np.stack([first, second], axis=1)
-        got = nearest_label(policy.task.clip_to_workspace(frame.to_world(snapped)), labels, policy.task.primitive.ordered)
-        d.append(got[0])
-        per.append(got[1])
-    dd, pp = np.concatenate(d), np.concatenate(per)
-    return Fidelity(float(np.mean(dd <= 0.02)), float(np.median(dd) * 100), len(dd),
-                    (float(np.median(pp[:, 0]) * 100), float(np.median(pp[:, 1]) * 100)))
-
-
 def is_heatmap_checkpoint(directory) -> bool:
     """A folder that holds a heatmap head (and no diffusion policy)."""
     d = Path(directory)
@@ -418,7 +410,7 @@ def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainCon
     """Train the heatmap head on stage-1 ``states`` (``SLState``s or an ``SLDataset``); writes
     ``heatmap.json`` + ``heatmap.safetensors`` + ``heatmap.png`` into ``out_dir``; returns the summary.
     ``on_epoch(epoch, policy)``: as for ``policy.train_sl.train`` (sample fidelity beside the loss)."""
-    from policy.train_sl import plot_losses, progress_bar
+    from policy.training_ui import plot_losses, progress_bar
 
     states = list(getattr(states, "states", states))
     if not states:

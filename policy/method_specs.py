@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-ROLES = ("sl", "dpo", "sl+sl", "reward", "heatmap")
+ROLES = ("sl", "dpo", "sl+sl", "reward", "heatmap", "heatmap-dpo")
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,8 @@ class MethodSpec:
             need |= {"dpo", "sl"}
         elif self.scorer == "explicit":
             need |= {"reward"}
+        elif self.scorer == "heatmap-implicit":
+            need |= {"heatmap", "heatmap-dpo"}
         return tuple(r for r in ROLES if r in need)
 
 
@@ -38,4 +40,6 @@ METHODS: dict[str, MethodSpec] = {m.name: m for m in (
     MethodSpec("random", "sl", "none", "random", "SL proposes, one candidate chosen at random"),
     MethodSpec("heatmap", "heatmap", "none", "first",
                "stage-1 heatmap head alone (not the paper's; policy/heatmap.py): its most likely sample first"),
+    MethodSpec("heatmap-pam", "heatmap", "heatmap-implicit", "argmax",
+               "heatmap head proposes, the implicit reward of its DPO finetune selects (policy/heatmap_dpo.py)"),
 )}

@@ -10,6 +10,7 @@ sl+explicit-ras     SL          explicit BT head       argmax   sl, reward
 deformpam           SL          implicit (DPO vs SL)   argmax   sl, dpo
 random              SL          -                      random   sl
 heatmap             heatmap     -                      first    heatmap (policy.heatmap; not the paper's)
+heatmap-pam         heatmap     implicit (its DPO)     argmax   heatmap, heatmap-dpo (policy.heatmap_dpo)
 ==================  ==========  =====================  =======  =================================================
 
 ``sl`` tries its samples in proposal order, which is a random choice in distribution; ``random``
@@ -190,15 +191,20 @@ def build_method(name: str, checkpoints: Mapping[str, Any], *, device="auto", dr
         raise ConfigError(f"method {name!r} needs checkpoints for roles {list(spec.requires)}; missing: {missing}")
     models = {r: _load(r, checkpoints[r], device) for r in spec.requires}
     heatmaps = [r for r, m in models.items() if getattr(m, "head", None) == "heatmap"]
-    if "heatmap" in models and "heatmap" not in heatmaps:
-        raise ConfigError("the 'heatmap' checkpoint is a diffusion policy, not a heatmap head (train one with "
-                          "'deformpam train heatmap', or give this one as the SL policy)")
+    for role in ("heatmap", "heatmap-dpo"):
+        if role in models and role not in heatmaps:
+            raise ConfigError(f"the '{role}' checkpoint is a diffusion policy, not a heatmap head (train one with "
+                              f"'deformpam train {role}', or give this one as the SL or DPO policy)")
     if heatmaps and spec.scorer == "implicit":
         raise ConfigError(f"method {name!r} scores with the implicit reward, which compares two diffusion models; "
                           f"the {'/'.join(heatmaps)} checkpoint is a heatmap head (run it with method 'sl' or 'random')")
     scorer: Scorer | None = None
     if spec.scorer == "implicit":
         scorer = ImplicitScorer(models["dpo"], models["sl"], draws=draws, check_reference=check_reference)
+    elif spec.scorer == "heatmap-implicit":
+        from policy.heatmap_dpo import HeatmapImplicitScorer
+
+        scorer = HeatmapImplicitScorer(models["heatmap-dpo"], models["heatmap"], check_reference=check_reference)
     elif spec.scorer == "explicit":
         from policy.explicit import ExplicitScorer
 

@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sl-sl", type=Path, default=None, metavar="CKPT", help="SL+SL checkpoint (method sl+sl)")
     p.add_argument("--heatmap", type=Path, default=None, metavar="CKPT",
                    help="heatmap-head checkpoint ('deformpam train heatmap'; method heatmap, not the paper's)")
+    p.add_argument("--heatmap-dpo", type=Path, default=None, metavar="CKPT",
+                   help="DPO finetune of --heatmap ('deformpam train heatmap-dpo'): its implicit reward selects "
+                        "(method heatmap-pam)")
     p.add_argument("--method", default=None, choices=sorted(METHODS),
                    help="which of the paper's methods proposes and selects (default: deformpam with --dpo, else sl)")
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per step (default 8)")
@@ -73,7 +76,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     from console.runtime.config import RunConfig
 
     return RunConfig(task=args.task, mode=args.mode, policy=args.policy, dpo=args.dpo, reward=args.reward,
-                     sl_sl=args.sl_sl, heatmap=args.heatmap, method=args.method, seed=args.seed,
+                     sl_sl=args.sl_sl, heatmap=args.heatmap, heatmap_dpo=args.heatmap_dpo,
+                     method=args.method, seed=args.seed,
                      n_candidates=args.candidates,
                      sessions=args.sessions, host=args.host, port=args.port, object_name=args.object,
                      record_frames=args.record_frames)

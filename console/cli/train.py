@@ -53,6 +53,16 @@ OUT/heatmap.json + OUT/heatmap.safetensors and OUT/heatmap.png. Run it with 'def
 DPO and RAS stay with 'train sl'. Not resumable: a rerun trains from the start and replaces OUT."""
 
 
+HEATMAP_DPO_DESCRIPTION = """\
+Stage 2 for the heatmap head (not the paper's): a copy of the SL heatmap head (--sl, from 'train
+heatmap'; it also stays, frozen, as the reference) is finetuned with DPO on the head's exact
+log-likelihood score, over the same preference pairs as 'train dpo' (ranking-mode sessions whose
+candidates the heatmap head proposed: 'deformpam run --mode ranking --policy SL'). Its implicit reward
+(finetune minus reference score) selects among the SL head's candidates: 'deformpam run --heatmap SL
+--heatmap-dpo OUT' (method heatmap-pam). Writes OUT/heatmap.json + OUT/heatmap.safetensors and OUT/dpo.png.
+Not resumable: a rerun trains from the start and replaces OUT. Defaults are HeatmapDPOConfig's."""
+
+
 def _add_selection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, choices=sorted(TASKS), help="the task whose states to train on")
     p.add_argument("--data", type=Path, default=None, metavar="DIR",
@@ -121,6 +131,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--temperature", type=float, default=None, metavar="TAU",
                    help="proposals draw from the heatmap's softmax at this temperature (default: HeatmapConfig's)")
     h.set_defaults(func=train_heatmap)
+
+    hd = tsub.add_parser("heatmap-dpo", help="stage 2 for the heatmap head: DPO on its exact likelihood "
+                         "(not the paper's)", description=HEATMAP_DPO_DESCRIPTION,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_stage2(hd, "checkpoint folder to write (replaced if it exists)")
+    _add_schedule(hd, "passes over the preference states (default: HeatmapDPOConfig's 40)")
+    hd.add_argument("--beta", type=float, default=None, help="β of the loss on score differences (default 1)")
+    hd.set_defaults(func=train_heatmap_dpo)
 
     d = tsub.add_parser("dpo", help="stage 2: Diffusion-DPO finetuning of the SL policy on ranked states",
                         description=DPO_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -236,11 +254,31 @@ def train_heatmap(args: argparse.Namespace) -> int:
     return 0
 
 
+def train_heatmap_dpo(args: argparse.Namespace) -> int:
+    from policy.heatmap_dpo import HeatmapDPOConfig
+    from policy.heatmap_dpo import train_heatmap_dpo as fit
+
+    console = Console(stderr=args.json)
+    data = _preference_data(args, console)
+    kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size", beta="beta")
+    cfg = HeatmapDPOConfig(seed=args.seed, device=args.device, progress=True, pairs=_pairs(args), **kw)
+    summary = fit(args.sl, data, args.out, cfg)
+    _report(console, args, {**summary, "model_id": summary["model_id"]}, f"checkpoint: {args.out}/heatmap.json   "
+            f"curves: {args.out}/dpo.png")
+    return 0
+
+
 def _check_sl(path: Path, task: str) -> None:
     """Refuse an SL checkpoint of another task before any data is read (the JSON only, no weights)."""
+    from policy import heatmap
     from policy.checkpoint import read_meta
 
-    found = read_meta(path)["task"]
+    if heatmap.is_heatmap_checkpoint(path):
+        meta = read_meta(path, meta_file=heatmap.META_FILE, fmt=heatmap.FORMAT, versions=(heatmap.FORMAT_VERSION,),
+                         required=heatmap.REQUIRED, kind="heatmap policy")
+    else:
+        meta = read_meta(path)
+    found = meta["task"]
     if found != task:
         raise UsageError(f"--sl {path} is a '{found}' policy, not a '{task}' one")
 

@@ -60,7 +60,7 @@ def add_parser(sub: argparse._SubParsersAction, name: str, help: str = HELP) -> 
     p.add_argument("--no-sweep", action="store_true", help="skip the final-coverage-against-N sweep")
     p.add_argument("--methods", default=",".join(PIPELINE_METHODS),
                    help="comma-separated methods to evaluate (default: the paper's; also "
-                        f"{', '.join(EXTRA_PIPELINE_METHODS)}: the heatmap head, policy/heatmap.py)")
+                        f"{', '.join(EXTRA_PIPELINE_METHODS)}: the heatmap head and its DPO stage 2, policy/heatmap*.py)")
     p.add_argument("--model", choices=["small", "default", "tiny"], default=None,
                    help="network preset (default: small on CPU, the paper-sized default on CUDA)")
     p.add_argument("--sl-epochs", type=int, default=None, help="SL epochs (default: the trainer's for the device)")

@@ -31,14 +31,14 @@ if TYPE_CHECKING:  # the step loop (PyBullet, torch) is imported by the stages t
 PAPER_SIZES = {"granular": (400, 200), "rope": (200, 100), "tshirt": (200, 146)}
 ALL_METHODS = ("sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random")
 #: Methods beside the paper's, run only when asked for (--methods): the heatmap head (policy/heatmap.py).
-EXTRA_METHODS = ("heatmap",)
+EXTRA_METHODS = ("heatmap", "heatmap-pam")
 KNOWN_METHODS = ALL_METHODS + EXTRA_METHODS
 SWEEP_NS = (1, 2, 4, 8, 16)
 SWEEP_METHODS = ("deformpam", "random")
 SELECTION_FIELDS = ("methods", "sweep_ns")
 #: Fields that change how fast a run goes, never what it records: a rerun may differ in them.
 SPEED_FIELDS = ("stage1_workers",)
-EVAL_ORDER = ("sl", "deformpam", "heatmap", "random", "dpo+implicit-ras", "sl+explicit-ras", "sl+sl")
+EVAL_ORDER = ("sl", "deformpam", "heatmap", "heatmap-pam", "random", "dpo+implicit-ras", "sl+explicit-ras", "sl+sl")
 EVAL_SEED = 100_000  # evaluation trials start here; collection seeds count up from 0 and 50_000
 STAGE2_SEED = 50_000
 
@@ -345,17 +345,25 @@ class Pipeline:
         self.progress("training heatmap", 1, 1)
         return {"checkpoint": str(self.out / "heatmap"), "states": len(data.states), "summary": summary}
 
-    def collect_stage2(self, sl_dir: Path) -> dict[str, Any]:
+    def collect_stage2(self, sl_dir: Path, proposer: str = "sl") -> dict[str, Any]:
+        """Stage-2 ranking on the proposals of ``sl_dir`` (``proposer``: "sl", or "heatmap" for the
+        heatmap head's own stage 2, on the same seeds)."""
         from console.runtime.headless import run_headless
         from console.runtime.operators import oracle_choice
         from policy.methods import build_method
 
         c = self.cfg
-        method = build_method("sl", {"sl": sl_dir}, device=c.device)
+        method = build_method(proposer, {proposer: sl_dir}, device=c.device)
         rep = run_headless(c.task, "ranking", self.store, states=c.stage2_states, seed=c.seed + STAGE2_SEED,
                            method=method, n_candidates=c.n_candidates, choose=oracle_choice(c.k_aux),
                            on_step=self._on_step("stage 2: on-policy ranking", c.stage2_states))
         return {"session": rep.session, "states": c.stage2_states, "trials": len(rep.trials)}
+
+    def train_heatmap_dpo(self, sl_dir: Path, session: str) -> dict[str, Any]:
+        from policy.heatmap_dpo import HeatmapDPOConfig, train_heatmap_dpo
+
+        return self._train_on_preferences("heatmap_dpo", "training heatmap DPO", train_heatmap_dpo,
+                                          HeatmapDPOConfig, self.cfg.dpo_epochs, sl_dir, session)
 
     def train_dpo(self, sl_dir: Path, session: str) -> dict[str, Any]:
         from policy.dpo import DPOConfig, train_dpo
@@ -424,7 +432,8 @@ class Pipeline:
             sl = self._here(self._stage("train_sl", lambda: self.train_sl("sl", (s1["session"],), False))["checkpoint"])
             need = {r for m in c.methods for r in _roles(m)} | ({"dpo"} if c.sweep_ns else set())
             # stage 2 only when a stage-2 model is evaluated (an SL-only study skips it)
-            s2 = self._stage("stage2_collect", lambda: self.collect_stage2(sl)) if need - {"sl", "heatmap"} else None
+            s2 = (self._stage("stage2_collect", lambda: self.collect_stage2(sl))
+                  if need - {"sl", "heatmap", "heatmap-dpo"} else None)
         except NotFinished as exc:
             raise UsageError(f"nothing to report in {self.out} yet: stage {exc} has not finished") from None
         ckpts: dict[str, Path] = {"sl": sl}
@@ -434,6 +443,9 @@ class Pipeline:
                 self._stage("train_reward", lambda: self.train_reward(sl, s2["session"]))["checkpoint"]),
             "heatmap": lambda: self._here(self._stage("train_heatmap", lambda: self.train_heatmap(s1["session"]))[
                 "checkpoint"]),
+            "heatmap-dpo": lambda: self._here(self._stage("train_heatmap_dpo", lambda: self.train_heatmap_dpo(
+                ckpts["heatmap"], self._stage("stage2_collect_heatmap", lambda: self.collect_stage2(
+                    ckpts["heatmap"], "heatmap"))["session"]))["checkpoint"]),
             "sl+sl": lambda: self._here(self._stage("train_sl_sl", lambda: self.train_sl(
                 "sl_sl", (s1["session"], s2["session"]), True,
                 warm_from=sl if c.sl_sl_warm_start else None))["checkpoint"]),

@@ -27,9 +27,10 @@ class RunConfig:
     """One run of the cell loop on the simulated cell.
 
     task: the task's name. mode: the session's mode (a ``SessionMode`` or its value). policy, dpo,
-    reward, sl_sl, heatmap: checkpoint folders by role (SL proposer, DPO model, explicit reward head, SL+SL,
-    the heatmap head); method: the method by name (default: deformpam with ``dpo``, sl+explicit-ras with
-    ``reward``, sl+sl with only ``sl_sl``, heatmap with only ``heatmap``, else sl). seed: the first trial's initial state.
+    reward, sl_sl, heatmap, heatmap_dpo: checkpoint folders by role (SL proposer, DPO model, explicit reward
+    head, SL+SL, the heatmap head and its DPO finetune); method: the method by name (default: deformpam with
+    ``dpo``, sl+explicit-ras with ``reward``, sl+sl with only ``sl_sl``, heatmap-pam with ``heatmap_dpo``,
+    heatmap with only ``heatmap``, else sl). seed: the first trial's initial state.
     n_candidates: proposals per step. sessions: the store's root (None: the default root).
     host, port: the viewer's address. object_name: the object whose target the console's ``t``
     captures (default: the task's name). record_frames: store each step's RGB-D frame as well as its
@@ -42,6 +43,7 @@ class RunConfig:
     reward: Path | None = None
     sl_sl: Path | None = None
     heatmap: Path | None = None
+    heatmap_dpo: Path | None = None
     method: str | None = None
     seed: int = 0
     n_candidates: int = 8
@@ -73,7 +75,7 @@ class RunConfig:
     def checkpoints(self) -> dict[str, Path]:
         """The checkpoint folders given, by ``policy.methods`` role."""
         ckpts = {"sl": self.policy, "dpo": self.dpo, "reward": self.reward, "sl+sl": self.sl_sl,
-                 "heatmap": self.heatmap}
+                 "heatmap": self.heatmap, "heatmap-dpo": self.heatmap_dpo}
         return {k: v for k, v in ckpts.items() if v is not None}
 
     @property
@@ -82,8 +84,8 @@ class RunConfig:
         ckpts = self.checkpoints
         if not ckpts:
             return None
-        if self.method is None and set(ckpts) == {"heatmap"}:
-            return "heatmap"
+        if self.method is None and set(ckpts) <= {"heatmap", "heatmap-dpo"}:
+            return "heatmap-pam" if "heatmap-dpo" in ckpts else "heatmap"
         return self.method or ("deformpam" if "dpo" in ckpts else "sl+explicit-ras" if "reward" in ckpts else
                                "sl+sl" if "sl" not in ckpts else "sl")
 

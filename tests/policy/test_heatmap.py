@@ -11,9 +11,10 @@ import pytest
 from hardware.errors import ConfigError
 from hardware.tasks import get_task
 from policy.bench_fit import collect_fit_states, sample_fidelity
+from policy.bench_fit import heatmap_oracle_fidelity as oracle_fidelity
 from policy.checkpoint import CheckpointError, load_policy
 from policy.config import ModelConfig
-from policy.heatmap import HeatmapConfig, HeatmapPolicy, HeatmapTrainConfig, oracle_fidelity, train_heatmap
+from policy.heatmap import HeatmapConfig, HeatmapPolicy, HeatmapTrainConfig, train_heatmap
 from policy.methods import build_method
 
 
@@ -108,3 +109,34 @@ def test_a_flings_second_grasp_is_a_second_heatmap_on_the_cloth(tmp_path):
     fit = sample_fidelity(policy, tshirt, n=32, seed=5)
     untrained = sample_fidelity(HeatmapPolicy("tshirt", policy.model_config, device="cpu"), tshirt, n=32, seed=5)
     assert fit.median_cm < 0.5 * untrained.median_cm, (fit, untrained)
+
+
+def test_dpo_on_the_heads_likelihood_moves_the_implicit_reward_towards_the_preferred_action(states, trained,
+                                                                                          tmp_path):
+    """Stage 2 for the heatmap head: pairs that prefer one labelled action over another raise its implicit
+    reward against the SL reference, on the training states."""
+    from hardware.annotation import RankingAnnotation
+    from policy.data import Trial
+    from policy.heatmap_dpo import HeatmapDPOConfig, HeatmapImplicitScorer, train_heatmap_dpo
+    from policy.pairs import PreferenceSample
+
+    sl = load_policy(trained[1], device="cpu")
+    # three labelled alternatives of each state: the first ranked above the other two
+    prefs = [PreferenceSample(st.points, st.actions[1:4], RankingAnnotation(3, (0, 1, 2), ()), Trial("toy", i),
+                              split="train") for i, st in enumerate(states)]
+    summary = train_heatmap_dpo(sl, prefs, tmp_path, HeatmapDPOConfig(epochs=30, lr=1e-3, warmup_steps=2, device="cpu",
+                                                                      progress=False))
+    dpo = load_policy(tmp_path, device="cpu")
+    assert summary["sl_model_id"] == sl.model_id and summary["final_train_acc"] > 0.9
+    scorer = HeatmapImplicitScorer(dpo, sl)
+    for st in states:
+        r = scorer.score(st.points, st.actions[1:4], seed=0)
+        assert r[0] > r[1] and r[0] > r[2], r
+    m = build_method("heatmap-pam", {"heatmap": trained[1], "heatmap-dpo": tmp_path}, device="cpu")
+    d = m.propose_and_select(states[0].points, n=8, seed=1, check=lambda action: (True, "safe"))
+    assert d.ok and d.rewards is not None and d.index == int(np.argmax(d.rewards))
+    other = load_policy(trained[1], device="cpu")
+    other.net.logit.bias.data += 1.0
+    other.refresh_id()
+    with pytest.raises(CheckpointError, match="finetuned from SL model"):
+        HeatmapImplicitScorer(dpo, other)

@@ -110,7 +110,7 @@ def tiny_models():
 def test_the_paper_methods_are_selectable_by_name(tiny_models):
     sl, dpo = tiny_models
     assert sorted(METHODS) == sorted(["sl", "sl+sl", "dpo+implicit-ras", "sl+explicit-ras", "deformpam", "random",
-                                      "heatmap"])  # the paper's six, and the heatmap head beside them
+                                      "heatmap", "heatmap-pam"])  # the paper's six, and the heatmap head's two
     assert method_spec("deformpam").requires == ("sl", "dpo")
     assert method_spec("sl+explicit-ras").requires == ("sl", "reward")
     assert method_spec("sl+sl").requires == ("sl+sl",)

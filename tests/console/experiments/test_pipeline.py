@@ -246,19 +246,26 @@ def test_an_sl_only_study_collects_no_stage_2(tmp_path, capsys):
     assert set(stages) == {"stage1_collect", "train_sl", "eval:sl"}
 
 
-def test_the_heatmap_head_runs_beside_sl_without_a_stage_2(tmp_path, capsys):
-    """An extra method, asked for by name: trained on the same stage-1 session, evaluated on the same seeds."""
+def test_the_heatmap_head_and_its_stage_2_run_beside_sl(tmp_path, capsys):
+    """Extra methods, asked for by name: the head trained on the same stage-1 session, its own stage 2
+    ranked on its own proposals (the diffusion SL's stage 2 is not needed), evaluated on the same seeds."""
     out = tmp_path / "rope"
-    assert main(["experiment", "--task", "rope", "--quick", "--methods", "sl,heatmap", "--no-sweep",
+    assert main(["experiment", "--task", "rope", "--quick", "--methods", "sl,heatmap,heatmap-pam", "--no-sweep",
                  "--out", str(out), "--json"]) == 0
     report = json.loads((out / "report.json").read_text())
-    assert list(report["methods"]) == ["sl", "heatmap"]
+    assert list(report["methods"]) == ["sl", "heatmap", "heatmap-pam"]
     stages = json.loads((out / "stages.json").read_text())
-    assert {"train_heatmap", "eval:heatmap"} <= set(stages) and "stage2_collect" not in stages
-    assert (out / "heatmap" / "heatmap.json").is_file()
+    assert {"train_heatmap", "eval:heatmap", "stage2_collect_heatmap", "train_heatmap_dpo",
+            "eval:heatmap-pam"} <= set(stages) and "stage2_collect" not in stages
+    assert (out / "heatmap" / "heatmap.json").is_file() and (out / "heatmap_dpo" / "heatmap.json").is_file()
     store = open_store(out / "sessions", create=False)
     try:
         info = store.get_session(stages["eval:heatmap"]["session"])
         assert info.policy["method"] == "heatmap" and set(info.policy) >= {"heatmap"}
+        pam = store.get_session(stages["eval:heatmap-pam"]["session"])
+        assert pam.policy["method"] == "heatmap-pam" and {"heatmap", "heatmap-dpo"} <= set(pam.policy)
+        ranked = list(store.steps(stages["stage2_collect_heatmap"]["session"]))
+        assert ranked and all(s.record.ranking is not None for s in ranked)
+        assert all(s.record.rewards is not None for s in store.steps(pam.id))
     finally:
         store.close()
