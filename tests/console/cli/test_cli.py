@@ -19,7 +19,7 @@ def test_help_lists_every_command(capsys):
 
 @pytest.mark.parametrize("cmd", [["sim"], ["demo"], ["bench", "sim"], ["bench", "expert"], ["bench", "policy"],
                                  ["bench", "safety"], ["bench", "perf"], ["train", "sl"], ["train", "dpo"],
-                                 ["train", "reward"], ["train", "heatmap"]])
+                                 ["train", "reward"], ["train", "heatmap"], ["train", "heatmap-dpo"]])
 def test_each_command_has_help(cmd, capsys):
     with pytest.raises(SystemExit) as exc:
         main([*cmd, "--help"])

@@ -118,3 +118,21 @@ def test_help_explains(stage, words, capsys):
     out = capsys.readouterr().out
     for w in [*words, "--sl", "--data", "--out", "--max-pairs"]:
         assert w in out, w
+
+
+def test_train_heatmap_dpo_finetunes_a_heatmap_head_and_refuses_a_diffusion_one(sl_dir, tmp_path, capsys):
+    from policy.heatmap import HeatmapTrainConfig, train_heatmap
+
+    hm = tmp_path / "hm"
+    train_heatmap(toy_states("rope", 4, n_points=300, seed=0), "rope", hm,
+                  HeatmapTrainConfig(epochs=1, batch_size=4, model=ModelConfig.tiny(), val_fraction=0.0,
+                                     progress=False, device="cpu"))
+    fill(tmp_path / "store")[0].close()
+    summary, _ = run_json(["train", "heatmap-dpo", "--task", "rope", "--sl", str(hm), "--data", str(tmp_path / "store"),
+                           "--out", str(tmp_path / "dpo"), "--epochs", "1", "--json"], capsys)
+    dpo = load_policy(tmp_path / "dpo", device="cpu")
+    assert summary["stage"] == "dpo" and summary["head"] == "heatmap" and summary["steps"] >= 1
+    assert dpo.checkpoint_meta["training"]["sl_model_id"] == load_policy(hm, device="cpu").model_id
+    rc = main(["train", "heatmap-dpo", "--task", "rope", "--sl", str(sl_dir), "--data", str(tmp_path / "store"),
+               "--out", str(tmp_path / "dpo2")])
+    assert rc == 2 and "is a diffusion policy" in capsys.readouterr().err
