@@ -1,4 +1,5 @@
-"""The small checkpoints shipped with the package (``policy/checkpoints/<task>/{sl,dpo}``) for the demo.
+"""The small checkpoints shipped with the package (``policy/checkpoints/<task>/{sl,dpo}``, and where shipped
+the heatmap head's ``{heatmap,heatmap-dpo}``) for the demo.
 
 They were trained by the project's own pipeline (``deformpam bench pipeline``); docs/BENCHMARKS.md
 gives the command and its figures. Only weights and JSON travel (``model.safetensors`` + ``policy.json``),
@@ -13,6 +14,10 @@ from hardware.errors import UsageError
 
 ROOT = Path(__file__).parent / "checkpoints"
 SHIP_FILES = ("policy.json", "model.safetensors", "loss.png")
+HEATMAP_FILES = ("heatmap.json", "heatmap.safetensors", "heatmap.png", "dpo.png")
+#: The checkpoint roles each demo method needs, and the folder (under the task's) of each role.
+METHOD_ROLES = {"deformpam": ("sl", "dpo"), "heatmap": ("heatmap",), "heatmap-pam": ("heatmap", "heatmap-dpo")}
+META_OF = {"sl": "policy.json", "dpo": "policy.json", "heatmap": "heatmap.json", "heatmap-dpo": "heatmap.json"}
 
 
 def shipped_tasks() -> list[str]:
@@ -21,14 +26,25 @@ def shipped_tasks() -> list[str]:
                   and (p / "dpo" / "policy.json").exists()) if ROOT.exists() else []
 
 
-def shipped_checkpoints(task: str) -> dict[str, Path]:
-    """``{"sl": dir, "dpo": dir}`` for ``task``; a clear error naming what is shipped when it is not."""
-    dirs = {role: ROOT / task / role for role in ("sl", "dpo")}
-    missing = [str(d) for d in dirs.values() if not (d / "policy.json").exists()]
+def shipped_methods(task: str) -> list[str]:
+    """The demo methods whose checkpoints are shipped for ``task``."""
+    return [m for m, roles in METHOD_ROLES.items() if all((ROOT / task / r / META_OF[r]).exists() for r in roles)]
+
+
+def shipped_checkpoints(task: str, method: str = "deformpam") -> dict[str, Path]:
+    """Role -> folder of ``method``'s shipped checkpoints for ``task`` (``{"sl", "dpo"}`` for deformpam);
+    a clear error naming what is shipped when they are not."""
+    if method not in METHOD_ROLES:
+        raise UsageError(f"the demo runs one of {sorted(METHOD_ROLES)}, not {method!r}")
+    dirs = {role: ROOT / task / role for role in METHOD_ROLES[method]}
+    missing = [str(d) for r, d in dirs.items() if not (d / META_OF[r]).exists()]
     if missing:
-        have = ", ".join(shipped_tasks()) or "none"
-        raise UsageError(f"no shipped checkpoint for task {task!r} (missing {', '.join(missing)}); shipped: {have}. "
-                         f"Train one with: deformpam bench pipeline --task {task}")
+        if method == "deformpam":
+            have = ", ".join(shipped_tasks()) or "none"
+            raise UsageError(f"no shipped checkpoint for task {task!r} (missing {', '.join(missing)}); shipped: "
+                             f"{have}. Train one with: deformpam bench pipeline --task {task}")
+        raise UsageError(f"no shipped {method} checkpoints for task {task!r} (missing {', '.join(missing)}); "
+                         f"shipped for {task}: {', '.join(shipped_methods(task)) or 'none'}")
     return dirs
 
 
@@ -41,6 +57,22 @@ def ship(task: str, run_dir: Path) -> dict[str, Path]:
             raise UsageError(f"{src} holds no checkpoint")
         dst.mkdir(parents=True, exist_ok=True)
         for name in SHIP_FILES:
+            if (src / name).exists():
+                shutil.copy2(src / name, dst / name)
+        out[role] = dst
+    return out
+
+
+def ship_heatmap(task: str, run_dir: Path) -> dict[str, Path]:
+    """Copy a pipeline run's heatmap head and its DPO finetune (``heatmap/``, ``heatmap_dpo/``; weights + JSON
+    + plots) into the package as ``heatmap`` and ``heatmap-dpo``."""
+    out = {}
+    for role, folder in (("heatmap", "heatmap"), ("heatmap-dpo", "heatmap_dpo")):
+        src, dst = Path(run_dir) / folder, ROOT / task / role
+        if not (src / "heatmap.json").exists():
+            raise UsageError(f"{src} holds no heatmap checkpoint")
+        dst.mkdir(parents=True, exist_ok=True)
+        for name in HEATMAP_FILES:
             if (src / name).exists():
                 shutil.copy2(src / name, dst / name)
         out[role] = dst

@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="headless: at most this many steps per trial (default: the task's limit)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first initial state (default 0)")
     p.add_argument("-n", "--candidates", type=int, default=8, help="candidates per step (default 8)")
+    p.add_argument("--method", default="deformpam", choices=["deformpam", "heatmap", "heatmap-pam"],
+                   help="deformpam (the paper's: SL diffusion proposes, DPO's implicit reward picks; default), "
+                        "heatmap-pam or heatmap (the heatmap head, where shipped: docs/decisions/0090)")
     p.add_argument("--host", default="127.0.0.1", help="viewer address (default 127.0.0.1; viser has no auth)")
     p.add_argument("--port", type=int, default=8080, help="viewer port (default 8080)")
     add_threads_option(p, "decide")
@@ -50,12 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def demo_method(task: str, n_candidates: int = 8):
-    """The ``deformpam`` method on the shipped checkpoints of ``task``."""
+def demo_method(task: str, n_candidates: int = 8, method: str = "deformpam"):
+    """``method`` (by default the paper's ``deformpam``) on the shipped checkpoints of ``task``."""
     from policy.methods import build_method
     from policy.shipped import shipped_checkpoints
 
-    return build_method("deformpam", shipped_checkpoints(task))
+    return build_method(method, shipped_checkpoints(task, method))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,14 +66,14 @@ def run(args: argparse.Namespace) -> int:
     from sessions import open_store
 
     task = get_task(args.task)
-    method = demo_method(task.name)
+    method = demo_method(task.name, method=args.method)
     store = open_store(args.out / "sessions")
     try:
         headless = args.headless or not (sys.stdin.isatty() and sys.stdout.isatty())
         from policy.shipped import shipped_checkpoints
 
         checkpoints = {role: f"{method.identities.get(role, '?')} ({path})"
-                       for role, path in shipped_checkpoints(task.name).items()}
+                       for role, path in shipped_checkpoints(task.name, method.name).items()}
         for line in preamble(task, checkpoints, initial_metrics(task.name, args.seed), args.seed,
                              headless=headless, out=args.out, store_root=store.root):
             print(line)
@@ -79,8 +82,9 @@ def run(args: argparse.Namespace) -> int:
         from console.runtime.config import RunConfig
         from console.tui.run import run_console
 
-        ckpts = shipped_checkpoints(task.name)
-        config = RunConfig(task=task.name, mode=args.mode, policy=ckpts["sl"], dpo=ckpts["dpo"], method=method.name,
+        ckpts = shipped_checkpoints(task.name, method.name)
+        config = RunConfig(task=task.name, mode=args.mode, policy=ckpts.get("sl"), dpo=ckpts.get("dpo"),
+                           heatmap=ckpts.get("heatmap"), heatmap_dpo=ckpts.get("heatmap-dpo"), method=method.name,
                            seed=args.seed, n_candidates=args.candidates, sessions=store.root, host=args.host,
                            port=args.port)
         return run_console(config, store, method=method)
@@ -135,7 +139,7 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
     if args.steps is not None and args.steps < 1:
         raise UsageError(f"--steps must be >= 1, got {args.steps}")
     console.print(f"[bold]demo[/]: {task.name} on the simulated cell, method [bold]{method.name}[/] "
-                  f"(SL {method.identities['sl']}, DPO {method.identities['dpo']}), N = {args.candidates}; "
+                  f"({', '.join(f'{r} {i}' for r, i in method.identities.items())}), N = {args.candidates}; "
                   "no terminal or --headless, so RAS decides every step")
     pics = args.out / task.name
     rows: list[tuple] = []

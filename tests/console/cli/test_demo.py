@@ -90,3 +90,36 @@ def test_the_demo_says_the_task_its_starting_metrics_checkpoints_and_what_to_do_
     assert headless[:3] == app[:3]
     assert f"pictures go to {tmp_path / 'tshirt'}/trial*_step_NNN.png" in headless[3]
     assert f"deformpam sessions --sessions {tmp_path / 'sessions'} list" in headless[4]
+
+
+def test_demo_runs_the_heatmap_heads_methods_where_they_are_shipped(tmp_path, monkeypatch, capsys):
+    from deformpam_toys import toy_states
+    from hardware.annotation import RankingAnnotation
+    from policy.config import ModelConfig
+    from policy.data import Trial
+    from policy.heatmap import HeatmapTrainConfig, train_heatmap
+    from policy.heatmap_dpo import HeatmapDPOConfig, train_heatmap_dpo
+    from policy.pairs import PreferenceSample
+
+    root = tmp_path / "shipped"
+    monkeypatch.setattr(shipped, "ROOT", root)
+    states = toy_states("rope", 3, n_points=300, seed=0)
+    train_heatmap(states, "rope", root / "rope" / "heatmap",
+                  HeatmapTrainConfig(epochs=1, batch_size=3, model=ModelConfig.tiny(), progress=False, device="cpu"))
+    prefs = [PreferenceSample(s.points, s.actions[:2], RankingAnnotation(2, (0, 1), ()), Trial("toy", i),
+                              split="train") for i, s in enumerate(states)]
+    train_heatmap_dpo(root / "rope" / "heatmap", prefs, root / "rope" / "heatmap-dpo",
+                      HeatmapDPOConfig(epochs=1, progress=False, device="cpu"))
+    assert shipped.shipped_methods("rope") == ["heatmap", "heatmap-pam"]
+    assert main(["demo", "--headless", "--task", "rope", "--method", "heatmap-pam", "--steps", "1",
+                 "--out", str(tmp_path / "demo")]) == 0
+    assert "method heatmap-pam" in capsys.readouterr().out
+    store = open_store(tmp_path / "demo" / "sessions", create=False)
+    try:
+        (info,) = store.list_sessions()
+        assert info.policy["method"] == "heatmap-pam"
+        assert all(s.record.scorer.startswith("heatmap-implicit(") for s in store.steps(info.id))
+    finally:
+        store.close()
+    assert main(["demo", "--headless", "--task", "tshirt", "--method", "heatmap", "--out", str(tmp_path / "d2")]) == 2
+    assert "no shipped heatmap checkpoints for task 'tshirt'" in capsys.readouterr().err
