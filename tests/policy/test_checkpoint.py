@@ -222,3 +222,16 @@ def test_shipped_checkpoints_still_load_with_their_recorded_identity():
             recorded = json.loads((d / "policy.json").read_text())
             pol = load_policy(d, task, device="cpu")
             assert pol.model_id == recorded["model_id"] and pol.checkpoint_meta["code_version"] == recorded["code_version"]
+
+
+def test_shipped_heatmap_checkpoints_load_and_the_dpo_names_its_reference():
+    from policy.shipped import shipped_checkpoints, shipped_methods
+
+    for task in ("tshirt", "rope", "granular"):
+        if "heatmap-pam" not in shipped_methods(task):
+            continue
+        dirs = shipped_checkpoints(task, "heatmap-pam")
+        sl, dpo = (load_policy(dirs[r], task, device="cpu") for r in ("heatmap", "heatmap-dpo"))
+        for d, pol in ((dirs["heatmap"], sl), (dirs["heatmap-dpo"], dpo)):
+            assert pol.head == "heatmap" and pol.model_id == json.loads((d / "heatmap.json").read_text())["model_id"]
+        assert dpo.checkpoint_meta["training"]["sl_model_id"] == sl.model_id
