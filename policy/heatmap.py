@@ -43,7 +43,7 @@ from policy import checkpoint_io as ckpt
 from policy.checkpoint_io import CheckpointError
 from policy.config import ModelConfig, from_dict, read_config, to_dict
 from policy.data import AugmentConfig, check_state, collate, prepare_states, split_by_trial
-from policy.model import Candidates, EncodedState, resolve_device
+from policy.model import Candidates, EncodedState, network_input, resolve_device
 from policy.network import Context, PointCloudEncoder, fourier
 from policy.normalize import Normalizer
 
@@ -260,12 +260,7 @@ class HeatmapPolicy:
 
     @torch.no_grad()
     def encode(self, points: np.ndarray | PointCloud, seed: int = 0) -> EncodedState:
-        pts = points.require_points("policy input cloud").points if isinstance(points, PointCloud) else points
-        xyz_np, frame = self.normalizer.prepare(np.asarray(pts, dtype=np.float32), np.random.default_rng(seed))
-        xyz = torch.from_numpy(xyz_np)[None].to(self.device)
-        centre = None
-        if self.model_config.condition_on_centre:
-            centre = torch.from_numpy(frame.centre_feature())[None].to(self.device)
+        xyz, frame, centre = network_input(self.normalizer, self.model_config, points, seed, self.device)
         self.net.eval()
         return EncodedState(ctx=self.net.encoder(xyz), frame=frame, centre=centre, xyz=xyz)
 

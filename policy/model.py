@@ -78,6 +78,19 @@ class EncodedState:
     xyz: torch.Tensor
 
 
+def network_input(normalizer: Normalizer, model: ModelConfig, points: np.ndarray | PointCloud, seed: int,
+                  device: torch.device) -> tuple[torch.Tensor, Frame, torch.Tensor | None]:
+    """A world cloud as a network sees it: (normalised, seeded subsample (1, P, 3), its frame, the centre
+    feature (1, 2) where the model conditions on it, else None). Every stage-1 head encodes through it."""
+    pts = points.require_points("policy input cloud").points if isinstance(points, PointCloud) else points
+    xyz_np, frame = normalizer.prepare(np.asarray(pts, dtype=np.float32), np.random.default_rng(seed))
+    xyz = torch.from_numpy(xyz_np)[None].to(device)
+    centre = None
+    if model.condition_on_centre:
+        centre = torch.from_numpy(frame.centre_feature())[None].to(device)
+    return xyz, frame, centre
+
+
 def resolve_device(device: str | torch.device | None) -> torch.device:
     """'auto'/None -> CUDA when present, else CPU."""
     if device is None or str(device) == "auto":
@@ -129,12 +142,7 @@ class DiffusionPolicy:
     # -- inference --------------------------------------------------------------------------------
     def encode(self, points: np.ndarray | PointCloud, seed: int = 0) -> EncodedState:
         """Normalise a world cloud (seeded subsample/pad) and run the encoder once."""
-        pts = points.require_points("policy input cloud").points if isinstance(points, PointCloud) else points
-        xyz_np, frame = self.normalizer.prepare(np.asarray(pts, dtype=np.float32), np.random.default_rng(seed))
-        xyz = torch.from_numpy(xyz_np)[None].to(self.device)
-        centre = None
-        if self.model_config.condition_on_centre:
-            centre = torch.from_numpy(frame.centre_feature())[None].to(self.device)
+        xyz, frame, centre = network_input(self.normalizer, self.model_config, points, seed, self.device)
         self.net.eval()
         with torch.no_grad():
             ctx = self.net.encode(xyz)
