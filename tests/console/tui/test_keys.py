@@ -244,17 +244,18 @@ async def test_ras_asks_once_then_g_pauses_and_resumes_without_asking(store):
             await pilot.press("escape")
             assert not app.auto_running and st.loop.history == []
             await pilot.press("g", "y")
-            await wait_until(pilot, lambda: len(st.loop.history) >= 1)
+            await wait_until(pilot, lambda: len(steps(store, app)) >= 1)
             await pilot.press("g")  # pause: no question
             assert not app.auto_running and app.screen is app.screen_stack[0]
             await wait_until(pilot, lambda: app.busy is None)
             assert "ras_resume" in footer(app) and "RAS paused (g)" in status(app)
-            paused = len(st.loop.history)  # nothing runs while paused
+            paused = len(steps(store, app))  # nothing runs while paused
             await pilot.press("g")  # resume: no question either, and RAS steps on
             assert app.screen is app.screen_stack[0] and app.ras_started
-            # On a busy machine the resumed step may already have finished (and, say, ended the trial)
-            # before the key press returns, so wait for the work rather than for a flag.
-            await wait_until(pilot, lambda: len(st.loop.history) > paused)
+            # On a busy machine the resumed step may already have finished (and, say, ended the trial,
+            # which empties the loop's per-trial history) before the key press returns, so wait for
+            # the session's recorded steps, which only grow, rather than for a flag or the history.
+            await wait_until(pilot, lambda: len(steps(store, app)) > paused)
             assert app.messages.count("autonomous RAS started") == 2 and not any(
                 m.startswith("refused: resume") for m in app.messages)
             await pilot.press("space")
