@@ -47,7 +47,7 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
     "DiffusionConfig": {},
     "TrainConfig": {"noise_draws": 1, "low_noise_weight": 1.0},
     "DPOConfig": {"t_fraction": 1.0},
-    "HeatmapConfig": {"max_refine_m": 0.0, "second": "mixture"},
+    "HeatmapConfig": {"max_refine_m": 0.0, "second": "mixture", "world_xy": False},
 }
 
 

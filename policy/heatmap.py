@@ -70,6 +70,12 @@ class HeatmapConfig:
     second: how the second point is chosen: "mixture" (an offset mixture; it may leave the cloud: a place,
     a sweep's end) or "points" (a second heatmap over the cloud's points, conditioned on the first point:
     both grasps of a fling lie on the cloth). ``for_task`` picks it from the primitive.
+    world_xy: every point also sees its own position in the table's frame (Fourier features of the
+    cloud's centre plus its offset), not only its offset from the centre: where the target is fixed on
+    the table (the pile's T), whether material lies inside it decides where a sweep starts, and the
+    centre alone, added once to the pooled feature, left the per-point scores blind to it (decision
+    0092). Needs a model that conditions on the centre and does not turn the cloud (``for_task`` sets it
+    where the task's target does not move with the object).
     """
 
     hidden: int = 128
@@ -79,11 +85,14 @@ class HeatmapConfig:
     temperature: float = 0.1
     max_refine_m: float = 0.03
     second: str = "mixture"
+    world_xy: bool = False
 
     @classmethod
     def for_task(cls, task: TaskSpec, **overrides) -> HeatmapConfig:
-        """Points for a primitive whose two points are interchangeable grasps (the fling), else the mixture."""
-        return cls(**{"second": "mixture" if task.primitive.ordered else "points", **overrides})
+        """Points for a primitive whose two points are interchangeable grasps (the fling), else the mixture;
+        table-frame positions where the target is fixed on the table."""
+        return cls(**{"second": "mixture" if task.primitive.ordered else "points",
+                      "world_xy": task.align == "none", **overrides})
 
     def __post_init__(self) -> None:
         if self.mixtures < 1 or self.hidden < 1:
@@ -109,7 +118,10 @@ class HeatmapNet(nn.Module):
         d, h = cfg.d_model, head.hidden
         self.encoder = PointCloudEncoder(cfg)
         self.centre_proj = nn.Linear(2, d) if cfg.condition_on_centre else None
-        fdim = 3 + 6 * cfg.fourier_bands
+        if head.world_xy and (not cfg.condition_on_centre or cfg.canonical_yaw):
+            raise ConfigError("world_xy needs a model that conditions on the cloud centre and keeps its yaw "
+                              "(condition_on_centre true, canonical_yaw false)")
+        fdim = (3 + 6 * cfg.fourier_bands) * (2 if head.world_xy else 1)
         self.point_in = nn.Linear(cfg.local_dim + fdim, d)
         self.attend = nn.MultiheadAttention(d, cfg.n_heads, batch_first=True)
         self.point_mlp = nn.Sequential(nn.LayerNorm(2 * d), nn.Linear(2 * d, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
@@ -133,9 +145,16 @@ class HeatmapNet(nn.Module):
             g = g + self.centre_proj(centre)
         return g
 
-    def point_hidden(self, ctx: Context, glob: torch.Tensor) -> torch.Tensor:
-        """(B, P, hidden): every point's local feature and position, after attending to the cloud tokens."""
-        q = self.point_in(torch.cat([ctx.point_feats, fourier(ctx.points, self.cfg.fourier_bands)], dim=-1))
+    def point_hidden(self, ctx: Context, glob: torch.Tensor, centre: torch.Tensor | None) -> torch.Tensor:
+        """(B, P, hidden): every point's local feature and position (and, with ``world_xy``, its position
+        in the table's frame), after attending to the cloud tokens."""
+        feats = [ctx.point_feats, fourier(ctx.points, self.cfg.fourier_bands)]
+        if self.head_cfg.world_xy:
+            if centre is None:
+                raise ValueError("this head places points in the table's frame: pass centre (B, 2)")
+            shift = torch.cat([centre, torch.zeros_like(centre[:, :1])], dim=-1)[:, None, :]
+            feats.append(fourier(ctx.points + shift, self.cfg.fourier_bands))
+        q = self.point_in(torch.cat(feats, dim=-1))
         att = self.attend(q, ctx.tokens, ctx.tokens, need_weights=False)[0]
         both = torch.cat([q + att, glob[:, None, :].expand_as(q)], dim=-1)
         return self.point_mlp(both)
@@ -167,7 +186,7 @@ class HeatmapNet(nn.Module):
     def forward(self, xyz: torch.Tensor, centre: torch.Tensor | None = None):
         ctx = self.encoder(xyz)
         glob = self.context(ctx, centre)
-        hid = self.point_hidden(ctx, glob)
+        hid = self.point_hidden(ctx, glob, centre)
         return ctx, glob, hid, self.logit(hid)[..., 0]
 
 
@@ -269,7 +288,7 @@ class HeatmapPolicy:
         """(normalised actions (n, 2, 3), joint log-likelihoods (n,)), most likely first."""
         gen = torch.Generator().manual_seed(int(seed))
         glob = self.net.context(state.ctx, state.centre)
-        hid = self.net.point_hidden(state.ctx, glob)
+        hid = self.net.point_hidden(state.ctx, glob, state.centre)
         tau = self.temperature
         logp = torch.log_softmax(self.net.logit(hid)[0, :, 0], dim=-1).cpu()
         idx = torch.multinomial(torch.softmax(logp / tau, dim=-1), n, replacement=True, generator=gen)
@@ -303,7 +322,7 @@ class HeatmapPolicy:
         """The head's log-likelihood score (n,) of actions ``points`` (n, 2, 3), world frame, on ``state``."""
         x = torch.from_numpy(state.frame.to_norm(np.asarray(points, np.float32)).astype(np.float32))[None]
         glob = self.net.context(state.ctx, state.centre)
-        hid = self.net.point_hidden(state.ctx, glob)
+        hid = self.net.point_hidden(state.ctx, glob, state.centre)
         terms = action_terms(self.net, state.xyz, hid, glob, self.net.logit(hid)[..., 0], x.to(self.device),
                              self.sigma)
         return (-sum(terms.values()))[0].cpu().numpy().astype(np.float32)
