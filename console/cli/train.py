@@ -46,11 +46,13 @@ trains from the start and replaces OUT. Defaults are RewardConfig's (docs/decisi
 
 HEATMAP_DESCRIPTION = """\
 Stage 1 with another head (not the paper's; issue 12): on the same encoder, a per-point heatmap picks
-the action's first point on the cloud and a mixture of Gaussians places the second relative to it. The
-same data as 'train sl' (states with a stage-1 a0 and their auxiliary actions), split by trial. Writes
-OUT/heatmap.json + OUT/heatmap.safetensors and OUT/heatmap.png. Run it with 'deformpam run --policy OUT'
-(method sl: the most likely of its N candidates first); the implicit reward needs diffusion models, so
-DPO and RAS stay with 'train sl'. Not resumable: a rerun trains from the start and replaces OUT."""
+the action's first point on the cloud and a mixture of Gaussians places the second relative to it (for
+the fling, a second heatmap over the cloth picks the other grasp; where the target is fixed on the
+table, the pile, every point also sees its table-frame position). The same data as 'train sl' (states
+with a stage-1 a0 and their auxiliary actions), split by trial. Writes OUT/heatmap.json +
+OUT/heatmap.safetensors and OUT/heatmap.png. Run it with 'deformpam run --heatmap OUT' (method heatmap:
+the most likely of its N candidates first); its own stage 2 is 'train heatmap-dpo' (the paper's implicit
+reward needs the diffusion head). Not resumable: a rerun trains from the start and replaces OUT."""
 
 
 HEATMAP_DPO_DESCRIPTION = """\

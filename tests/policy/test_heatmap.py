@@ -140,3 +140,39 @@ def test_dpo_on_the_heads_likelihood_moves_the_implicit_reward_towards_the_prefe
     other.refresh_id()
     with pytest.raises(CheckpointError, match="finetuned from SL model"):
         HeatmapImplicitScorer(dpo, other)
+
+
+def test_where_the_target_is_fixed_on_the_table_each_point_sees_its_table_frame_position():
+    """The pile's T stays where it is on the table, so a point's score needs its own table-frame position;
+    the rope's and the T-shirt's targets move with the object, so their heads stay in the cloud's frame."""
+    import torch
+
+    from policy.config import from_dict
+
+    pile = get_task("granular")
+    assert HeatmapConfig.for_task(pile).world_xy
+    assert not HeatmapConfig.for_task(get_task("rope")).world_xy and not HeatmapConfig.for_task(get_task("tshirt")).world_xy
+    assert from_dict(HeatmapConfig, {"hidden": 128}).world_xy is False  # checkpoints written before the field
+    model = ModelConfig.preset("tiny", pile)
+    policy = HeatmapPolicy(pile, model, device="cpu", seed=0)
+    rng = np.random.default_rng(0)
+    v = pile.voxel_size  # points at voxel centres, moved by whole voxels: de-duplication keeps the same points
+    cells = rng.choice(30 * 30, 400, replace=False)
+    cloud = np.column_stack([(cells % 30 - 15 + 0.5) * v, (cells // 30 - 15 + 0.5) * v, rng.uniform(0, 0.02, 400)])
+    step = np.array([25 * v, -8 * v, 0.0])
+    moved = cloud + step
+    # the same shape at another place on the table: the same normalised input, another table position
+    a, b = policy.encode(cloud, seed=1), policy.encode(moved, seed=1)
+    assert torch.allclose(a.xyz, b.xyz, atol=1e-5)
+    seen = []
+    policy.net.point_in.register_forward_hook(lambda mod, args, out: seen.append(args[0]))
+    policy.propose(cloud, n=2, seed=1), policy.propose(moved, n=2, seed=1)
+    bands = model.fourier_bands
+    rel = slice(model.local_dim, model.local_dim + 3)
+    world = slice(model.local_dim + 3 + 6 * bands, model.local_dim + 6 + 6 * bands)
+    assert seen[0].shape[-1] == model.local_dim + 2 * (3 + 6 * bands)  # offset and table position, Fourier both
+    assert torch.allclose(seen[0][..., rel], seen[1][..., rel], atol=1e-5)
+    shift = (seen[1][..., world] - seen[0][..., world])[0] * pile.xy_scale
+    assert torch.allclose(shift, torch.tensor(step, dtype=shift.dtype).expand_as(shift), atol=1e-4)
+    with pytest.raises(ConfigError, match="world_xy"):
+        HeatmapPolicy(pile, ModelConfig.preset("tiny", pile, canonical_yaw=True), device="cpu")
