@@ -21,7 +21,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
@@ -38,12 +37,12 @@ from policy.prefdata import (
     PairBatch,
     PairLoop,
     PairProgress,
-    collate_pairs,
     generator,
     plot_history,
     prepare_preference_states,
     split_states,
     train_pair_epochs,
+    validate_pairs,
 )
 from policy.train_sl import (  # stage 1's training-state files and torchrun set-up, reused as they are
     TRAIN_META_FILE,
@@ -202,25 +201,19 @@ def _load_sl(sl, device: torch.device) -> tuple[DiffusionPolicy, str | None]:
 @torch.no_grad()
 def _validate(net, ref, diffusion, prepared, idx, cfg: DPOConfig, device, scale, ordered) -> dict[str, float] | None:
     """Held-out loss and implicit accuracy with fixed subsamples, noise and timesteps (comparable across epochs)."""
-    if not idx:
-        return None
     net.eval()
-    rng = np.random.default_rng([cfg.seed, 9_000_001])
     gen = generator(cfg.seed, 9_000_002)
     beta_t = cfg.beta * diffusion.cfg.train_steps
-    loss_sum = acc_sum = count = 0.0
-    for s in range(0, len(idx), cfg.batch_size):
-        batch = collate_pairs([prepared[i] for i in idx[s:s + cfg.batch_size]], net.cfg.n_points, rng, None, scale,
-                              ordered)
+
+    def held_out(batch):
         noise, t = pair_noise(batch, diffusion.cfg.train_steps, gen, cfg.t_fraction)
         batch = batch.to(device)
         pe, re = pair_errors([net, ref], diffusion, batch, noise.to(device), t.to(device))
         m = dpo_margin(pe, re, beta_t)
-        n = float(batch.mask.sum())
-        loss_sum += float(dpo_loss(m, batch.mask, cfg.loss)) * n
-        acc_sum += implicit_accuracy(m, batch.mask) * n
-        count += n
-    return {"loss": loss_sum / count, "acc": acc_sum / count}
+        return dpo_loss(m, batch.mask, cfg.loss), implicit_accuracy(m, batch.mask)
+
+    return validate_pairs(prepared, idx, batch_size=cfg.batch_size, n_points=net.cfg.n_points, scale=scale,
+                          ordered=ordered, seed=(cfg.seed, 9_000_001), pair_fn=held_out)
 
 
 def train_dpo(sl_checkpoint_or_policy, pref_states, out_dir, config: DPOConfig | None = None) -> dict[str, Any]:

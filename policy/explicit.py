@@ -32,16 +32,17 @@ from policy.data import AugmentConfig
 from policy.model import DiffusionPolicy, resolve_device
 from policy.network import Context, DenoiserBlock, PointCloudEncoder, fourier
 from policy.normalize import Normalizer
-from policy.pairs import PairConfig, count_pairs
+from policy.pairs import PairConfig
 from policy.prefdata import (
     BatchKey,
     PairBatch,
     PairLoop,
-    collate_pairs,
+    pair_training_fields,
     plot_history,
     prepare_preference_states,
     split_states,
     train_pair_epochs,
+    validate_pairs,
 )
 from policy.rewards import candidate_points, cloud_points, default_seed
 from policy.train_sl import lr_at
@@ -281,21 +282,16 @@ def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardCo
         r_w, r_l = _pair_rewards(net, batch, frozen)
         return bt_loss(r_w, r_l, batch.mask), _accuracy(r_w.detach(), r_l.detach(), batch.mask)
 
-    @torch.no_grad()
+    def held_out(batch: PairBatch) -> tuple[torch.Tensor, float]:
+        batch = batch.to(dev)
+        r_w, r_l = _pair_rewards(net, batch, True)
+        return bt_loss(r_w, r_l, batch.mask), _accuracy(r_w, r_l, batch.mask)
+
     def validate() -> dict[str, float] | None:
         """Held-out BT loss and pair accuracy with fixed subsamples (comparable across epochs)."""
-        if not val_idx:
-            return None
         net.eval()
-        rng = np.random.default_rng([cfg.seed, 9_000_001])
-        vl = va = vn = 0.0
-        for s in range(0, len(val_idx), cfg.batch_size):
-            batch = collate_pairs([prepared[i] for i in val_idx[s:s + cfg.batch_size]], sl.model_config.n_points,
-                                  rng, None, scale, ordered).to(dev)
-            r_w, r_l = _pair_rewards(net, batch, True)
-            n = float(batch.mask.sum())
-            vl, va, vn = vl + float(bt_loss(r_w, r_l, batch.mask)) * n, va + _accuracy(r_w, r_l, batch.mask) * n, vn + n
-        return {"loss": vl / vn, "acc": va / vn}
+        return validate_pairs(prepared, val_idx, batch_size=cfg.batch_size, n_points=sl.model_config.n_points,
+                              scale=scale, ordered=ordered, seed=(cfg.seed, 9_000_001), pair_fn=held_out)
 
     st = train_pair_epochs(loop, net, opt, params, step_fn, validate, lambda step, total: lr_at(step, total, cfg),
                            grad_clip=cfg.grad_clip, description=f"train reward {sl.task.name}", metric="acc",
@@ -306,11 +302,8 @@ def train_reward(sl_checkpoint_or_policy, pref_states, out_dir, config: RewardCo
     summary = {
         "stage": "reward", "task": sl.task.name, "sl_model_id": sl.model_id,
         "sl_checkpoint": None if isinstance(sl_checkpoint_or_policy, DiffusionPolicy) else str(sl_checkpoint_or_policy),
-        "epochs": cfg.epochs, "steps": step, "states_train": len(train_idx), "states_val": len(val_idx),
-        "states_without_pairs": len(states) - len(kept),
-        "pair_groups": count_pairs([states[kept[i]] for i in train_idx], cfg.pairs),
-        "final_train_loss": history[-1]["train_loss"], "final_train_acc": history[-1]["train_acc"],
-        "final_val_loss": history[-1]["val_loss"], "final_val_acc": history[-1]["val_acc"],
+        "epochs": cfg.epochs, "steps": step,
+        **pair_training_fields(history, states, kept, train_idx, val_idx, cfg.pairs),
         "train_wall_s": wall, "device": str(dev),
         "config": to_dict(cfg),
         "history": history,

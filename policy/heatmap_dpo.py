@@ -26,16 +26,17 @@ from policy.config import to_dict
 from policy.data import AugmentConfig
 from policy.heatmap import HeatmapPolicy, action_scores
 from policy.model import resolve_device
-from policy.pairs import PairConfig, count_pairs
+from policy.pairs import PairConfig
 from policy.prefdata import (
     BatchKey,
     PairBatch,
     PairLoop,
-    collate_pairs,
+    pair_training_fields,
     plot_history,
     prepare_preference_states,
     split_states,
     train_pair_epochs,
+    validate_pairs,
 )
 from policy.rewards import candidate_points, cloud_points, default_seed
 
@@ -117,22 +118,16 @@ def train_heatmap_dpo(sl_checkpoint_or_policy, pref_states, out_dir,
         m = _margins(net, ref, batch, sl.sigma, cfg.beta, centred)
         return _masked(-F.logsigmoid(m), batch.mask), float(_masked((m.detach() > 0).float(), batch.mask))
 
-    @torch.no_grad()
+    def held_out(batch: PairBatch) -> tuple[torch.Tensor, float]:
+        batch = batch.to(dev)
+        m = _margins(net, ref, batch, sl.sigma, cfg.beta, centred)
+        return _masked(-F.logsigmoid(m), batch.mask), float(_masked((m > 0).float(), batch.mask))
+
     def validate() -> dict[str, float] | None:
-        if not val_idx:
-            return None
         net.eval()
-        rng = np.random.default_rng([cfg.seed, 9_000_003])
-        vl = va = vn = 0.0
-        for s in range(0, len(val_idx), cfg.batch_size):
-            batch = collate_pairs([prepared[i] for i in val_idx[s:s + cfg.batch_size]], sl.model_config.n_points,
-                                  rng, None, sl.normalizer.xy_scale, sl.task.primitive.ordered).to(dev)
-            m = _margins(net, ref, batch, sl.sigma, cfg.beta, centred)
-            n = float(batch.mask.sum())
-            vl += float(_masked(-F.logsigmoid(m), batch.mask)) * n
-            va += float(_masked((m > 0).float(), batch.mask)) * n
-            vn += n
-        return {"loss": vl / vn, "acc": va / vn}
+        return validate_pairs(prepared, val_idx, batch_size=cfg.batch_size, n_points=sl.model_config.n_points,
+                              scale=sl.normalizer.xy_scale, ordered=sl.task.primitive.ordered,
+                              seed=(cfg.seed, 9_000_003), pair_fn=held_out)
 
     st = train_pair_epochs(loop, net, opt, params, step_fn, validate, lambda step, total: lr_at(step, total, cfg),
                            grad_clip=cfg.grad_clip, description=f"train heatmap DPO {sl.task.name}", metric="acc",
@@ -142,11 +137,8 @@ def train_heatmap_dpo(sl_checkpoint_or_policy, pref_states, out_dir,
     summary = {
         "stage": "dpo", "head": "heatmap", "task": sl.task.name, "sl_model_id": sl.model_id,
         "sl_checkpoint": None if isinstance(sl_checkpoint_or_policy, HeatmapPolicy) else str(sl_checkpoint_or_policy),
-        "epochs": cfg.epochs, "steps": st.step, "states_train": len(train_idx), "states_val": len(val_idx),
-        "states_without_pairs": len(states) - len(kept),
-        "pair_groups": count_pairs([states[kept[i]] for i in train_idx], cfg.pairs),
-        "final_train_loss": h[-1]["train_loss"], "final_train_acc": h[-1]["train_acc"],
-        "final_val_loss": h[-1]["val_loss"], "final_val_acc": h[-1]["val_acc"], "train_wall_s": st.wall_s,
+        "epochs": cfg.epochs, "steps": st.step, **pair_training_fields(h, states, kept, train_idx, val_idx, cfg.pairs),
+        "train_wall_s": st.wall_s,
         "device": str(dev), "config": to_dict(cfg), "history": h,
     }
     out = Path(out_dir)

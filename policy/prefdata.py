@@ -23,7 +23,7 @@ import torch.distributed as dist
 from hardware.errors import UsageError
 from policy.data import AugmentConfig, augment, split_by_trial
 from policy.normalize import Normalizer, fixed_count
-from policy.pairs import PairConfig, PreferenceError, PreferenceState, state_pairs
+from policy.pairs import PairConfig, PreferenceError, PreferenceState, count_pairs, state_pairs
 
 
 @dataclass
@@ -169,6 +169,38 @@ class PairProgress:
     @property
     def epoch(self) -> int:
         return len(self.history)
+
+
+#: ``pair_fn(cpu_batch) -> (loss, accuracy)`` of one held-out batch (no gradients are taken).
+PairFn = Callable[[PairBatch], "tuple[torch.Tensor | float, float]"]
+
+
+@torch.no_grad()
+def validate_pairs(prepared: Sequence[PreparedPairs], idx: Sequence[int], *, batch_size: int, n_points: int,
+                   scale: float, ordered: bool, seed: Sequence[int], pair_fn: PairFn) -> dict[str, float] | None:
+    """Held-out loss and pair accuracy, weighted by pairs, on subsamples drawn from ``seed`` alone and no
+    augmentation, so every epoch's figure compares with the last; None without held-out states. Every
+    stage-2 trainer validates through it, its own loss in ``pair_fn``."""
+    if not idx:
+        return None
+    rng = np.random.default_rng(list(seed))
+    loss_sum = acc_sum = count = 0.0
+    for s in range(0, len(idx), batch_size):
+        batch = collate_pairs([prepared[i] for i in idx[s:s + batch_size]], n_points, rng, None, scale, ordered)
+        loss, acc = pair_fn(batch)
+        n = float(batch.mask.sum())
+        loss_sum, acc_sum, count = loss_sum + float(loss) * n, acc_sum + float(acc) * n, count + n
+    return {"loss": loss_sum / count, "acc": acc_sum / count}
+
+
+def pair_training_fields(history: list[dict], states: Sequence[PreferenceState], kept: list[int],
+                         train_idx: list[int], val_idx: list[int], pairs: PairConfig | None) -> dict:
+    """The data and final-epoch fields every stage-2 summary reports (the same names for each trainer)."""
+    last = history[-1]
+    return {"states_train": len(train_idx), "states_val": len(val_idx), "states_without_pairs": len(states) - len(kept),
+            "pair_groups": count_pairs([states[kept[i]] for i in train_idx], pairs),
+            "final_train_loss": last["train_loss"], "final_train_acc": last["train_acc"],
+            "final_val_loss": last["val_loss"], "final_val_acc": last["val_acc"]}
 
 
 #: ``step_fn(device_batch, key) -> (loss, accuracy)``: one batch's differentiable loss and its pair accuracy.
