@@ -132,6 +132,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="encoder preset (default small, the CPU preset of 'deformpam experiment')")
     h.add_argument("--temperature", type=float, default=None, metavar="TAU",
                    help="proposals draw from the heatmap's softmax at this temperature (default: HeatmapConfig's)")
+    h.add_argument("--with-stage2-a0", action="store_true",
+                   help="also use the optimal actions annotated in stage-2 sessions: the expert's a0 on states "
+                        "the policy reached itself (the SL+SL baseline, for this head)")
     h.set_defaults(func=train_heatmap)
 
     hd = tsub.add_parser("heatmap-dpo", help="stage 2 for the heatmap head: DPO on its exact likelihood "
@@ -236,7 +239,7 @@ def train_heatmap(args: argparse.Namespace) -> int:
 
     console = Console(stderr=args.json)
     store, sel = _selection(args)
-    data = build_sl_dataset(store, sel)
+    data = build_sl_dataset(store, sel, use_ranking_a0=args.with_stage2_a0)
     if not data.states:
         raise UsageError(f"no annotated '{args.task}' states in {store.root} for this selection")
     for problem in data.skipped:

@@ -50,6 +50,18 @@ def test_collect_train_a_heatmap_head_and_run_it(tmp_path, capsys):
     assert store.get_session(run["session"]).policy["sl"] == meta["model_id"]
     step = next(iter(store.steps(run["session"]))).record
     assert len(step.candidates) == 8 and step.safety
+    store.close()
+    # its SL+SL: the oracle ranks the head's own proposals and marks a0 there; --with-stage2-a0 adds those states
+    assert main(["run", "--task", "rope", "--mode", "ranking", "--policy", str(ck), "--headless", "--states", "2",
+                 "--sessions", root, "--json"]) == 0
+    capsys.readouterr()
+    trained = {}
+    for flag in ([], ["--with-stage2-a0"]):
+        assert main(["train", "heatmap", "--task", "rope", "--data", root, "--out", str(tmp_path / f"hm{len(flag)}"),
+                     "--epochs", "1", "--model", "tiny", "--json", *flag]) == 0
+        trained[bool(flag)] = json.loads(capsys.readouterr().out)
+    assert trained[True]["states_train"] + trained[True]["states_val"] == (
+        trained[False]["states_train"] + trained[False]["states_val"] + 2)
 
 
 def test_recorded_frames_become_the_exports_video(tmp_path, capsys):
