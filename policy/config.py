@@ -51,6 +51,13 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
 }
 
 
+#: Fields added after every field came to be written (format 2): a file without one was written before it
+#: existed, so it was built with this value (and a tensor it would add is checked on loading anyway).
+ADDED_SINCE: dict[str, dict[str, Any]] = {
+    "ModelConfig": {"world_xy": False},
+}
+
+
 def from_dict(cls, data: dict[str, Any]):
     """Build ``cls`` from ``to_dict``'s form: nested config dataclasses and tuples are rebuilt from their
     field types. Unknown keys are an error (they mean another code version), and missing keys added later
@@ -61,7 +68,8 @@ def from_dict(cls, data: dict[str, Any]):
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"{cls.__name__} does not have field(s) {unknown}")
-    data = {**{k: v for k, v in LEGACY_VALUES.get(cls.__name__, {}).items() if k not in data}, **data}
+    added = {**LEGACY_VALUES.get(cls.__name__, {}), **ADDED_SINCE.get(cls.__name__, {})}
+    data = {**{k: v for k, v in added.items() if k not in data}, **data}
     hints = _field_types(cls)
     return cls(**{k: _from_json(hints.get(k), v) for k, v in data.items()})
 
@@ -103,7 +111,7 @@ def read_config(cls, data: dict[str, Any], section: str, legacy: bool) -> tuple[
     config (field -> value used) so the caller records it."""
     if not isinstance(data, dict):
         raise ConfigError(f"section '{section}' is {type(data).__name__}, not a table of fields")
-    later = LEGACY_VALUES.get(cls.__name__, {}) if legacy else {}
+    later = {**(LEGACY_VALUES.get(cls.__name__, {}) if legacy else {}), **ADDED_SINCE.get(cls.__name__, {})}
     missing = [f.name for f in fields(cls) if f.name not in data]
     refused = [k for k in missing if k not in later]
     if refused:
@@ -145,6 +153,11 @@ class ModelConfig:
         at mid noise.
     canonical_yaw: the input frame turns each cloud to its canonical yaw (``policy.normalize``); set by
         ``for_task`` where the target turns with the object (rope, T-shirt), never for the pile's fixed T.
+    world_xy: each action token also embeds its position in the table's frame (its offset plus the cloud
+        centre), not only its offset from the centre: where the target is fixed on the table, whether a
+        point lies inside it is what the action depends on (the heatmap head's ``world_xy``, decision
+        0092). Needs ``condition_on_centre`` and no ``canonical_yaw``. Off by default; files written
+        before the field read it as off.
     """
 
     n_points: int = 3000
@@ -167,8 +180,12 @@ class ModelConfig:
     prediction: str = "sample"
     canonical_yaw: bool = False
     self_condition: bool = False
+    world_xy: bool = False
 
     def __post_init__(self) -> None:
+        if self.world_xy and (not self.condition_on_centre or self.canonical_yaw):
+            raise ConfigError("world_xy needs condition_on_centre true and canonical_yaw false (a table-frame "
+                              "position is the centre plus the offset in an unturned frame)")
         if self.prediction not in ("epsilon", "sample"):
             raise ConfigError(f"prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
         if not 0 <= self.local_k <= self.n_points:

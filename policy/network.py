@@ -355,6 +355,7 @@ class ActionDenoiser(nn.Module):
         self.t_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.pool_proj = nn.Linear(d, d)
         self.centre_proj = nn.Linear(2, d) if cfg.condition_on_centre else None
+        self.world_inp = nn.Linear(3 + 6 * cfg.fourier_bands, d) if cfg.world_xy else None
         self.blocks = nn.ModuleList(DenoiserBlock(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.dec_layers))
         self.local = LocalGeometry(cfg) if cfg.local_k else None
         if cfg.self_condition:  # the previous clean-action estimate, and whether there is one
@@ -421,6 +422,11 @@ class ActionDenoiser(nn.Module):
             where = x0_prev
         if self.local is not None:
             h = h + self.local(ctx, where)
+        if self.world_inp is not None:  # the token's table-frame position (decision 0092)
+            if centre is None:
+                raise ValueError("this model places actions in the table's frame: pass centre (B, 2)")
+            shift = torch.cat([centre, torch.zeros_like(centre[:, :1])], dim=-1)[:, None, None, :]
+            h = h + self.world_inp(fourier(where + shift, self.cfg.fourier_bands))
         c = self.t_mlp(timestep_embedding(t, self.cfg.d_model)) + self.pool_proj(ctx.pooled)[:, None, :]
         if self.centre_proj is not None:
             if centre is None:

@@ -123,3 +123,25 @@ def test_fps_paths_agree():
 
     x = torch.randn(3, 700, 3, generator=torch.Generator().manual_seed(0))
     assert torch.equal(_fps_torch(x, 64), torch.from_numpy(_fps_numpy(x.numpy(), 64)))
+
+
+def test_a_table_frame_model_embeds_each_actions_table_position():
+    """With world_xy the same noisy action in the same normalised cloud means another thing at another place
+    on the table; without it, once the centre's global projection is silenced, it means the same."""
+    from hardware.errors import ConfigError
+
+    cfg = ModelConfig.tiny(condition_on_centre=True)
+    outs = {}
+    for world in (False, True):
+        net = build_net(ModelConfig.tiny(condition_on_centre=True, world_xy=world), seed=1)
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p) * 0.05)
+            net.denoiser.centre_proj.weight.zero_(), net.denoiser.centre_proj.bias.zero_()
+        xyz = torch.randn(1, cfg.n_points, 3) * 0.3
+        x, t = torch.randn(1, 2, 2, 3) * 0.3, torch.tensor([[5, 5]])
+        outs[world] = [net(xyz, x, t, torch.tensor([c])) for c in ([0.0, 0.0], [0.5, -0.3])]
+    assert torch.allclose(*outs[False], atol=1e-6)
+    assert not torch.allclose(*outs[True], atol=1e-3)
+    with pytest.raises(ConfigError, match="world_xy"):
+        ModelConfig.tiny(world_xy=True)  # no centre to place it with
