@@ -63,14 +63,19 @@ def ship(task: str, run_dir: Path) -> dict[str, Path]:
     return out
 
 
-def ship_heatmap(task: str, run_dir: Path) -> dict[str, Path]:
-    """Copy a pipeline run's heatmap head and its DPO finetune (``heatmap/``, ``heatmap_dpo/``; weights + JSON
-    + plots) into the package as ``heatmap`` and ``heatmap-dpo``."""
+def ship_heatmap(task: str, heatmap_dir: Path, dpo_dir: Path | None = None) -> dict[str, Path]:
+    """Copy a heatmap head (weights + JSON + plots) into the package as ``heatmap``, and its DPO finetune,
+    when given, as ``heatmap-dpo`` (method ``heatmap`` needs the first, ``heatmap-pam`` both). A DPO
+    finetune shipped earlier beside another head is removed: it would name the wrong reference."""
     out = {}
-    for role, folder in (("heatmap", "heatmap"), ("heatmap-dpo", "heatmap_dpo")):
-        src, dst = Path(run_dir) / folder, ROOT / task / role
+    pairs = [("heatmap", Path(heatmap_dir))] + ([("heatmap-dpo", Path(dpo_dir))] if dpo_dir is not None else [])
+    for _, src in pairs:
         if not (src / "heatmap.json").exists():
             raise UsageError(f"{src} holds no heatmap checkpoint")
+    if dpo_dir is None and (ROOT / task / "heatmap-dpo").exists():
+        shutil.rmtree(ROOT / task / "heatmap-dpo")
+    for role, src in pairs:
+        dst = ROOT / task / role
         dst.mkdir(parents=True, exist_ok=True)
         for name in HEATMAP_FILES:
             if (src / name).exists():

@@ -228,10 +228,12 @@ def test_shipped_heatmap_checkpoints_load_and_the_dpo_names_its_reference():
     from policy.shipped import shipped_checkpoints, shipped_methods
 
     for task in ("tshirt", "rope", "granular"):
-        if "heatmap-pam" not in shipped_methods(task):
+        methods = shipped_methods(task)
+        if "heatmap" not in methods:
             continue
-        dirs = shipped_checkpoints(task, "heatmap-pam")
-        sl, dpo = (load_policy(dirs[r], task, device="cpu") for r in ("heatmap", "heatmap-dpo"))
-        for d, pol in ((dirs["heatmap"], sl), (dirs["heatmap-dpo"], dpo)):
-            assert pol.head == "heatmap" and pol.model_id == json.loads((d / "heatmap.json").read_text())["model_id"]
-        assert dpo.checkpoint_meta["training"]["sl_model_id"] == sl.model_id
+        dirs = shipped_checkpoints(task, "heatmap-pam" if "heatmap-pam" in methods else "heatmap")
+        pols = {r: load_policy(d, task, device="cpu") for r, d in dirs.items()}
+        for r, pol in pols.items():
+            assert pol.head == "heatmap" and pol.model_id == json.loads((dirs[r] / "heatmap.json").read_text())["model_id"]
+        if "heatmap-dpo" in pols:
+            assert pols["heatmap-dpo"].checkpoint_meta["training"]["sl_model_id"] == pols["heatmap"].model_id
