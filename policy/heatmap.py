@@ -90,9 +90,13 @@ class HeatmapConfig:
     @classmethod
     def for_task(cls, task: TaskSpec, **overrides) -> HeatmapConfig:
         """Points for a primitive whose two points are interchangeable grasps (the fling), else the mixture;
-        table-frame positions where the target is fixed on the table."""
-        return cls(**{"second": "mixture" if task.primitive.ordered else "points",
-                      "world_xy": task.align == "none", **overrides})
+        table-frame positions where the target is fixed on the table. The fling's proposals draw from the
+        learned distribution itself (temperature 1): at 0.1 its N grasp pairs were one pair, and where that
+        pair could not be executed no candidate could (39 % of the T-shirt's steps; 0.7 % at 1, decision
+        0093)."""
+        fling = not task.primitive.ordered
+        return cls(**{"second": "points" if fling else "mixture", "world_xy": task.align == "none",
+                      **({"temperature": 1.0} if fling else {}), **overrides})
 
     def __post_init__(self) -> None:
         if self.mixtures < 1 or self.hidden < 1:

@@ -101,6 +101,8 @@ def test_a_flings_second_grasp_is_a_second_heatmap_on_the_cloth(tmp_path):
     policy = load_policy(tmp_path, device="cpu")
     assert policy.heatmap_config.second == "points" and summary["config"]["head"]["second"] == "points"
     assert HeatmapConfig.for_task(get_task("rope")).second == "mixture"
+    # the fling draws from the learned distribution itself, so its N pairs differ (decision 0093)
+    assert policy.heatmap_config.temperature == 1.0 and HeatmapConfig.for_task(get_task("rope")).temperature == 0.1
     cloud = tshirt[0].points
     c = policy.propose(cloud, n=16, seed=2)
     gap = np.linalg.norm(c.points[:, :, None, :] - cloud[None, None], axis=-1).min(axis=-1)
