@@ -131,7 +131,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--model", choices=list(PRESETS), default="small",
                    help="encoder preset (default small, the CPU preset of 'deformpam experiment')")
     h.add_argument("--temperature", type=float, default=None, metavar="TAU",
-                   help="proposals draw from the heatmap's softmax at this temperature (default: HeatmapConfig's)")
+                   help="proposals draw from the heatmap's softmax at this temperature (default: the task's, "
+                        "HeatmapConfig.for_task: 1 for the fling, whose N grasp pairs must differ, else 0.1)")
     h.add_argument("--with-stage2-a0", action="store_true",
                    help="also use the optimal actions annotated in stage-2 sessions: the expert's a0 on states "
                         "the policy reached itself (the SL+SL baseline, for this head)")
