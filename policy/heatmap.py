@@ -44,7 +44,7 @@ from policy.checkpoint_io import CheckpointError
 from policy.config import ModelConfig, from_dict, read_config, to_dict
 from policy.data import AugmentConfig, check_state, collate, prepare_states, split_by_trial
 from policy.model import Candidates, EncodedState, network_input, resolve_device
-from policy.network import Context, PointCloudEncoder, fourier
+from policy.network import Context, PointCloudEncoder, fourier, table_frame
 from policy.normalize import Normalizer
 
 FORMAT = "deformpam-heatmap"
@@ -122,6 +122,9 @@ class HeatmapNet(nn.Module):
         d, h = cfg.d_model, head.hidden
         self.encoder = PointCloudEncoder(cfg)
         self.centre_proj = nn.Linear(2, d) if cfg.condition_on_centre else None
+        if cfg.world_xy:  # it would be ignored: this head's own switch is HeatmapConfig.world_xy
+            raise ConfigError("ModelConfig.world_xy is the diffusion denoiser's; the heatmap head takes "
+                              "HeatmapConfig.world_xy")
         if head.world_xy and (not cfg.condition_on_centre or cfg.canonical_yaw):
             raise ConfigError("world_xy needs a model that conditions on the cloud centre and keeps its yaw "
                               "(condition_on_centre true, canonical_yaw false)")
@@ -156,8 +159,7 @@ class HeatmapNet(nn.Module):
         if self.head_cfg.world_xy:
             if centre is None:
                 raise ValueError("this head places points in the table's frame: pass centre (B, 2)")
-            shift = torch.cat([centre, torch.zeros_like(centre[:, :1])], dim=-1)[:, None, :]
-            feats.append(fourier(ctx.points + shift, self.cfg.fourier_bands))
+            feats.append(fourier(table_frame(ctx.points, centre), self.cfg.fourier_bands))
         q = self.point_in(torch.cat(feats, dim=-1))
         att = self.attend(q, ctx.tokens, ctx.tokens, need_weights=False)[0]
         both = torch.cat([q + att, glob[:, None, :].expand_as(q)], dim=-1)

@@ -30,6 +30,13 @@ def fourier(x: torch.Tensor, bands: int) -> torch.Tensor:
     return torch.cat([x, ang.sin().flatten(-2), ang.cos().flatten(-2)], dim=-1)
 
 
+def table_frame(points: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """Normalised points (B, ..., 3) in the cloud's frame -> the same points in the table's frame (the
+    cloud's normalised xy centre (B, 2) added back), for inputs whose target is fixed on the table."""
+    shift = torch.cat([centre, torch.zeros_like(centre[:, :1])], dim=-1)
+    return points + shift.reshape(shift.shape[0], *([1] * (points.dim() - 2)), 3)
+
+
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     """Sinusoidal embedding of integer timesteps (...,) -> (..., dim)."""
     half = dim // 2
@@ -425,8 +432,7 @@ class ActionDenoiser(nn.Module):
         if self.world_inp is not None:  # the token's table-frame position (decision 0092)
             if centre is None:
                 raise ValueError("this model places actions in the table's frame: pass centre (B, 2)")
-            shift = torch.cat([centre, torch.zeros_like(centre[:, :1])], dim=-1)[:, None, None, :]
-            h = h + self.world_inp(fourier(where + shift, self.cfg.fourier_bands))
+            h = h + self.world_inp(fourier(table_frame(where, centre), self.cfg.fourier_bands))
         c = self.t_mlp(timestep_embedding(t, self.cfg.d_model)) + self.pool_proj(ctx.pooled)[:, None, :]
         if self.centre_proj is not None:
             if centre is None:

@@ -237,3 +237,26 @@ def test_shipped_heatmap_checkpoints_load_and_the_dpo_names_its_reference():
             assert pol.head == "heatmap" and pol.model_id == json.loads((dirs[r] / "heatmap.json").read_text())["model_id"]
         if "heatmap-dpo" in pols:
             assert pols["heatmap-dpo"].checkpoint_meta["training"]["sl_model_id"] == pols["heatmap"].model_id
+
+
+def test_shipping_a_heatmap_head_alone_removes_a_dpo_finetune_of_another_head(tmp_path, monkeypatch):
+    """A DPO finetune names its reference head: left beside a newly shipped head it would be refused at use."""
+    import pytest
+
+    from hardware.errors import UsageError
+    from policy import shipped
+
+    monkeypatch.setattr(shipped, "ROOT", tmp_path / "shipped")
+    src = {}
+    for name in ("hm", "dpo", "empty"):
+        src[name] = tmp_path / name
+        src[name].mkdir()
+        if name != "empty":
+            (src[name] / "heatmap.json").write_text("{}")
+    shipped.ship_heatmap("rope", src["hm"], src["dpo"])
+    assert shipped.shipped_methods("rope") == ["heatmap", "heatmap-pam"]
+    shipped.ship_heatmap("rope", src["hm"])
+    assert shipped.shipped_methods("rope") == ["heatmap"]
+    with pytest.raises(UsageError, match="holds no heatmap checkpoint"):
+        shipped.ship_heatmap("rope", src["hm"], src["empty"])
+    assert shipped.shipped_methods("rope") == ["heatmap"]  # refused before anything was copied

@@ -178,3 +178,5 @@ def test_where_the_target_is_fixed_on_the_table_each_point_sees_its_table_frame_
     assert torch.allclose(shift, torch.tensor(step, dtype=shift.dtype).expand_as(shift), atol=1e-4)
     with pytest.raises(ConfigError, match="world_xy"):
         HeatmapPolicy(pile, ModelConfig.preset("tiny", pile, canonical_yaw=True), device="cpu")
+    with pytest.raises(ConfigError, match="HeatmapConfig.world_xy"):  # the denoiser's switch, not this head's
+        HeatmapPolicy(pile, ModelConfig.preset("tiny", pile, world_xy=True), device="cpu")
