@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import statistics
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -65,13 +66,16 @@ def default_pair(task: str = "tshirt", n_points: int = 3000, device: str = "auto
 def bench_score(sl: DiffusionPolicy | None = None, dpo: DiffusionPolicy | None = None, *, task: str = "tshirt",
                 n: int = 8, draws: int = DEFAULT_DRAWS, n_points: int = 3000, steps: int | None = None,
                 repeats: int = 15, warmup: int = 2, unbatched_repeats: int = 3, paper: bool = True,
-                device: str = "auto", seed: int = 0, model: ModelConfig | None = None) -> dict[str, Any]:
+                device: str = "auto", seed: int = 0, model: ModelConfig | None = None,
+                extra: Mapping[str, Method] | None = None) -> dict[str, Any]:
     """Median ms of ``score`` (N candidates × M draws batched), ``score_unbatched`` (one forward per
     candidate, draw and model), ``decision`` (the ``deformpam`` method's propose + score + argmax, reusing
     the proposal's encoding), ``decision_shared_encoder`` (the same with a DPO model whose encoder was
     kept frozen), and with ``paper`` the paper code's settings (100 DDIM steps, 100 draws). Without models,
     an untrained pair (``default_pair``: default size unless ``model``); an SL model alone gets a perturbed
-    copy as its DPO model."""
+    copy as its DPO model. ``extra``: other methods (name -> ``Method``, e.g. the heatmap head's) whose
+    propose + score + argmax is timed in the same repeats, interleaved (``extra_decision_ms``)."""
+    extra = dict(extra or {})
     if sl is None:
         sl, dpo = default_pair(task, n_points, device, seed, model)
     elif dpo is None:
@@ -89,6 +93,7 @@ def bench_score(sl: DiffusionPolicy | None = None, dpo: DiffusionPolicy | None =
                            steps=steps)
     rows: dict[str, list[float]] = {k: [] for k in ("propose", "score", "decision", "decision_shared", "paper_propose",
                                                     "paper_score", "paper_decision")}
+    rows.update({f"extra:{name}": [] for name in extra})
 
     def timed(fn, *args, **kw) -> float:
         _sync(sl.device)
@@ -109,6 +114,8 @@ def bench_score(sl: DiffusionPolicy | None = None, dpo: DiffusionPolicy | None =
             got["paper_propose"] = timed(sl.propose, cloud, n, seed=r, steps=PAPER_STEPS)
             got["paper_score"] = timed(paper_scorer.score, cloud, cands, seed=r)
             got["paper_decision"] = timed(paper_method.propose_and_select, cloud, n, seed=r)
+        for name, m in extra.items():
+            got[f"extra:{name}"] = timed(m.propose_and_select, cloud, n, seed=r)
         if r >= warmup:
             for k, v in got.items():
                 rows[k].append(v)
@@ -131,6 +138,7 @@ def bench_score(sl: DiffusionPolicy | None = None, dpo: DiffusionPolicy | None =
         "device": str(sl.device),
         "threads": torch.get_num_threads(),
         "n_params": sum(p.numel() for p in sl.net.parameters()),
+        "extra_decision_ms": {name: med[f"extra:{name}"] for name in extra},
     }
     if paper:
         out.update({"paper_propose_ms": med["paper_propose"], "paper_score_ms": med["paper_score"],

@@ -40,7 +40,10 @@ its unit, from the bench that owns it: sim step (hardware.sim.rollout), propose 
 (benchmarks/sessions_record.py), viewer update (benchmarks/viewer_update.py). Then the decision latency
 of whole steps on the simulated cell, from capture to a checked plan (capture, segmentation, propose +
 score with the deformpam method, safety check until a candidate passes), median over --steps steps.
-Without --policy/--dpo the models are untrained (latency only; the output says so)."""
+Without --policy/--dpo the models are untrained (latency only; the output says so). With --method
+heatmap or heatmap-pam (and --heatmap / --heatmap-dpo checkpoints) the cell's steps decide with the
+heatmap head's method instead, and its propose + score is timed beside the diffusion figures: the
+output's method_paper_ratio is the paper's settings against that method."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -102,6 +105,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     perf.add_argument("-n", "--candidates", type=int, default=8, help="candidates per decision (default 8)")
     add_threads_option(perf, "decide")
     perf.add_argument("--seed", type=int, default=0, help="seed of the cell, models and draws")
+    perf.add_argument("--method", default="deformpam", choices=["deformpam", "heatmap", "heatmap-pam"],
+                      help="the method whose decisions the cell's steps time (default deformpam, the paper's; "
+                           "heatmap / heatmap-pam need --heatmap, heatmap-pam also --heatmap-dpo)")
+    perf.add_argument("--heatmap", type=Path, default=None, metavar="CKPT",
+                      help="heatmap head checkpoint (e.g. policy/checkpoints/tshirt/heatmap)")
+    perf.add_argument("--heatmap-dpo", type=Path, default=None, metavar="CKPT",
+                      help="the head's DPO finetune (e.g. policy/checkpoints/tshirt/heatmap-dpo)")
     perf.add_argument("--no-paper", action="store_true",
                       help="skip propose + score at the paper's settings (100 DDIM steps, 100 draws) and its ratio")
     busy = _bench(bsub, "busy", bench_busy_cmd, "decision latency with cores kept busy by another process",
@@ -221,7 +231,8 @@ def bench_perf(args: argparse.Namespace) -> int:
     from console.bench.perf import PerfConfig, gather
 
     cfg = PerfConfig(task=args.task, steps=args.steps, repeats=args.repeats, n=args.candidates, size=args.size,
-                     policy=args.policy, dpo=args.dpo, seed=args.seed, paper=not args.no_paper)
+                     policy=args.policy, dpo=args.dpo, seed=args.seed, paper=not args.no_paper,
+                     method=args.method, heatmap=args.heatmap, heatmap_dpo=args.heatmap_dpo)
     console = Console(stderr=True)
     if args.json:
         result = gather(cfg, status=lambda msg: console.print(f"[dim]measuring {msg}…[/]"))
@@ -239,14 +250,17 @@ def bench_perf(args: argparse.Namespace) -> int:
         t.add_row(name, f"{f['median']:.2f}", f["unit"], str(f["n"]), f["what"])
     for name, f in result["decision_phases"].items():
         t.add_row(f"  decision: {name}", f"{f['median']:.2f}", f["unit"], str(f["n"]), f["what"])
-    for name in ("default_settings", "paper_settings"):
+    for name in ("default_settings", "paper_settings", "method_settings"):
         if name in result:
             f = result[name]
-            t.add_row(name, f"{f['median']:.2f}", f["unit"], str(f["n"]),
-                      f"{f['what']} ({f['ddim_steps']} DDIM steps, {f['draws']} draws)")
+            how = f"{f['ddim_steps']} DDIM steps, {f['draws']} draws" if "ddim_steps" in f else f["method"]
+            t.add_row(name, f"{f['median']:.2f}", f["unit"], str(f["n"]), f"{f['what']} ({how})")
     Console().print(t)
     if "paper_settings_ratio" in result:
         Console().print(f"the paper's settings take {result['paper_settings_ratio']:.1f}x the defaults' propose + score")
+    if "method_paper_ratio" in result:
+        Console().print(f"the paper's settings take {result['method_paper_ratio']:.1f}x {result['method']}'s "
+                        "propose + score")
     c = result["decision_counts"]
     Console().print(f"decisions: {c['steps']} timed, {c['plans']} with a checked plan, {c['no_plan']} without "
                     f"(no candidate passed), {c['resets']} cell resets; {result['wall_s']} s in all")

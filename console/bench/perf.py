@@ -23,6 +23,8 @@ from typing import Any
 from hardware.errors import UsageError
 
 SIZES = ("default", "tiny")
+#: Methods whose decision ``bench perf`` times on the cell: the paper's, and the heatmap head's two.
+PERF_METHODS = ("deformpam", "heatmap", "heatmap-pam")
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,9 @@ class PerfConfig:
         stands in for it, which times the same computation but ranks nothing).
     paper: also time propose + score at the paper code's settings (100 DDIM steps, 100 reward draws),
         interleaved with the defaults in the same repeats, and report their ratio (issue 16).
+    method: whose decision the cell's steps time: "deformpam" (the diffusion models above), or the
+        heatmap head's "heatmap" / "heatmap-pam" (``heatmap`` / ``heatmap_dpo`` checkpoints; their propose +
+        score is also timed beside the diffusion figures, and its ratio to the paper's settings reported).
     """
 
     task: str = "rope"
@@ -63,6 +68,9 @@ class PerfConfig:
     seed: int = 0
     device: str = "auto"
     paper: bool = True
+    method: str = "deformpam"
+    heatmap: Path | None = None
+    heatmap_dpo: Path | None = None
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.repeats < 1 or self.n < 1:
@@ -71,6 +79,15 @@ class PerfConfig:
             raise UsageError(f"size must be one of {SIZES}, got {self.size!r}")
         if self.dpo is not None and self.policy is None:
             raise UsageError("--dpo needs --policy: the SL model it was finetuned from proposes and is the reference")
+        if self.method not in PERF_METHODS:
+            raise UsageError(f"--method must be one of {PERF_METHODS}, got {self.method!r}")
+        if self.method == "deformpam" and (self.heatmap or self.heatmap_dpo):
+            raise UsageError("--heatmap / --heatmap-dpo time the heatmap head's methods: add --method heatmap or "
+                             "--method heatmap-pam")
+        if self.method != "deformpam" and self.heatmap is None:
+            raise UsageError(f"--method {self.method} needs --heatmap CKPT (a trained heatmap head)")
+        if self.method == "heatmap-pam" and self.heatmap_dpo is None:
+            raise UsageError("--method heatmap-pam needs --heatmap-dpo CKPT (the head's DPO finetune) as well")
 
 
 def perf_models(cfg: PerfConfig):
@@ -94,6 +111,16 @@ def perf_models(cfg: PerfConfig):
     info = {"source": source, "note": note, "sl": sl.model_id, "dpo": dpo.model_id,
             "n_params": sum(p.numel() for p in sl.net.parameters()), "size": cfg.size if cfg.policy is None else None}
     return sl, dpo, info
+
+
+def heatmap_method(cfg: PerfConfig):
+    """The heatmap head's method of ``cfg`` (None for deformpam), from its checkpoints."""
+    from policy.methods import build_method
+
+    if cfg.method == "deformpam":
+        return None
+    ckpts = {"heatmap": cfg.heatmap} | ({"heatmap-dpo": cfg.heatmap_dpo} if cfg.method == "heatmap-pam" else {})
+    return build_method(cfg.method, ckpts, device=cfg.device)
 
 
 def _method(sl, dpo, cfg: PerfConfig):
@@ -175,7 +202,7 @@ def decision_latency(cfg: PerfConfig, method, after_step: Callable[[Any, Any], N
     parts = {k: Figure(_ms(v), "ms", len(v), what[k], "console.bench.perf.decision_latency") for k, v in phases.items()}
     fig = Figure(_ms(total), "ms", len(total),
                  "one step from capture to a checked plan: capture + segment + propose + score + check",
-                 "console.bench.perf.decision_latency (console.runtime.wiring.build_cell_loop, method deformpam)")
+                 f"console.bench.perf.decision_latency (console.runtime.wiring.build_cell_loop, method {method.name})")
     return fig, parts, counts
 
 
@@ -194,6 +221,9 @@ def gather(cfg: PerfConfig, status: Callable[[str], None] | None = None) -> dict
     left_out: dict[str, str] = {}
     say("models")
     sl, dpo, models = perf_models(cfg)
+    hm = heatmap_method(cfg)
+    if hm is not None:
+        models["heatmap"] = dict(hm.identities)
 
     say("simulated cell: physics of one primitive")
     sim = time_primitives(cfg.task, n_steps=cfg.repeats, seed=cfg.seed)
@@ -202,7 +232,7 @@ def gather(cfg: PerfConfig, status: Callable[[str], None] | None = None) -> dict
 
     say("policy: propose and score")
     sc = bench_score(sl, dpo, n=cfg.n, repeats=cfg.repeats, warmup=1, unbatched_repeats=0, paper=cfg.paper,
-                     seed=cfg.seed)
+                     seed=cfg.seed, extra={cfg.method: hm} if hm is not None else None)
     src = "policy.bench_score.bench_score"
     figures["propose"] = Figure(sc["propose_ms"], "ms", cfg.repeats, f"propose N = {cfg.n} ({sc['ddim_steps']} DDIM "
                                 f"steps, {sc['n_points']}-point cloud)", src)
@@ -210,6 +240,10 @@ def gather(cfg: PerfConfig, status: Callable[[str], None] | None = None) -> dict
                               f"{sc['draws']} draws, batched", src)
     figures["propose_score"] = Figure(sc["decision_ms"], "ms", cfg.repeats,
                                       "propose + score + argmax (deformpam, proposal's encoding reused)", src)
+    if hm is not None:
+        figures["method_propose_score"] = Figure(sc["extra_decision_ms"][cfg.method], "ms", cfg.repeats,
+                                                 f"propose + score + argmax of {cfg.method} (the heatmap head), "
+                                                 "in the same repeats", src)
 
     say("safety check and segmentation")
     sf = bench_safety(repeats=cfg.repeats, seed=cfg.seed, tasks=(cfg.task,))
@@ -256,14 +290,20 @@ def gather(cfg: PerfConfig, status: Callable[[str], None] | None = None) -> dict
                                "what": "the same at the paper code's settings"},
             "paper_settings_ratio": sc["paper_decision_ms"] / sc["decision_ms"],
         }
+        if hm is not None:
+            settings["method_settings"] = {"median": sc["extra_decision_ms"][cfg.method], "unit": "ms",
+                                           "n": cfg.repeats, "method": cfg.method,
+                                           "what": f"propose + score + argmax of {cfg.method} at its defaults"}
+            settings["method_paper_ratio"] = sc["paper_decision_ms"] / sc["extra_decision_ms"][cfg.method]
 
     say(f"decision latency over {cfg.steps} steps on the simulated cell")
-    fig, parts, counts = decision_latency(cfg, _method(sl, dpo, cfg))
+    fig, parts, counts = decision_latency(cfg, hm if hm is not None else _method(sl, dpo, cfg))
     figures["decision_latency"] = fig
     return {
         **settings,
         "benchmark": "perf",
         "task": cfg.task,
+        "method": cfg.method,
         "figures": {k: v.to_json() for k, v in figures.items()},
         "decision_phases": {k: v.to_json() for k, v in parts.items()},
         "decision_counts": counts,

@@ -94,6 +94,34 @@ def test_perf_dpo_needs_its_sl_model(capsys, tmp_path):
     assert "--dpo needs --policy" in capsys.readouterr().err
 
 
+def test_perf_times_the_heatmap_heads_method_beside_the_papers_settings(capsys):
+    # The shipped rope heatmap head and its DPO finetune decide on the cell; the diffusion figures (tiny,
+    # untrained) are still measured, and the heatmap method's propose + score is timed in the same repeats.
+    ck = "policy/checkpoints/rope"
+    assert main(["bench", "perf", "--json", "--task", "rope", "--steps", "1", "--repeats", "1", "--size", "tiny",
+                 "--threads", "1", "--method", "heatmap-pam", "--heatmap", f"{ck}/heatmap",
+                 "--heatmap-dpo", f"{ck}/heatmap-dpo"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["method"] == "heatmap-pam"
+    assert "method heatmap-pam" in data["figures"]["decision_latency"]["source"]
+    assert data["decision_counts"]["steps"] == 1
+    assert set(data["models"]["heatmap"]) == {"heatmap", "heatmap-dpo"}
+    m = data["method_settings"]
+    assert m["method"] == "heatmap-pam" and positive(m["median"])
+    assert data["figures"]["method_propose_score"]["median"] == m["median"]
+    assert data["method_paper_ratio"] == pytest.approx(data["paper_settings"]["median"] / m["median"])
+
+
+@pytest.mark.parametrize(("args", "says"), [
+    (["--method", "heatmap"], "--method heatmap needs --heatmap"),
+    (["--method", "heatmap-pam", "--heatmap", "x"], "needs --heatmap-dpo"),
+    (["--heatmap", "x"], "add --method heatmap"),
+])
+def test_perf_heatmap_methods_name_the_checkpoint_they_miss(args, says, capsys):
+    assert main(["bench", "perf", *args]) == 2
+    assert says in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("bench", ["sim", "expert", "policy", "safety", "perf", "cli"])
 def test_every_bench_has_help_and_json(bench, capsys):
     with pytest.raises(SystemExit) as exc:
