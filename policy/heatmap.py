@@ -293,8 +293,7 @@ class HeatmapPolicy:
     def sample_state(self, state: EncodedState, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """(normalised actions (n, 2, 3), joint log-likelihoods (n,)), most likely first."""
         gen = torch.Generator().manual_seed(int(seed))
-        glob = self.net.context(state.ctx, state.centre)
-        hid = self.net.point_hidden(state.ctx, glob, state.centre)
+        glob, hid = self.features(state)
         tau = self.temperature
         logp = torch.log_softmax(self.net.logit(hid)[0, :, 0], dim=-1).cpu()
         idx = torch.multinomial(torch.softmax(logp / tau, dim=-1), n, replacement=True, generator=gen)
@@ -318,6 +317,17 @@ class HeatmapPolicy:
         order = torch.argsort(score, descending=True, stable=True)
         return acts[order].numpy(), score[order].numpy()
 
+    @torch.no_grad()
+    def features(self, state: EncodedState) -> tuple[torch.Tensor, torch.Tensor]:
+        """(global context, per-point hidden features) of ``state``: computed once, then reused by the
+        proposal and the implicit reward's score of the same state (``EncodedState.derived``)."""
+        hit = state.derived.get(self.model_id)
+        if hit is None:
+            self.net.eval()
+            glob = self.net.context(state.ctx, state.centre)
+            hit = state.derived[self.model_id] = (glob, self.net.point_hidden(state.ctx, glob, state.centre))
+        return hit
+
     @property
     def sigma(self) -> float:
         """The soft target's width in normalised units (what the scores are measured with)."""
@@ -327,8 +337,7 @@ class HeatmapPolicy:
     def log_likelihood(self, state: EncodedState, points: np.ndarray) -> np.ndarray:
         """The head's log-likelihood score (n,) of actions ``points`` (n, 2, 3), world frame, on ``state``."""
         x = torch.from_numpy(state.frame.to_norm(np.asarray(points, np.float32)).astype(np.float32))[None]
-        glob = self.net.context(state.ctx, state.centre)
-        hid = self.net.point_hidden(state.ctx, glob, state.centre)
+        glob, hid = self.features(state)
         terms = action_terms(self.net, state.xyz, hid, glob, self.net.logit(hid)[..., 0], x.to(self.device),
                              self.sigma)
         return (-sum(terms.values()))[0].cpu().numpy().astype(np.float32)

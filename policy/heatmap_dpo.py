@@ -12,6 +12,7 @@ this reward picks (not the paper's; docs/decisions/0091-heatmap-dpo.md).
 from __future__ import annotations
 
 import copy
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,7 @@ from policy.prefdata import (
     train_pair_epochs,
     validate_pairs,
 )
-from policy.rewards import candidate_points, cloud_points, default_seed
+from policy.rewards import SideWorker, candidate_points, cloud_points, default_seed
 
 
 @dataclass(frozen=True)
@@ -148,25 +149,40 @@ def train_heatmap_dpo(sl_checkpoint_or_policy, pref_states, out_dir,
     return {**summary, "checkpoint": str(out), "model_id": model_id, "loss_plot": str(out / "dpo.png")}
 
 
-class HeatmapImplicitScorer:
-    """The implicit reward of a DPO-finetuned heatmap head against its SL reference: s_θ(a) − s_ref(a)."""
+class HeatmapImplicitScorer(SideWorker):
+    """The implicit reward of a DPO-finetuned heatmap head against its SL reference: s_θ(a) − s_ref(a).
 
-    def __init__(self, dpo: HeatmapPolicy, sl: HeatmapPolicy, *, check_reference: bool = True):
+    parallel: the DPO head encodes beside the proposal (``prefetch``) and scores on a worker thread
+    beside the SL head (None: on a CPU with two usable cores); the rewards are the same either way."""
+
+    def __init__(self, dpo: HeatmapPolicy, sl: HeatmapPolicy, *, check_reference: bool = True,
+                 parallel: bool | None = None):
         made_from = ((dpo.checkpoint_meta or {}).get("training") or {}).get("sl_model_id")
         if check_reference and made_from is not None and made_from != sl.model_id:
             raise CheckpointError(f"the heatmap DPO model was finetuned from SL model {made_from}, not "
                                   f"{sl.model_id} (or pass check_reference=False)")
         self.dpo, self.sl = dpo, sl
+        self.parallel = self.parallel_default(sl.device, parallel)
+        self._pool = None
 
     @property
     def identity(self) -> str:
         return f"heatmap-implicit(dpo={self.dpo.model_id},sl={self.sl.model_id})"
+
+    def prefetch(self, cloud, seed: int, *, have: str | None = None) -> Future[dict]:
+        """Start encoding ``cloud`` with the head(s) the caller does not encode itself (``have``)."""
+        todo = [p for p in (self.dpo, self.sl) if p.model_id != have]
+        return self._run(lambda: {p.model_id: p.encode(cloud_points(cloud), int(seed)) for p in todo})
 
     def score(self, cloud, candidates, *, seed: int | None = None, encoded: dict | None = None) -> np.ndarray:
         """float32 (n,) rewards; both heads see the same subsample of the cloud (the proposer's, when given)."""
         s = default_seed(candidates, seed)
         pts = candidate_points(candidates)
         encoded = encoded or {}
-        ref = encoded.get(self.sl.model_id) or self.sl.encode(cloud_points(cloud), s)
-        mine = self.dpo.encode(cloud_points(cloud), s)
-        return (self.dpo.log_likelihood(mine, pts) - self.sl.log_likelihood(ref, pts)).astype(np.float32)
+
+        def state(p: HeatmapPolicy):
+            return encoded.get(p.model_id) or p.encode(cloud_points(cloud), s)
+
+        mine = self._run(lambda: self.dpo.log_likelihood(state(self.dpo), pts))
+        ref = self.sl.log_likelihood(state(self.sl), pts)  # here, while the worker scores the DPO head
+        return (mine.result() - ref).astype(np.float32)

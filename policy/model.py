@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
@@ -76,6 +76,9 @@ class EncodedState:
     frame: Frame
     centre: torch.Tensor | None
     xyz: torch.Tensor
+    #: what a head derives from ``ctx`` once and reuses for every sample and score of this state, by the
+    #: model_id that derived it (the heatmap head's per-point features)
+    derived: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
 def network_input(normalizer: Normalizer, model: ModelConfig, points: np.ndarray | PointCloud, seed: int,

@@ -103,7 +103,45 @@ def ranking_auc(rewards: np.ndarray, preferred: np.ndarray) -> float:
     return float(((d > 0).sum() + 0.5 * (d == 0).sum()) / d.size)
 
 
-class ImplicitScorer:
+class SideWorker:
+    """One worker thread for the DPO model's half of an implicit reward, beside the SL model's half here.
+
+    ``parallel`` (set by the subclass): run on the worker, else here and now; either way the result
+    is the same, only when each half runs differs (docs/decisions/0085-reward-models-side-by-side.md)."""
+
+    parallel: bool = False
+    _pool: ThreadPoolExecutor | None = None
+
+    @staticmethod
+    def parallel_default(device: torch.device, parallel: bool | None) -> bool:
+        """Side by side on a CPU with at least two usable cores, unless told."""
+        return bool(device.type == "cpu" and usable_cores() > 1) if parallel is None else bool(parallel)
+
+    def _worker(self) -> ThreadPoolExecutor:
+        """The one worker thread (started on first use)."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="implicit-reward")
+        return self._pool
+
+    def _run(self, fn, *args) -> Future:
+        """``fn(*args)`` on the worker when parallel, else here and now (a finished future either way)."""
+        if self.parallel:
+            return self._worker().submit(fn, *args)
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # re-raised by result(), as a worker's would be
+            fut.set_exception(exc)
+        return fut
+
+    def close(self) -> None:
+        """Stop the worker thread (idempotent; a later score starts a new one)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+class ImplicitScorer(SideWorker):
     """The implicit reward of a DPO model against its SL reference (the method's scorer).
 
     draws: M noise draws per candidate (``DEFAULT_DRAWS``). beta: None = the β the DPO checkpoint
@@ -142,25 +180,8 @@ class ImplicitScorer:
         self.device = sl.device
         da, sa = dpo.net.encoder.state_dict(), sl.net.encoder.state_dict()
         self.shared_encoder = all(torch.equal(da[k], sa[k]) for k in sa)
-        self.parallel = bool(self.device.type == "cpu" and usable_cores() > 1) if parallel is None else bool(parallel)
-        self._pool: ThreadPoolExecutor | None = None
-
-    def _worker(self) -> ThreadPoolExecutor:
-        """The one worker thread the DPO model's half runs on (started on first use)."""
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="implicit-reward")
-        return self._pool
-
-    def _run(self, fn, *args) -> Future:
-        """``fn(*args)`` on the worker when parallel, else here and now (a finished future either way)."""
-        if self.parallel:
-            return self._worker().submit(fn, *args)
-        fut: Future = Future()
-        try:
-            fut.set_result(fn(*args))
-        except BaseException as exc:  # re-raised by result(), as a worker's would be
-            fut.set_exception(exc)
-        return fut
+        self.parallel = self.parallel_default(self.device, parallel)
+        self._pool = None
 
     def prefetch(self, cloud, seed: int, *, have: str | None = None) -> Future[dict]:
         """Start encoding ``cloud`` for the model the caller does not encode itself (``have``), so that
@@ -173,12 +194,6 @@ class ImplicitScorer:
             return {p.model_id: p.encode(cloud, int(seed)) for p in todo}
 
         return self._run(encode_all) if todo else self._run(dict)
-
-    def close(self) -> None:
-        """Stop the worker thread (idempotent; a later score starts a new one)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
 
     @classmethod
     def from_checkpoints(cls, dpo_dir, sl_dir, *, device="auto", **kw) -> ImplicitScorer:

@@ -143,6 +143,24 @@ def test_dpo_on_the_heads_likelihood_moves_the_implicit_reward_towards_the_prefe
     with pytest.raises(CheckpointError, match="finetuned from SL model"):
         HeatmapImplicitScorer(dpo, other)
 
+    # Side by side (the DPO head encodes beside the proposal and scores on a worker thread, the SL head's
+    # per-point features are reused from its proposal): the same rewards as the serial scorer, bit for bit.
+    import threading
+
+    ran: set[str] = set()
+    hook = m.scorer.dpo.net.encoder.register_forward_hook(lambda *_: ran.add(threading.current_thread().name))
+    try:
+        serial = HeatmapImplicitScorer(dpo, sl, parallel=False)
+        for parallel in (False, True):
+            ran.clear()
+            m.scorer.parallel = parallel
+            scored = m.propose_and_score(states[1].points, 8, seed=3)
+            np.testing.assert_array_equal(scored.rewards, serial.score(states[1].points, scored.candidates, seed=3))
+            assert all(("implicit-reward" in n) == parallel for n in ran) and ran, ran
+    finally:
+        hook.remove()
+        m.scorer.close()
+
 
 def test_where_the_target_is_fixed_on_the_table_each_point_sees_its_table_frame_position():
     """The pile's T stays where it is on the table, so a point's score needs its own table-frame position;
