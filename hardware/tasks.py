@@ -40,6 +40,9 @@ class TaskSpec:
         grasps put the two hands in each other's way (measured on the default cell: none of 122 random
         fling pairs under 15 cm passed the full check, 34 % at 15-20 cm, 90 % at 25-30 cm). 0 = no limit.
         The safety checker's geometric pre-check refuses closer ones before any PyBullet work.
+    mirror_x: the task is unchanged by the table's mirror x -> -x (target and workspace symmetric about
+        the y axis, the target fixed on the table): a state and its labels mirrored are a state and labels
+        of the same task, which stage-1 training uses as an augmentation (``AugmentConfig.mirror_x``).
     """
 
     name: str
@@ -59,6 +62,7 @@ class TaskSpec:
     rotations: tuple[float, ...] = (0.0,)
     description: str = ""
     min_grasp_separation: float = 0.0
+    mirror_x: bool = False
 
     def target_points(self) -> np.ndarray:
         """The canonical target as points (M, 3) float32 on the table."""
@@ -114,6 +118,7 @@ GRANULAR = TaskSpec(
     xy_scale=0.35,
     target_fn=lambda: letter_t_points(2000, seed=0),
     description="sweep a disordered pile of nuts into the letter T",
+    mirror_x=True,  # the T and the workspace are symmetric about x = 0
 )
 
 ROPE = TaskSpec(

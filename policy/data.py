@@ -149,11 +149,14 @@ class AugmentConfig:
         it models error in the centre estimate, since re-centring removes any global shift.
     swap_unordered: for primitives whose points are interchangeable (fling), swap each
         action's two points with probability 1/2 (the task's left/right symmetry).
+    mirror_x: mirror the state (cloud, actions and centre feature) about the table's x = 0 with
+        probability 1/2, for tasks that are unchanged by it (``TaskSpec.mirror_x``: the pile's T).
     """
 
     rotate_deg: float = 180.0
     translate_m: float = 0.01
     swap_unordered: bool = True
+    mirror_x: bool = False
 
     @classmethod
     def for_task(cls, task: TaskSpec, canonical_yaw: bool = False) -> AugmentConfig:
@@ -161,7 +164,7 @@ class AugmentConfig:
         turns with the object, every orientation (±180°), or a small jitter (±``CANONICAL_JITTER_DEG``) when
         the frame already turns each cloud to its canonical yaw (so the network need not learn them all)."""
         if task.align == "none":
-            return cls(rotate_deg=0.0)
+            return cls(rotate_deg=0.0, mirror_x=task.mirror_x)
         return cls(rotate_deg=CANONICAL_JITTER_DEG if canonical_yaw else 180.0)
 
     @classmethod
@@ -194,8 +197,10 @@ def prepare_states(states: Sequence[SLState], normalizer: Normalizer) -> list[Pr
 
 
 def augment(points: np.ndarray, actions: np.ndarray, cfg: AugmentConfig, scale: float, ordered: bool,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Rotate about z, shift, and (for unordered primitives) swap points, consistently."""
+            rng: np.random.Generator, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotate about z, shift, (for unordered primitives) swap points, and mirror, consistently: (points,
+    actions, centre feature). The centre is the cloud's place on the table, so only the mirror moves it
+    (a shift models an error in it)."""
     if cfg.rotate_deg > 0:
         a = math.radians(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg))
         c, s = math.cos(a), math.sin(a)
@@ -210,7 +215,11 @@ def augment(points: np.ndarray, actions: np.ndarray, cfg: AugmentConfig, scale: 
     if cfg.swap_unordered and not ordered:
         swap = rng.random(len(actions)) < 0.5
         actions = np.where(swap[:, None, None], actions[:, ::-1], actions)
-    return points.astype(np.float32), actions.astype(np.float32)
+    centre = np.asarray(centre, dtype=np.float32)
+    if cfg.mirror_x and rng.random() < 0.5:  # normalised xy is the table's, shifted and scaled: x -> -x
+        flip = np.array([-1.0, 1.0, 1.0], dtype=np.float32)
+        points, actions, centre = points * flip, actions * flip, centre * flip[:2]
+    return points.astype(np.float32), actions.astype(np.float32), centre
 
 
 @dataclass
@@ -244,14 +253,14 @@ def collate(states: Sequence[PreparedState], n_points: int, rng: np.random.Gener
     xyz = np.empty((len(states), n_points, 3), dtype=np.float32)
     acts = np.zeros((len(states), a_max, 2, 3), dtype=np.float32)
     mask = np.zeros((len(states), a_max), dtype=np.float32)
+    centre = np.stack([s.centre for s in states]).astype(np.float32)
     for i, s in enumerate(states):
         pts = fixed_count(s.points, n_points, rng)
         a = s.actions
         if aug is not None:
-            pts, a = augment(pts, a, aug, scale, ordered, rng)
+            pts, a, centre[i] = augment(pts, a, aug, scale, ordered, rng, s.centre)
         xyz[i] = pts
         acts[i, : len(a)] = a
         acts[i, len(a):] = a[0]
         mask[i, : len(a)] = 1.0
-    centre = np.stack([s.centre for s in states]).astype(np.float32)
     return Batch(torch.from_numpy(xyz), torch.from_numpy(acts), torch.from_numpy(mask), torch.from_numpy(centre))

@@ -91,16 +91,16 @@ def collate_pairs(states: Sequence[PreparedPairs], n_points: int, rng: np.random
     win = np.zeros((len(states), q, 2, 3), dtype=np.float32)
     lose = np.zeros((len(states), q, 2, 3), dtype=np.float32)
     mask = np.zeros((len(states), q), dtype=np.float32)
+    centre = np.stack([s.centre for s in states]).astype(np.float32)
     for i, s in enumerate(states):
         pts, acts = fixed_count(s.points, n_points, rng), s.actions
         if aug is not None:
-            pts, acts = augment(pts, acts, aug, scale, ordered, rng)
+            pts, acts, centre[i] = augment(pts, acts, aug, scale, ordered, rng, s.centre)
         xyz[i] = pts
         k = len(s.pairs)
         win[i, :k], lose[i, :k] = acts[s.pairs[:, 0]], acts[s.pairs[:, 1]]
         win[i, k:], lose[i, k:] = acts[s.pairs[0, 0]], acts[s.pairs[0, 1]]
         mask[i, :k] = 1.0
-    centre = np.stack([s.centre for s in states]).astype(np.float32)
     return PairBatch(*(torch.from_numpy(a) for a in (xyz, win, lose, mask, centre)))
 
 

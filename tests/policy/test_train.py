@@ -98,7 +98,9 @@ def test_augmentation_moves_cloud_and_actions_together():
     s = toy_states("rope", 1, seed=5)[0]
     prep = prepare_states([s], Normalizer.for_task(get_task("rope")))[0]
     rng = np.random.default_rng(0)
-    pts, acts = augment(prep.points, prep.actions, AugmentConfig(rotate_deg=180, translate_m=0.05), 0.4, True, rng)
+    pts, acts, centre = augment(prep.points, prep.actions, AugmentConfig(rotate_deg=180, translate_m=0.05), 0.4, True,
+                                rng, prep.centre)
+    np.testing.assert_array_equal(centre, prep.centre)  # a shift models an error in the centre: it stays
     # Every distance between cloud points and action points is preserved (a rigid motion of both).
     before = np.linalg.norm(prep.points[:50, None] - prep.actions.reshape(-1, 3)[None], axis=-1)
     after = np.linalg.norm(pts[:50, None] - acts.reshape(-1, 3)[None], axis=-1)
@@ -110,12 +112,45 @@ def test_fling_swap_only_for_unordered_primitives():
     acts = np.arange(2 * 2 * 3 * 50, dtype=np.float32).reshape(100, 2, 3)
     pts = np.zeros((10, 3), np.float32)
     cfg = AugmentConfig(rotate_deg=0, translate_m=0, swap_unordered=True)
-    _, a = augment(pts, acts, cfg, 0.5, ordered=False, rng=np.random.default_rng(0))
+    _, a, _ = augment(pts, acts, cfg, 0.5, ordered=False, rng=np.random.default_rng(0), centre=np.zeros(2))
     swapped = np.all(a == acts[:, ::-1], axis=(1, 2))
     assert 20 < swapped.sum() < 80 and np.all(swapped | np.all(a == acts, axis=(1, 2)))
-    _, b = augment(pts, acts, cfg, 0.5, ordered=True, rng=np.random.default_rng(0))
+    _, b, _ = augment(pts, acts, cfg, 0.5, ordered=True, rng=np.random.default_rng(0), centre=np.zeros(2))
     np.testing.assert_array_equal(b, acts)
     assert AugmentConfig.for_task(get_task("granular")).rotate_deg == 0  # T fixed on the table
+
+
+def test_the_piles_mirror_is_the_tables_and_maps_the_task_onto_itself():
+    """The pile's T and workspace are symmetric about x = 0, so a state mirrored there (cloud, actions and
+    the centre feature, i.e. every point in the table's frame) is a state of the same task; no other task
+    mirrors, and a task that does not draws nothing more (its training is unchanged)."""
+    from hardware.targets import in_letter_t
+
+    task = get_task("granular")
+    assert task.mirror_x and AugmentConfig.for_task(task).mirror_x
+    assert not any(AugmentConfig.for_task(get_task(t)).mirror_x for t in ("rope", "tshirt"))
+    t = task.target_points()[:, :2]
+    assert in_letter_t(t * [-1.0, 1.0]).mean() > 0.99
+    np.testing.assert_allclose(np.array(task.workspace.lo[:2]), -np.array(task.workspace.hi[:2]))
+    s = toy_states("granular", 1, seed=3)[0]
+    norm = Normalizer.for_task(task)
+    prep = prepare_states([s], norm)[0]
+    cfg = AugmentConfig(rotate_deg=0, translate_m=0, mirror_x=True)
+    seen = set()
+    for k in range(8):
+        pts, acts, centre = augment(prep.points, prep.actions, cfg, norm.xy_scale, True, np.random.default_rng(k),
+                                    prep.centre)
+        flipped = not np.allclose(pts, prep.points)
+        seen.add(flipped)
+        if flipped:  # every point in the table's frame (normalised + centre) is the world mirror image
+            world = lambda p, c: p[..., :2] + c  # noqa: E731
+            np.testing.assert_allclose(world(pts, centre), world(prep.points, prep.centre) * [-1, 1], atol=1e-6)
+            np.testing.assert_allclose(world(acts, centre), world(prep.actions, prep.centre) * [-1, 1], atol=1e-6)
+    assert seen == {True, False}
+    off = AugmentConfig(rotate_deg=0, translate_m=0)
+    a = np.random.default_rng(1)
+    augment(prep.points, prep.actions, off, norm.xy_scale, True, a, prep.centre)
+    assert a.random() == np.random.default_rng(1).random()
 
 
 def test_states_with_different_label_counts_are_masked():
