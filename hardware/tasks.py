@@ -42,7 +42,7 @@ class TaskSpec:
         The safety checker's geometric pre-check refuses closer ones before any PyBullet work.
     mirror_x: the task is unchanged by the table's mirror x -> -x (target and workspace symmetric about
         the y axis, the target fixed on the table): a state and its labels mirrored are a state and labels
-        of the same task, which stage-1 training uses as an augmentation (``AugmentConfig.mirror_x``).
+        of the same task, which stage-1 training may use as an augmentation (``AugmentConfig.mirror_x``).
     """
 
     name: str

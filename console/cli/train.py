@@ -133,6 +133,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--temperature", type=float, default=None, metavar="TAU",
                    help="proposals draw from the heatmap's softmax at this temperature (default: the task's, "
                         "HeatmapConfig.for_task: 1 for the fling, whose N grasp pairs must differ, else 0.1)")
+    h.add_argument("--mirror", action="store_true",
+                   help="also train on every state mirrored about the table's x = 0 (half of the samples), for "
+                        "a task unchanged by it: the pile's T (docs/decisions/0094)")
     h.add_argument("--with-stage2-a0", action="store_true",
                    help="also use the optimal actions annotated in stage-2 sessions: the expert's a0 on states "
                         "the policy reached itself (the SL+SL baseline, for this head)")
@@ -234,6 +237,7 @@ def train_sl(args: argparse.Namespace) -> int:
 def train_heatmap(args: argparse.Namespace) -> int:
     from hardware.tasks import get_task
     from policy.config import ModelConfig
+    from policy.data import AugmentConfig
     from policy.heatmap import HeatmapConfig, HeatmapTrainConfig
     from policy.heatmap import train_heatmap as fit
     from sessions import build_sl_dataset
@@ -250,8 +254,10 @@ def train_heatmap(args: argparse.Namespace) -> int:
     task = get_task(args.task)
     kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size")
     head = HeatmapConfig.for_task(task, **_given(args, temperature="temperature"))
-    cfg = HeatmapTrainConfig(seed=args.seed, device=args.device, model=ModelConfig.preset(args.model, task),
-                             head=head, **kw)
+    model = ModelConfig.preset(args.model, task)
+    if args.mirror:
+        kw["augment"] = AugmentConfig.for_task(task, model.canonical_yaw, mirror=True)
+    cfg = HeatmapTrainConfig(seed=args.seed, device=args.device, model=model, head=head, **kw)
     summary = fit(data, task, args.out, cfg)
     if args.json:
         print(json.dumps(summary, default=str))
