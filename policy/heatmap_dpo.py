@@ -162,8 +162,7 @@ class HeatmapImplicitScorer(SideWorker):
             raise CheckpointError(f"the heatmap DPO model was finetuned from SL model {made_from}, not "
                                   f"{sl.model_id} (or pass check_reference=False)")
         self.dpo, self.sl = dpo, sl
-        self.parallel = self.parallel_default(sl.device, parallel)
-        self._pool = None
+        super().__init__(sl.device, parallel)
 
     @property
     def identity(self) -> str:

@@ -106,16 +106,13 @@ def ranking_auc(rewards: np.ndarray, preferred: np.ndarray) -> float:
 class SideWorker:
     """One worker thread for the DPO model's half of an implicit reward, beside the SL model's half here.
 
-    ``parallel`` (set by the subclass): run on the worker, else here and now; either way the result
+    ``parallel``: run on the worker, else here and now; either way the result
     is the same, only when each half runs differs (docs/decisions/0085-reward-models-side-by-side.md)."""
 
-    parallel: bool = False
-    _pool: ThreadPoolExecutor | None = None
-
-    @staticmethod
-    def parallel_default(device: torch.device, parallel: bool | None) -> bool:
-        """Side by side on a CPU with at least two usable cores, unless told."""
-        return bool(device.type == "cpu" and usable_cores() > 1) if parallel is None else bool(parallel)
+    def __init__(self, device: torch.device, parallel: bool | None = None):
+        """``parallel`` None: side by side on a CPU with at least two usable cores."""
+        self.parallel = bool(device.type == "cpu" and usable_cores() > 1) if parallel is None else bool(parallel)
+        self._pool: ThreadPoolExecutor | None = None
 
     def _worker(self) -> ThreadPoolExecutor:
         """The one worker thread (started on first use)."""
@@ -180,8 +177,7 @@ class ImplicitScorer(SideWorker):
         self.device = sl.device
         da, sa = dpo.net.encoder.state_dict(), sl.net.encoder.state_dict()
         self.shared_encoder = all(torch.equal(da[k], sa[k]) for k in sa)
-        self.parallel = self.parallel_default(self.device, parallel)
-        self._pool = None
+        super().__init__(self.device, parallel)
 
     def prefetch(self, cloud, seed: int, *, have: str | None = None) -> Future[dict]:
         """Start encoding ``cloud`` for the model the caller does not encode itself (``have``), so that
