@@ -11,7 +11,8 @@
    every point;
 4. choose the object by the task's ``ObjectPrior``: colour (an HSV box), size, height,
    and whether it may come in several parts (a pile of nuts in heaps);
-5. drop outliers (3 sigma statistical removal, as in the method).
+5. drop outliers (3 sigma statistical removal, as in the method), testing only the points of rough
+   depth-image patches where the object is large and smooth (a flattened T-shirt; decision 0096).
 
 It never guesses: an empty frame, nothing like the object, the object (partly) off the
 table or outside the workspace, or two objects give typed ``SegmentationError``s.
@@ -29,6 +30,7 @@ from hardware.cell import CellConfig, TableConfig
 from hardware.cloud import PointCloud, RGBDFrame
 from hardware.errors import (
     AmbiguousObjectError,
+    ConfigError,
     EmptyFrameError,
     ObjectNotFoundError,
     ObjectOffTableError,
@@ -151,6 +153,14 @@ def _o3d():
     return o3d
 
 
+def _o3d_cloud(o3d, points: np.ndarray):
+    """An open3d cloud of (N, 3) points. Converted to contiguous float64 first: open3d copies any other
+    array element by element (14 ms for a flattened T-shirt's 26 k float32 points, against 0.1 ms)."""
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+
+
+ROUGH_SPACINGS = 3.0  # a depth step over this many pixel spacings to a neighbour makes a pixel rough
+OUTLIER_SAMPLE = 2048  # points whose neighbour distances estimate the cloud's mean and deviation
 TABLE_SHARE = 0.2  # the share of the workspace crop's points a plane must hold to be the table
 
 
@@ -162,14 +172,16 @@ class Open3DSegmenter:
     plane_threshold: RANSAC inlier distance (m); height_threshold: m above the plane that
     counts as "on top of the table" without the object's colour. cluster_voxel / cluster_eps
     / cluster_min_points: DBSCAN on the downsampled cloud. outlier_std: statistical outlier
-    ratio (3 sigma). seed: fixes RANSAC's samples (bit-reproducible with one OpenMP thread; with several,
+    ratio (3 sigma); outlier_scope: "rough" tests the points of rough depth-image patches only (where
+    that is under half of the object), "all" every point (open3d's statistical outlier removal). seed: fixes RANSAC's samples (bit-reproducible with one OpenMP thread; with several,
     a re-fit can differ in the last digits). The plane is fitted once per camera pose and reused.
     """
 
     def __init__(self, task: TaskSpec | str, table: TableConfig | CellConfig | None = None,
                  prior: ObjectPrior | None = None, *, crop_margin: float = 0.02, plane_threshold: float = 0.004,
                  height_threshold: float = 0.004, cluster_voxel: float = 0.01, cluster_eps: float = 0.025,
-                 cluster_min_points: int = 4, outlier_neighbors: int = 20, outlier_std: float = 3.0, seed: int = 0):
+                 cluster_min_points: int = 4, outlier_neighbors: int = 20, outlier_std: float = 3.0,
+                 outlier_scope: str = "rough", seed: int = 0):
         self.task = get_task(task) if isinstance(task, str) else task
         if isinstance(table, CellConfig):
             table = table.table
@@ -183,6 +195,9 @@ class Open3DSegmenter:
         self.cluster_min_points = cluster_min_points
         self.outlier_neighbors = outlier_neighbors
         self.outlier_std = outlier_std
+        if outlier_scope not in ("rough", "all"):
+            raise ConfigError(f"outlier_scope must be 'rough' or 'all', not {outlier_scope!r}")
+        self.outlier_scope = outlier_scope
         self.seed = seed
         self._planes: dict = {}  # (intrinsics, camera pose) -> the table plane fitted there
 
@@ -300,10 +315,13 @@ class Open3DSegmenter:
         lap("choose")
         if self.outlier_std > 0 and keep.sum() > self.outlier_neighbors:
             ki = np.flatnonzero(keep)
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[ki]))
-            _, inl = pc.remove_statistical_outlier(nb_neighbors=self.outlier_neighbors, std_ratio=self.outlier_std)
-            kept = np.zeros(len(ki), dtype=bool)
-            kept[np.asarray(inl, dtype=np.int64)] = True
+            if self.outlier_scope == "all":
+                _, inl = _o3d_cloud(o3d, P[ki]).remove_statistical_outlier(
+                    nb_neighbors=self.outlier_neighbors, std_ratio=self.outlier_std)
+                kept = np.zeros(len(ki), dtype=bool)
+                kept[np.asarray(inl, dtype=np.int64)] = True
+            else:
+                kept = self._screened_inliers(P[ki], pix[ci[ki]], d[ci[ki]], (h, w), frame.intrinsics.fx)
             keep[ki[~kept]] = False
         lap("outliers")
         self._raise_if_off(inside=P[keep])
@@ -314,6 +332,64 @@ class Open3DSegmenter:
                             timings)
 
     # -- helpers -------------------------------------------------------------------------------
+    def _screened_inliers(self, Q: np.ndarray, flat_pix: np.ndarray, depth: np.ndarray, shape: tuple[int, int],
+                          fx: float) -> np.ndarray:
+        """Which of the object's points Q pass the statistical outlier rule (a point whose mean distance to
+        its ``outlier_neighbors`` nearest points, itself included, exceeds the cloud's mean of that figure
+        by ``outlier_std`` deviations is an outlier), applied only where an outlier can be: the points of
+        rough depth-image patches (``_rough_points``). The mean and deviation come from an even sample of
+        at most ``OUTLIER_SAMPLE`` points of the whole cloud. Where that would test half of the points or
+        more (a rope is mostly edge), every point is tested: it costs no more."""
+        from scipy.spatial import cKDTree
+
+        test = self._rough_points(flat_pix, depth, shape, fx)
+        n, k = len(Q), min(self.outlier_neighbors, len(Q))
+        sample = np.arange(0, n, -(-n // OUTLIER_SAMPLE))
+        if len(test) + len(sample) >= n // 2:
+            _, inl = _o3d_cloud(_o3d(), Q).remove_statistical_outlier(nb_neighbors=k, std_ratio=self.outlier_std)
+            kept = np.zeros(n, dtype=bool)
+            kept[np.asarray(inl, dtype=np.int64)] = True
+            return kept
+        kept = np.ones(n, dtype=bool)
+        if not len(test):
+            return kept
+        tree = cKDTree(Q)
+        ds = tree.query(Q[sample], k=k)[0].mean(axis=1)
+        limit = ds.mean() + self.outlier_std * ds.std(ddof=1)
+        dt = tree.query(Q[test], k=k)[0].mean(axis=1)
+        kept[test[~(dt < limit)]] = False
+        return kept
+
+    @staticmethod
+    def _rough_points(flat_pix: np.ndarray, depth: np.ndarray, shape: tuple[int, int], fx: float) -> np.ndarray:
+        """Indices of the points (pixels ``flat_pix`` of an (H, W) image, camera depths ``depth``) in rough
+        patches: a pixel with one of its eight neighbours not an object point, or more than
+        ``ROUGH_SPACINGS`` pixel spacings (depth / fx) nearer or farther, and the pixels beside it.
+
+        A point with none of that lies on a smooth surface whose points are its nearest neighbours, and the
+        outlier rule keeps it. Flying pixels at a depth edge, speckle, and floating blobs of up to 4 x 4
+        points (larger ones pass the 20-neighbour rule anyway) all have such a neighbour or sit beside one."""
+        h, w = shape
+        r, c = np.divmod(flat_pix, w)
+        r0, c0 = int(r.min()), int(c.min())
+        rr, cc = r - r0 + 1, c - c0 + 1  # a one-pixel NaN border around the bounding box
+        z = np.full((int(r.max()) - r0 + 3, int(c.max()) - c0 + 3), np.nan, dtype=np.float32)
+        z[rr, cc] = depth
+        tol = np.full_like(z, np.inf)
+        tol[rr, cc] = ROUGH_SPACINGS * depth / fx
+        H, W = z.shape[0] - 2, z.shape[1] - 2
+        centre, ctol = z[1:-1, 1:-1], tol[1:-1, 1:-1]
+        rough = np.zeros((H, W), dtype=bool)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr or dc:  # a NaN neighbour (no object point there) fails the comparison: rough
+                    rough |= ~(np.abs(z[1 + dr:1 + dr + H, 1 + dc:1 + dc + W] - centre) <= ctol)
+        grown = np.zeros((H + 2, W + 2), dtype=bool)  # padded like z: rough spread to the 3 x 3 around it
+        for dr in (0, 1, 2):
+            for dc in (0, 1, 2):
+                grown[dr:dr + H, dc:dc + W] |= rough
+        return np.flatnonzero(grown[rr, cc])
+
     def _table_plane(self, o3d, P: np.ndarray, top: float) -> tuple[float, float, float, float]:
         """RANSAC's plane if it is the table (horizontal, at the top's height), else the top."""
         known = (0.0, 0.0, 1.0, -top)
@@ -321,7 +397,7 @@ class Open3DSegmenter:
             return known
         o3d.utility.random.seed(self.seed)
         sub = P[:: max(1, len(P) // 20000)]
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+        pc = _o3d_cloud(o3d, sub)
         model, inliers = pc.segment_plane(self.plane_threshold, 3, 200)
         a, b, c, d = (float(v) for v in model)
         n = np.sqrt(a * a + b * b + c * c)
@@ -346,7 +422,7 @@ class Open3DSegmenter:
         cent = np.zeros((len(counts), 3))
         np.add.at(cent, inverse, Q)
         cent /= counts[:, None]
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cent))
+        pc = _o3d_cloud(o3d, cent)
         vox_labels = np.asarray(pc.cluster_dbscan(eps=self.cluster_eps, min_points=self.cluster_min_points))
         return vox_labels[inverse]
 
@@ -418,7 +494,7 @@ class Open3DSegmenter:
         # Object-sized clusters of object colour on the table outside the workspace (clutter of
         # the same colour is smaller than the object).
         o3d = _o3d()
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(q))
+        pc = _o3d_cloud(o3d, q)
         labels = np.asarray(pc.cluster_dbscan(eps=0.03, min_points=3))
         for k in range(int(labels.max()) + 1 if len(labels) else 0):
             part = q[labels == k]

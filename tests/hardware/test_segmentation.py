@@ -246,3 +246,68 @@ def test_the_crop_by_depth_is_the_world_box_test(segmenters):
     by_depth = (depth >= enter) & (depth <= leave)
     assert inside.sum() > 1000 and (~inside).sum() > 1000
     assert (by_depth != inside).sum() <= 1e-4 * len(depth)  # float32 rounding at the box's faces only
+
+
+def _with_floaters(frame, truth, rng, n_speckle=25, blob=3, lift=0.03):
+    """The frame with ``n_speckle`` single object pixels and one ``blob`` x ``blob`` patch of them returning
+    ``lift`` m nearer the camera (speckle and a floating blob: what the outlier step is for)."""
+    depth = frame.depth.copy()
+    rows, cols = np.nonzero(truth)
+    inner = [(r, c) for r, c in zip(rows, cols, strict=True) if truth[r - 3:r + 4, c - 3:c + 4].all()]
+    picks = rng.choice(len(inner), size=n_speckle + 1, replace=False)
+    moved = np.zeros_like(truth)
+    for p in picks[:n_speckle]:
+        r, c = inner[p]
+        moved[r, c] = True
+    r, c = inner[picks[-1]]
+    moved[r:r + blob, c:c + blob] = True
+    depth[moved] -= lift
+    return RGBDFrame(frame.color, depth, frame.intrinsics, frame.camera_to_world), moved
+
+
+def test_the_outlier_step_on_rough_patches_removes_speckle_and_blobs_as_the_rule_on_every_point_does():
+    """A crumpled T-shirt is large and mostly smooth: the default scope tests only its rough patches, and
+    must still remove lifted single pixels and a 3 x 3 floating blob, decide like the rule on every point,
+    and keep what no-filter keeps elsewhere."""
+    sim = make_cell("tshirt", 200)
+    frame, truth = capture(lambda: sim.obj, seed=3)
+    noisy, moved = _with_floaters(frame, truth, np.random.default_rng(0))
+    rough, every, none = (Open3DSegmenter("tshirt", outlier_scope="rough"), Open3DSegmenter("tshirt", outlier_scope="all"),
+                          Open3DSegmenter("tshirt", outlier_std=0.0))
+    seg_none = none.segment(noisy)
+    assert (seg_none.mask & moved).sum() >= 25  # without the step most floaters are kept (clustering drops a few)
+    seg_rough, seg_all = rough.segment(noisy), every.segment(noisy)
+    assert not (seg_rough.mask & moved).any() and not (seg_all.mask & moved).any()
+    n = int(seg_none.mask.sum())
+    assert (seg_rough.mask != seg_all.mask).sum() <= 5e-3 * n  # 0.3 % here: the estimated mean and deviation
+    assert seg_rough.mask.sum() >= 0.97 * n
+    # ... and it took the screened path: under half of the points were tested.
+    flat = np.flatnonzero(seg_none.mask.ravel())
+    tested = rough._rough_points(flat, noisy.depth.ravel()[flat], noisy.depth.shape, noisy.intrinsics.fx)
+    assert moved.ravel()[flat[tested]].sum() == (seg_none.mask & moved).sum()  # every floater is in a rough patch
+    assert len(tested) < 0.3 * n
+
+
+def test_rough_points_are_the_edges_and_depth_steps_of_the_image():
+    """A 20 x 20 flat patch with one pixel lifted: the patch's border and the lifted pixel's 5 x 5
+    surroundings are rough (the step, grown by a pixel), the rest is not."""
+    h, w = 30, 30
+    mask = np.zeros((h, w), dtype=bool)
+    mask[5:25, 5:25] = True
+    depth = np.full((h, w), 1.0, dtype=np.float32)
+    depth[15, 15] = 0.95
+    flat = np.flatnonzero(mask.ravel())
+    got = np.zeros(h * w, dtype=bool)
+    got[flat[Open3DSegmenter._rough_points(flat, depth.ravel()[flat], (h, w), fx=600.0)]] = True
+    expect = np.zeros((h, w), dtype=bool)
+    expect[5:25, 5:25] = True
+    expect[7:23, 7:23] = False  # two pixels in from the edge: the edge pixel and the one beside it are rough
+    expect[13:18, 13:18] = True  # the lifted pixel, its neighbours (rough), and theirs (grown)
+    assert np.array_equal(got.reshape(h, w), expect)
+
+
+def test_an_unknown_outlier_scope_is_a_config_error():
+    from hardware.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="outlier_scope"):
+        Open3DSegmenter("rope", outlier_scope="some")
