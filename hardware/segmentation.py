@@ -153,6 +153,30 @@ def _o3d():
     return o3d
 
 
+_NEIGHBOUR_CELLS = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], dtype=np.int64)
+
+
+def near_any(q: np.ndarray, points: np.ndarray, radius: float) -> np.ndarray:
+    """bool (len(q),): which 2-D points q have one of ``points`` (M, 2) closer than ``radius``.
+
+    Only the points in a ``radius`` grid cell beside one of q's can be that close, and the k-d tree is
+    built on those: few when q is a fringe outside the object (a spread T-shirt's 26 k points cost 5-10 ms
+    a frame in a tree of them all, issue 16)."""
+    from scipy.spatial import cKDTree
+
+    if not len(q) or not len(points):
+        return np.zeros(len(q), dtype=bool)
+    cells = np.floor(q / radius).astype(np.int64)
+    own = np.floor(points / radius).astype(np.int64)
+    lo = np.minimum(cells.min(axis=0), own.min(axis=0)) - 1
+    width = max(int(cells[:, 1].max()), int(own[:, 1].max())) - int(lo[1]) + 2
+    around = np.unique(((cells[:, None, :] + _NEIGHBOUR_CELLS[None] - lo) * (width, 1)).sum(axis=2))
+    close = points[np.isin(((own - lo) * (width, 1)).sum(axis=1), around)]
+    if not len(close):
+        return np.zeros(len(q), dtype=bool)
+    return cKDTree(close).query(q, k=1, distance_upper_bound=radius)[0] < radius
+
+
 def _o3d_cloud(o3d, points: np.ndarray):
     """An open3d cloud of (N, 3) points. Converted to contiguous float64 first: open3d copies any other
     array element by element (14 ms for a flattened T-shirt's 26 k float32 points, against 0.1 ms)."""
@@ -324,10 +348,12 @@ class Open3DSegmenter:
                 kept = self._screened_inliers(P[ki], pix[ci[ki]], d[ci[ki]], (h, w), frame.intrinsics.fx)
             keep[ki[~kept]] = False
         lap("outliers")
-        self._raise_if_off(inside=P[keep])
+        inside = P[keep]
+        self._raise_if_off(inside=inside)
         mask = np.zeros(h * w, dtype=bool)
         mask[pix[ci[keep]]] = True
-        cloud = PointCloud(P[keep].astype(np.float32), C[keep])
+        cloud = PointCloud(inside, C[keep])
+        lap("off_table")
         return Segmentation(cloud, mask.reshape(h, w), tuple(float(v) for v in plane), n_clusters, len(chosen),
                             timings)
 
@@ -419,8 +445,8 @@ class Open3DSegmenter:
         flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
         _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
         inverse = inverse.ravel()
-        cent = np.zeros((len(counts), 3))
-        np.add.at(cent, inverse, Q)
+        # Per-voxel sums by bincount: the same sums, in the same order, as np.add.at, ×30 faster (issue 16).
+        cent = np.stack([np.bincount(inverse, weights=Q[:, j], minlength=len(counts)) for j in range(3)], axis=1)
         cent /= counts[:, None]
         pc = _o3d_cloud(o3d, cent)
         vox_labels = np.asarray(pc.cluster_dbscan(eps=self.cluster_eps, min_points=self.cluster_min_points))
@@ -481,9 +507,7 @@ class Open3DSegmenter:
         q = po[on]
         if inside is not None and len(inside):
             # Matter continuing the chosen object across the crop edge: it sticks out.
-            from scipy.spatial import cKDTree
-
-            near = cKDTree(inside[:, :2]).query(q[:, :2], k=1, distance_upper_bound=0.015)[0] < 0.015
+            near = near_any(q[:, :2], inside[:, :2], 0.015)
             if 4 * near.sum() >= max(self.prior.min_points // 2, 0.03 * len(inside)):
                 raise ObjectOffTableError(
                     f"the {self.prior.name} extends beyond the workspace of task '{self.task.name}' "

@@ -311,3 +311,16 @@ def test_an_unknown_outlier_scope_is_a_config_error():
 
     with pytest.raises(ConfigError, match="outlier_scope"):
         Open3DSegmenter("rope", outlier_scope="some")
+
+
+def test_near_any_is_the_brute_force_answer():
+    from hardware.segmentation import near_any
+
+    rng = np.random.default_rng(4)
+    for n, m, r in ((200, 3000, 0.015), (50, 10, 0.05), (1, 1, 0.01), (300, 500, 0.002)):
+        q = rng.uniform(-0.3, 0.3, (n, 2))
+        pts = rng.uniform(-0.2, 0.4, (m, 2))
+        brute = (np.linalg.norm(q[:, None] - pts[None], axis=2) < r).any(axis=1)
+        assert np.array_equal(near_any(q, pts, r), brute)
+        assert 0 < brute.sum() < n or n == 1
+    assert near_any(np.zeros((0, 2)), np.zeros((5, 2)), 0.01).shape == (0,)
