@@ -40,9 +40,11 @@ class TaskSpec:
         grasps put the two hands in each other's way (measured on the default cell: none of 122 random
         fling pairs under 15 cm passed the full check, 34 % at 15-20 cm, 90 % at 25-30 cm). 0 = no limit.
         The safety checker's geometric pre-check refuses closer ones before any PyBullet work.
-    mirror_x: the task is unchanged by the table's mirror x -> -x (target and workspace symmetric about
-        the y axis, the target fixed on the table): a state and its labels mirrored are a state and labels
-        of the same task, which stage-1 training may use as an augmentation (``AugmentConfig.mirror_x``).
+    mirror_x: the task is unchanged by a mirror x -> -x: a target fixed on the table (align "none") and the
+        workspace symmetric about the table's y axis (the pile's T), or a target that goes with the object
+        (align "centroid") whose shape is mirror-symmetric (the rope's circle). A state and its labels
+        mirrored are then a state and labels of the same task, which stage-1 training may use as an
+        augmentation (``AugmentConfig.mirror_x``).
     """
 
     name: str
@@ -139,6 +141,7 @@ ROPE = TaskSpec(
     xy_scale=0.40,
     target_fn=lambda: circle_points(600),
     description="shape a looped rope into a circle",
+    mirror_x=True,  # a circle, placed where the rope is: a mirrored rope is a rope of the same task
 )
 
 TSHIRT = TaskSpec(

@@ -151,7 +151,8 @@ class AugmentConfig:
     swap_unordered: for primitives whose points are interchangeable (fling), swap each
         action's two points with probability 1/2 (the task's left/right symmetry).
     mirror_x: mirror the state (cloud, actions and centre feature) about the table's x = 0 with
-        probability 1/2, for tasks that are unchanged by it (``TaskSpec.mirror_x``: the pile's T). Opt-in
+        probability 1/2, for tasks that are unchanged by it (``TaskSpec.mirror_x``: the pile's T, the rope's
+        circle). Opt-in
         (``for_task(..., mirror=True)``, ``train heatmap --mirror``): docs/decisions/0094.
     """
 
@@ -166,12 +167,12 @@ class AugmentConfig:
         turns with the object, every orientation (±180°), or a small jitter (±``CANONICAL_JITTER_DEG``) when
         the frame already turns each cloud to its canonical yaw (so the network need not learn them all).
         ``mirror``: also mirror about x = 0, which only a task unchanged by it allows (``TaskSpec.mirror_x``)."""
-        if mirror and not (task.mirror_x and task.align == "none"):
-            raise ConfigError(f"task '{task.name}' is not symmetric about the table's x = 0 with its target fixed "
-                              "there, so a mirrored state is not one of its states")
+        if mirror and not task.mirror_x:
+            raise ConfigError(f"task '{task.name}' is not symmetric under a mirror x -> -x (its target is not), so a "
+                              "mirrored state is not one of its states")
         if task.align == "none":
             return cls(rotate_deg=0.0, mirror_x=mirror)
-        return cls(rotate_deg=CANONICAL_JITTER_DEG if canonical_yaw else 180.0)
+        return cls(rotate_deg=CANONICAL_JITTER_DEG if canonical_yaw else 180.0, mirror_x=mirror)
 
     @classmethod
     def none(cls) -> AugmentConfig:

@@ -135,7 +135,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "HeatmapConfig.for_task: 1 for the fling, whose N grasp pairs must differ, else 0.1)")
     h.add_argument("--mirror", action="store_true",
                    help="also train on every state mirrored about the table's x = 0 (half of the samples), for "
-                        "a task unchanged by it: the pile's T (docs/decisions/0094)")
+                        "a task unchanged by it: the pile's T, the rope's circle (docs/decisions/0094); refused for the "
+                        "T-shirt")
     h.add_argument("--with-stage2-a0", action="store_true",
                    help="also use the optimal actions annotated in stage-2 sessions: the expert's a0 on states "
                         "the policy reached itself (the SL+SL baseline, for this head)")

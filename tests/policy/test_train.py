@@ -123,16 +123,18 @@ def test_fling_swap_only_for_unordered_primitives():
 def test_the_piles_mirror_is_the_tables_and_maps_the_task_onto_itself():
     """The pile's T and workspace are symmetric about x = 0, so a state mirrored there (cloud, actions and
     the centre feature, i.e. every point in the table's frame) is a state of the same task; no other task
-    may mirror, and training that does not draws nothing more (it is unchanged)."""
+    may mirror but the rope (its circle goes with the rope), and training that does not draws nothing more
+    (it is unchanged)."""
     from hardware.errors import ConfigError
     from hardware.targets import in_letter_t
 
     task = get_task("granular")
     assert task.mirror_x and AugmentConfig.for_task(task, mirror=True).mirror_x
     assert not AugmentConfig.for_task(task).mirror_x  # opt-in (docs/decisions/0094)
-    for other in ("rope", "tshirt"):
-        with pytest.raises(ConfigError, match="not symmetric"):
-            AugmentConfig.for_task(get_task(other), mirror=True)
+    with pytest.raises(ConfigError, match="not symmetric"):
+        AugmentConfig.for_task(get_task("tshirt"), mirror=True)
+    rope = AugmentConfig.for_task(get_task("rope"), canonical_yaw=True, mirror=True)
+    assert rope.mirror_x and rope.rotate_deg > 0  # the rope turns and mirrors
     t = task.target_points()[:, :2]
     assert in_letter_t(t * [-1.0, 1.0]).mean() > 0.99
     np.testing.assert_allclose(np.array(task.workspace.lo[:2]), -np.array(task.workspace.hi[:2]))

@@ -62,11 +62,10 @@ def test_collect_train_a_heatmap_head_and_run_it(tmp_path, capsys):
         trained[bool(flag)] = json.loads(capsys.readouterr().out)
     assert trained[True]["states_train"] + trained[True]["states_val"] == (
         trained[False]["states_train"] + trained[False]["states_val"] + 2)
-    # the rope is not symmetric about the table's x = 0: --mirror is refused by name, nothing is written
+    # the rope's circle goes with the rope, so its states may be mirrored
     assert main(["train", "heatmap", "--task", "rope", "--data", root, "--out", str(tmp_path / "hm-mirror"),
-                 "--epochs", "1", "--model", "tiny", "--mirror"]) == 2
-    assert "not symmetric about the table's x = 0" in capsys.readouterr().err
-    assert not (tmp_path / "hm-mirror").exists()
+                 "--epochs", "1", "--model", "tiny", "--mirror", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["config"]["augment"]["mirror_x"] is True
 
 
 def test_recorded_frames_become_the_exports_video(tmp_path, capsys):
