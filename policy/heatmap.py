@@ -410,6 +410,10 @@ class HeatmapTrainConfig:
 
     The same data, split, augmentation and network preset as stage-1 SL, so the two heads are compared on
     equal terms. ``eval_every``: epochs between held-out sample-fidelity checks (0 = only at the end).
+    ``a0_weight``: the share of a state's training weight on its optimal action a0, the rest shared by its
+    auxiliary actions (None: every label weighs the same, the paper's stage-1 objective; a state without
+    auxiliary actions is unaffected). Each state keeps its total weight, and the validation loss stays
+    unweighted so it compares across settings.
     """
 
     epochs: int = 150
@@ -425,6 +429,25 @@ class HeatmapTrainConfig:
     model: ModelConfig | None = None
     head: HeatmapConfig | None = None
     augment: AugmentConfig | None = None
+    a0_weight: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.a0_weight is not None and not 0.0 < self.a0_weight <= 1.0:
+            raise ConfigError(f"a0_weight must be in (0, 1], got {self.a0_weight}")
+
+
+def label_weights(mask: torch.Tensor, a0_weight: float | None) -> torch.Tensor:
+    """Per-label training weights (B, A) from the label mask: a state's first label (its a0) gets
+    ``a0_weight`` of the state's k labels' total weight k, its other k - 1 labels share the rest; None (or a
+    state with one label) leaves the mask as it is."""
+    if a0_weight is None:
+        return mask
+    k = mask.sum(dim=1, keepdim=True)
+    many = k > 1
+    aux = torch.where(many, (1.0 - a0_weight) * k / (k - 1).clamp(min=1.0), torch.ones_like(k))
+    w = mask * aux
+    w[:, :1] = torch.where(many, a0_weight * k, mask[:, :1])
+    return w
 
 
 def _lr(step: int, total: int, cfg: HeatmapTrainConfig) -> float:
@@ -495,7 +518,8 @@ def train_heatmap(states, task: TaskSpec | str, out_dir, config: HeatmapTrainCon
                             norm.xy_scale, ordered).to(dev)
                 for g in opt.param_groups:
                     g["lr"] = _lr(step, total, cfg)
-                loss, _ = heatmap_loss(net, b.xyz, b.actions, b.mask, centre_of(b), sigma)
+                loss, _ = heatmap_loss(net, b.xyz, b.actions, label_weights(b.mask, cfg.a0_weight), centre_of(b),
+                                       sigma)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip:

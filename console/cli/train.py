@@ -137,6 +137,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also train on every state mirrored about the table's x = 0 (half of the samples), for "
                         "a task unchanged by it: the pile's T, the rope's circle (docs/decisions/0094); refused for the "
                         "T-shirt")
+    h.add_argument("--a0-weight", type=float, default=None, metavar="W",
+                   help="share of each state's training weight on its optimal action a0, the rest shared by its "
+                        "auxiliary actions (default: all labels equal, the paper's objective)")
     h.add_argument("--with-stage2-a0", action="store_true",
                    help="also use the optimal actions annotated in stage-2 sessions: the expert's a0 on states "
                         "the policy reached itself (the SL+SL baseline, for this head)")
@@ -258,7 +261,8 @@ def train_heatmap(args: argparse.Namespace) -> int:
     model = ModelConfig.preset(args.model, task)
     if args.mirror:
         kw["augment"] = AugmentConfig.for_task(task, model.canonical_yaw, mirror=True)
-    cfg = HeatmapTrainConfig(seed=args.seed, device=args.device, model=model, head=head, **kw)
+    cfg = HeatmapTrainConfig(seed=args.seed, device=args.device, model=model, head=head, a0_weight=args.a0_weight,
+                             **kw)
     summary = fit(data, task, args.out, cfg)
     if args.json:
         print(json.dumps(summary, default=str))

@@ -198,3 +198,22 @@ def test_where_the_target_is_fixed_on_the_table_each_point_sees_its_table_frame_
         HeatmapPolicy(pile, ModelConfig.preset("tiny", pile, canonical_yaw=True), device="cpu")
     with pytest.raises(ConfigError, match="HeatmapConfig.world_xy"):  # the denoiser's switch, not this head's
         HeatmapPolicy(pile, ModelConfig.preset("tiny", pile, world_xy=True), device="cpu")
+
+
+def test_label_weights_move_weight_onto_a0_and_keep_each_states_total():
+    import torch
+
+    from policy.heatmap import HeatmapTrainConfig, label_weights
+
+    mask = torch.tensor([[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    assert label_weights(mask, None) is mask
+    w = label_weights(mask, 0.5)
+    torch.testing.assert_close(w.sum(1), mask.sum(1))  # each state keeps its weight
+    torch.testing.assert_close(w[0], torch.tensor([2.0, 2 / 3, 2 / 3, 2 / 3]))
+    torch.testing.assert_close(w[1], torch.tensor([1.0, 1.0, 0.0, 0.0]))  # half and half of 2
+    torch.testing.assert_close(w[2], mask[2])  # a0 only: unchanged
+    torch.testing.assert_close(label_weights(mask, 0.25)[0], torch.ones(4))  # 1/k: every label the same
+    only = label_weights(mask, 1.0)
+    assert float(only[0, 1:].abs().sum()) == 0.0 and float(only[0, 0]) == 4.0
+    with pytest.raises(ConfigError, match="a0_weight"):
+        HeatmapTrainConfig(a0_weight=0.0)

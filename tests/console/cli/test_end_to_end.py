@@ -62,10 +62,11 @@ def test_collect_train_a_heatmap_head_and_run_it(tmp_path, capsys):
         trained[bool(flag)] = json.loads(capsys.readouterr().out)
     assert trained[True]["states_train"] + trained[True]["states_val"] == (
         trained[False]["states_train"] + trained[False]["states_val"] + 2)
-    # the rope's circle goes with the rope, so its states may be mirrored
+    # the rope's circle goes with the rope, so its states may be mirrored; a0 may weigh more than the rest
     assert main(["train", "heatmap", "--task", "rope", "--data", root, "--out", str(tmp_path / "hm-mirror"),
-                 "--epochs", "1", "--model", "tiny", "--mirror", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["config"]["augment"]["mirror_x"] is True
+                 "--epochs", "1", "--model", "tiny", "--mirror", "--a0-weight", "0.5", "--json"]) == 0
+    config = json.loads(capsys.readouterr().out)["config"]
+    assert config["augment"]["mirror_x"] is True and config["a0_weight"] == 0.5
 
 
 def test_recorded_frames_become_the_exports_video(tmp_path, capsys):
