@@ -197,8 +197,9 @@ class Open3DSegmenter:
     counts as "on top of the table" without the object's colour. cluster_voxel / cluster_eps
     / cluster_min_points: DBSCAN on the downsampled cloud. outlier_std: statistical outlier
     ratio (3 sigma); outlier_scope: "rough" tests the points of rough depth-image patches only (where
-    that is under half of the object), "all" every point (open3d's statistical outlier removal). seed: fixes RANSAC's samples (bit-reproducible with one OpenMP thread; with several,
-    a re-fit can differ in the last digits). The plane is fitted once per camera pose and reused.
+    that is under half of the object), "all" every point (open3d's statistical outlier removal). seed:
+    fixes RANSAC's samples (bit-reproducible with one OpenMP thread; with several, a re-fit can differ in
+    the last digits). The plane is fitted once per camera pose and reused.
     """
 
     def __init__(self, task: TaskSpec | str, table: TableConfig | CellConfig | None = None,
@@ -340,10 +341,7 @@ class Open3DSegmenter:
         if self.outlier_std > 0 and keep.sum() > self.outlier_neighbors:
             ki = np.flatnonzero(keep)
             if self.outlier_scope == "all":
-                _, inl = _o3d_cloud(o3d, P[ki]).remove_statistical_outlier(
-                    nb_neighbors=self.outlier_neighbors, std_ratio=self.outlier_std)
-                kept = np.zeros(len(ki), dtype=bool)
-                kept[np.asarray(inl, dtype=np.int64)] = True
+                kept = self._statistical_inliers(P[ki])
             else:
                 kept = self._screened_inliers(P[ki], pix[ci[ki]], d[ci[ki]], (h, w), frame.intrinsics.fx)
             keep[ki[~kept]] = False
@@ -373,10 +371,7 @@ class Open3DSegmenter:
         # Under 4 samples' worth of points (a rope) the sample alone is a quarter: not worth screening.
         test = self._rough_points(flat_pix, depth, shape, fx) if n > 4 * OUTLIER_SAMPLE else np.arange(n)
         if len(test) + len(sample) >= n // 2:
-            _, inl = _o3d_cloud(_o3d(), Q).remove_statistical_outlier(nb_neighbors=k, std_ratio=self.outlier_std)
-            kept = np.zeros(n, dtype=bool)
-            kept[np.asarray(inl, dtype=np.int64)] = True
-            return kept
+            return self._statistical_inliers(Q)
         kept = np.ones(n, dtype=bool)
         if not len(test):
             return kept
@@ -385,6 +380,14 @@ class Open3DSegmenter:
         limit = ds.mean() + self.outlier_std * ds.std(ddof=1)
         dt = tree.query(Q[test], k=k)[0].mean(axis=1)
         kept[test[~(dt < limit)]] = False
+        return kept
+
+    def _statistical_inliers(self, Q: np.ndarray) -> np.ndarray:
+        """open3d's statistical outlier removal on every point of Q: which of them it keeps."""
+        _, inl = _o3d_cloud(_o3d(), Q).remove_statistical_outlier(nb_neighbors=min(self.outlier_neighbors, len(Q)),
+                                                                  std_ratio=self.outlier_std)
+        kept = np.zeros(len(Q), dtype=bool)
+        kept[np.asarray(inl, dtype=np.int64)] = True
         return kept
 
     @staticmethod
