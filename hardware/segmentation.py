@@ -362,14 +362,16 @@ class Open3DSegmenter:
         its ``outlier_neighbors`` nearest points, itself included, exceeds the cloud's mean of that figure
         by ``outlier_std`` deviations is an outlier), applied only where an outlier can be: the points of
         rough depth-image patches (``_rough_points``). The mean and deviation come from an even sample of
-        at most ``OUTLIER_SAMPLE`` points of the whole cloud. Where that would test half of the points or
-        more (a rope is mostly edge), every point is tested: it costs no more."""
+        at most ``OUTLIER_SAMPLE`` points of the whole cloud. A cloud of at most 4 samples' worth of points
+        (a rope, mostly edge), or one that would have half of its points tested (a pile, rough everywhere),
+        has every point tested: screening would cost no less."""
         from scipy.spatial import cKDTree
 
         n, k = len(Q), min(self.outlier_neighbors, len(Q))
+        if n <= 4 * OUTLIER_SAMPLE:
+            return self._statistical_inliers(Q)
         sample = np.arange(0, n, -(-n // OUTLIER_SAMPLE))
-        # Under 4 samples' worth of points (a rope) the sample alone is a quarter: not worth screening.
-        test = self._rough_points(flat_pix, depth, shape, fx) if n > 4 * OUTLIER_SAMPLE else np.arange(n)
+        test = self._rough_points(flat_pix, depth, shape, fx)
         if len(test) + len(sample) >= n // 2:
             return self._statistical_inliers(Q)
         kept = np.ones(n, dtype=bool)

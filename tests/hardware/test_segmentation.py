@@ -279,7 +279,7 @@ def test_the_outlier_step_on_rough_patches_removes_speckle_and_blobs_as_the_rule
     seg_rough, seg_all = rough.segment(noisy), every.segment(noisy)
     assert not (seg_rough.mask & moved).any() and not (seg_all.mask & moved).any()
     n = int(seg_none.mask.sum())
-    assert (seg_rough.mask != seg_all.mask).sum() <= 5e-3 * n  # 0.3 % here: the estimated mean and deviation
+    assert (seg_rough.mask != seg_all.mask).sum() <= 5e-3 * n  # 0.13 % here: the estimated mean and deviation
     assert seg_rough.mask.sum() >= 0.97 * n
     # ... and it took the screened path: under half of the points were tested.
     flat = np.flatnonzero(seg_none.mask.ravel())
