@@ -53,6 +53,8 @@ META_FILE = "heatmap.json"
 WEIGHTS_FILE = "heatmap.safetensors"
 REQUIRED = ("task", "model", "heatmap", "normalization", "weights")
 HEAD = "heatmap"
+# HeatmapConfig.best_of per task, where it was measured on unseen seeds against n draws (decision 0097).
+BEST_OF = {"rope": 32}
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,11 @@ class HeatmapConfig:
     centre alone, added once to the pooled feature, left the per-point scores blind to it (decision
     0092). Needs a model that conditions on the centre and does not turn the cloud (``for_task`` sets it
     where the task's target does not move with the object).
+    best_of: where no reward chooses (the ``heatmap`` method, rule "first"), the head draws this many
+    proposals (n if more) at ``best_of_temperature`` and offers the n most likely (0: n draws at
+    ``temperature``, as every scored use does). Its own likelihood then chooses among more of its own
+    samples from the learned distribution, which on the rope beats n draws concentrated on one mode at
+    temperature 0.1 (decision 0097). ``for_task`` sets it where it was measured to help.
     """
 
     hidden: int = 128
@@ -86,6 +93,8 @@ class HeatmapConfig:
     max_refine_m: float = 0.03
     second: str = "mixture"
     world_xy: bool = False
+    best_of: int = 0
+    best_of_temperature: float = 1.0
 
     @classmethod
     def for_task(cls, task: TaskSpec, **overrides) -> HeatmapConfig:
@@ -93,10 +102,11 @@ class HeatmapConfig:
         table-frame positions where the target is fixed on the table. The fling's proposals draw from the
         learned distribution itself (temperature 1): at 0.1 its N grasp pairs were one pair, and where that
         pair could not be executed no candidate could (39 % of the T-shirt's steps; 0.7 % at 1, decision
-        0093)."""
+        0093). ``best_of`` from ``BEST_OF``."""
         fling = not task.primitive.ordered
         return cls(**{"second": "points" if fling else "mixture", "world_xy": task.align == "none",
-                      **({"temperature": 1.0} if fling else {}), **overrides})
+                      **({"temperature": 1.0} if fling else {}), "best_of": BEST_OF.get(task.name, 0),
+                      **overrides})
 
     def __post_init__(self) -> None:
         if self.mixtures < 1 or self.hidden < 1:
@@ -107,8 +117,11 @@ class HeatmapConfig:
             raise ConfigError(f"max_refine_m must be >= 0, got {self.max_refine_m}")
         if self.second not in ("mixture", "points"):
             raise ConfigError(f"second must be 'mixture' or 'points', got {self.second!r}")
-        if not self.temperature > 0:
-            raise ConfigError(f"temperature must be > 0, got {self.temperature}")
+        if not (self.temperature > 0 and self.best_of_temperature > 0):
+            raise ConfigError(f"temperature and best_of_temperature must be > 0, got {self.temperature}, "
+                              f"{self.best_of_temperature}")
+        if self.best_of < 0:
+            raise ConfigError(f"best_of must be >= 0 (0: off), got {self.best_of}")
 
 
 class HeatmapNet(nn.Module):
@@ -290,11 +303,13 @@ class HeatmapPolicy:
         return EncodedState(ctx=self.net.encoder(xyz), frame=frame, centre=centre, xyz=xyz)
 
     @torch.no_grad()
-    def sample_state(self, state: EncodedState, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """(normalised actions (n, 2, 3), joint log-likelihoods (n,)), most likely first."""
+    def sample_state(self, state: EncodedState, n: int, seed: int, *,
+                     temperature: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(normalised actions (n, 2, 3), joint log-likelihoods (n,)), most likely first; drawn at
+        ``temperature`` (None: ``self.temperature``)."""
         gen = torch.Generator().manual_seed(int(seed))
         glob, hid = self.features(state)
-        tau = self.temperature
+        tau = self.temperature if temperature is None else float(temperature)
         logp = torch.log_softmax(self.net.logit(hid)[0, :, 0], dim=-1).cpu()
         idx = torch.multinomial(torch.softmax(logp / tau, dim=-1), n, replacement=True, generator=gen)
         at = idx.to(self.device)
@@ -342,10 +357,18 @@ class HeatmapPolicy:
                              self.sigma)
         return (-sum(terms.values()))[0].cpu().numpy().astype(np.float32)
 
-    def propose_state(self, state: EncodedState, n: int, seed: int) -> Candidates:
+    def propose_state(self, state: EncodedState, n: int, seed: int, *, best_of: bool = False) -> Candidates:
+        """``n`` candidates, most likely first. ``best_of`` (where nothing else will choose among them):
+        the n most likely of max(n, the config's ``best_of``) draws at its ``best_of_temperature``;
+        without it, or where the config's ``best_of`` is 0, n draws at ``self.temperature``."""
         if n < 1:
             raise ConfigError(f"n must be at least 1, got {n}")
-        acts, _ = self.sample_state(state, n, seed)
+        pool = self.heatmap_config.best_of
+        if best_of and pool > 0:
+            acts = self.sample_state(state, max(n, pool), seed,
+                                     temperature=self.heatmap_config.best_of_temperature)[0][:n]
+        else:
+            acts, _ = self.sample_state(state, n, seed)
         world = self.task.clip_to_workspace(state.frame.to_world(acts))
         return Candidates(points=world, primitive=self.task.primitive, task=self.task.name, model_id=self.model_id,
                           seed=int(seed), steps=0, eta=0.0)

@@ -94,6 +94,16 @@ class Method:
     def name(self) -> str:
         return self.spec.name
 
+    def proposal_note(self, n: int) -> str:
+        """How this method draws its ``n`` candidates, in words (the console's preamble says it)."""
+        p = self.proposer
+        if getattr(p, "head", None) == "heatmap":
+            cfg = p.heatmap_config  # type: ignore[attr-defined]
+            if self.rule == "first" and cfg.best_of > 0:
+                return f"the {n} most likely of {max(n, cfg.best_of)} draws at temperature {cfg.best_of_temperature:g}"
+            return f"{n} draws at temperature {p.temperature:g}"  # type: ignore[attr-defined]
+        return f"{n} samples of {self.steps or p.diffusion_config.inference_steps} denoising steps"
+
     def propose_and_score(self, cloud, n: int = 8, seed: int | None = None) -> Scored:
         """Propose ``n`` candidates and score them (if the method scores); the rule's order of trial.
         One seed drives proposal, scoring and the order (drawn and recorded when None). The scorer
@@ -104,7 +114,8 @@ class Method:
         ahead = (self.scorer.prefetch(cloud, seed, have=self.proposer.model_id)
                  if isinstance(self.scorer, Prefetching) else None)
         state = self.proposer.encode(cloud, seed)
-        cands = propose_encoded(self.proposer, state, n, seed, steps=self.steps, eta=self.eta)
+        cands = propose_encoded(self.proposer, state, n, seed, steps=self.steps, eta=self.eta,
+                                best_of=self.rule == "first")
         encoded = {self.proposer.model_id: state} | (ahead.result() if ahead is not None else {})
         t1 = time.perf_counter()
         rewards = None
@@ -142,13 +153,15 @@ class Scored:
 
 
 def propose_encoded(policy: DiffusionPolicy, state: EncodedState, n: int, seed: int, *, steps: int | None = None,
-                    eta: float | None = None) -> Candidates:
+                    eta: float | None = None, best_of: bool = False) -> Candidates:
     """``policy.propose(cloud, n, seed)`` from ``state = policy.encode(cloud, seed)`` (bit for bit the
-    same candidates; tested), so the scorer can reuse the proposer's encoding of the cloud."""
+    same candidates; tested), so the scorer can reuse the proposer's encoding of the cloud. ``best_of``:
+    nothing but the proposal order will choose (rule "first"), so a heatmap head may offer the most likely
+    of more draws (``HeatmapConfig.best_of``); a diffusion policy ignores it."""
     if n < 1:
         raise ConfigError(f"n must be at least 1, got {n}")
     if getattr(policy, "head", None) == "heatmap":  # another stage-1 head, its own sampler (policy.heatmap)
-        return policy.propose_state(state, n, seed)  # type: ignore[attr-defined]
+        return policy.propose_state(state, n, seed, best_of=best_of)  # type: ignore[attr-defined]
     steps = policy.diffusion_config.inference_steps if steps is None else int(steps)
     eta = policy.diffusion_config.eta if eta is None else float(eta)
     gen = torch.Generator().manual_seed(int(seed))

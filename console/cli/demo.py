@@ -139,7 +139,8 @@ def _headless(args: argparse.Namespace, task, method, store) -> int:
     if args.steps is not None and args.steps < 1:
         raise UsageError(f"--steps must be >= 1, got {args.steps}")
     console.print(f"[bold]demo[/]: {task.name} on the simulated cell, method [bold]{method.name}[/] "
-                  f"({', '.join(f'{r} {i}' for r, i in method.identities.items())}), N = {args.candidates}; "
+                  f"({', '.join(f'{r} {i}' for r, i in method.identities.items())}), N = {args.candidates} "
+                  f"({method.proposal_note(args.candidates)}); "
                   "no terminal or --headless, so RAS decides every step")
     pics = args.out / task.name
     rows: list[tuple] = []

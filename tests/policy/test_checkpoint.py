@@ -225,6 +225,7 @@ def test_shipped_checkpoints_still_load_with_their_recorded_identity():
 
 
 def test_shipped_heatmap_checkpoints_load_and_the_dpo_names_its_reference():
+    from policy.heatmap import BEST_OF
     from policy.shipped import shipped_checkpoints, shipped_methods
 
     for task in ("tshirt", "rope", "granular"):
@@ -237,6 +238,7 @@ def test_shipped_heatmap_checkpoints_load_and_the_dpo_names_its_reference():
             assert pol.head == "heatmap" and pol.model_id == json.loads((dirs[r] / "heatmap.json").read_text())["model_id"]
         if "heatmap-dpo" in pols:
             assert pols["heatmap-dpo"].checkpoint_meta["training"]["sl_model_id"] == pols["heatmap"].model_id
+        assert pols["heatmap"].heatmap_config.best_of == BEST_OF.get(task, 0)  # what was measured for the task
 
 
 def test_shipping_a_heatmap_head_alone_removes_a_dpo_finetune_of_another_head(tmp_path, monkeypatch):

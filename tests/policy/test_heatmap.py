@@ -70,6 +70,31 @@ def test_loads_through_load_policy_and_proposes_through_method_sl(states, traine
         build_method("deformpam", {"sl": trained[1], "dpo": trained[1]}, device="cpu")
 
 
+def test_where_nothing_else_chooses_the_head_offers_the_most_likely_of_its_best_of_draws(states, trained):
+    """Decision 0097: method ``heatmap`` (rule "first") executes the most likely of 32 draws at temperature 1
+    on the rope; a scored use (heatmap-pam, a ranking) keeps its N draws at the head's own temperature."""
+    policy = load_policy(trained[1], device="cpu")
+    cfg = policy.heatmap_config
+    assert (cfg.best_of, cfg.best_of_temperature, cfg.temperature) == (32, 1.0, 0.1)  # HeatmapConfig.for_task
+    cloud = states[0].points
+    chosen = build_method("heatmap", {"heatmap": trained[1]}, device="cpu").propose_and_score(cloud, 8, seed=5)
+    wide = load_policy(trained[1], device="cpu")
+    wide.temperature = 1.0
+    pool = wide.propose(cloud, n=32, seed=5)
+    assert np.array_equal(chosen.candidates.points, pool.points[:8]) and chosen.order[0] == 0
+    method = build_method("heatmap", {"heatmap": trained[1]}, device="cpu")
+    assert method.proposal_note(8) == "the 8 most likely of 32 draws at temperature 1"
+    scored = build_method("heatmap-pam", {"heatmap": trained[1], "heatmap-dpo": trained[1]}, device="cpu",
+                          check_reference=False).propose_and_score(cloud, 8, seed=5)
+    assert np.array_equal(scored.candidates.points, policy.propose(cloud, n=8, seed=5).points)
+    assert not np.array_equal(scored.candidates.points, chosen.candidates.points)
+    plain = HeatmapPolicy("rope", ModelConfig.preset("tiny", get_task("rope")), HeatmapConfig(best_of=0), device="cpu")
+    state = plain.encode(cloud, 5)
+    assert np.array_equal(plain.propose_state(state, 8, 5, best_of=True).points, plain.propose_state(state, 8, 5).points)
+    with pytest.raises(ConfigError, match="best_of"):
+        HeatmapConfig(best_of=-1)
+
+
 def test_a_tampered_weights_file_is_refused_before_use(trained, tmp_path):
     import shutil
 
