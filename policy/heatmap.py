@@ -17,7 +17,7 @@ U-Net reaches the output), and its first point always lies exactly on the observ
 
 Proposals: N first points drawn from the heatmap, each with the mean of one mixture component drawn from
 its weights, ordered by their joint log-likelihood (so ``sl``'s rule, "first", executes the most likely of
-the N). Checkpoint: ``heatmap.json`` + ``heatmap.safetensors``; ``policy.checkpoint.load_policy`` loads
+the N; or of ``HeatmapConfig.best_of`` draws where that is set, decision 0097). Checkpoint: ``heatmap.json`` + ``heatmap.safetensors``; ``policy.checkpoint.load_policy`` loads
 either kind of stage-1 model from a folder.
 """
 

@@ -133,6 +133,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--temperature", type=float, default=None, metavar="TAU",
                    help="proposals draw from the heatmap's softmax at this temperature (default: the task's, "
                         "HeatmapConfig.for_task: 1 for the fling, whose N grasp pairs must differ, else 0.1)")
+    h.add_argument("--best-of", type=int, default=None, metavar="K",
+                   help="where no reward chooses (method heatmap), offer the most likely of K draws at temperature 1 "
+                        "(0: N draws at --temperature; default: the task's, HeatmapConfig.for_task: 32 on the rope, "
+                        "docs/decisions/0097, else 0)")
     h.add_argument("--mirror", action="store_true",
                    help="also train on every state mirrored about the table's x = 0 (half of the samples), for "
                         "a task unchanged by it: the pile's T, the rope's circle (docs/decisions/0094); refused for the "
@@ -257,7 +261,7 @@ def train_heatmap(args: argparse.Namespace) -> int:
                   f"{len(data.validation)} validation) from {len(data.trials)} trials")
     task = get_task(args.task)
     kw = _given(args, epochs="epochs", lr="lr", batch_size="batch_size")
-    head = HeatmapConfig.for_task(task, **_given(args, temperature="temperature"))
+    head = HeatmapConfig.for_task(task, **_given(args, temperature="temperature", best_of="best_of"))
     model = ModelConfig.preset(args.model, task)
     if args.mirror:
         kw["augment"] = AugmentConfig.for_task(task, model.canonical_yaw, mirror=True)

@@ -42,6 +42,7 @@ def test_collect_train_a_heatmap_head_and_run_it(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     meta = json.loads((ck / "heatmap.json").read_text())
     assert summary["head"] == meta["head"] == "heatmap" and summary["steps"] == 2
+    assert meta["heatmap"]["best_of"] == 32  # the rope's default (decision 0097)
     assert meta["model"]["n_points"] == 256 and not (ck / "policy.json").exists()
     assert main(["run", "--task", "rope", "--mode", "autonomous", "--policy", str(ck), "--headless", "--steps", "1",
                  "--sessions", root, "--json"]) == 0
@@ -64,9 +65,10 @@ def test_collect_train_a_heatmap_head_and_run_it(tmp_path, capsys):
         trained[False]["states_train"] + trained[False]["states_val"] + 2)
     # the rope's circle goes with the rope, so its states may be mirrored; a0 may weigh more than the rest
     assert main(["train", "heatmap", "--task", "rope", "--data", root, "--out", str(tmp_path / "hm-mirror"),
-                 "--epochs", "1", "--model", "tiny", "--mirror", "--a0-weight", "0.5", "--json"]) == 0
+                 "--epochs", "1", "--model", "tiny", "--mirror", "--a0-weight", "0.5", "--best-of", "0", "--json"]) == 0
     config = json.loads(capsys.readouterr().out)["config"]
     assert config["augment"]["mirror_x"] is True and config["a0_weight"] == 0.5
+    assert json.loads((tmp_path / "hm-mirror" / "heatmap.json").read_text())["heatmap"]["best_of"] == 0
 
 
 def test_recorded_frames_become_the_exports_video(tmp_path, capsys):
