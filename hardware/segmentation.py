@@ -271,21 +271,31 @@ class Open3DSegmenter:
             self._raise_if_off()
             raise EmptyFrameError(f"no depth returns inside the workspace of task '{self.task.name}'")
         ci = np.flatnonzero(crop)
-        P, C = world(ci), color[pix[ci]]
+        C = color[pix[ci]]
         match = self.prior.matches(C)
+        # World positions of the crop's points, filled in only where they are used (the points above the
+        # table, from which every later step takes its subsets): the table's pixels, most of the crop,
+        # are never projected while a kept plane holds (issue 16).
+        P = np.empty((len(ci), 3), dtype=np.float32)
 
         # Table plane, checked against the cell's table; height above it per point. The table does not
         # move, so the plane is fitted (RANSAC) once per camera pose and reused while it still holds the
         # share of the crop's points a table needs; otherwise it is fitted again (issue 16: 20-27 ms a frame).
+        # A point's height above a plane is linear in its depth along its pixel's ray, so with a kept
+        # plane it is one multiply-add a point (the slope per pixel cached with the plane).
         key = (frame.intrinsics, frame.camera_to_world.tobytes())
         plane = self._planes.get(key)
+        projected = False
         if plane is not None:
-            height = P @ np.asarray(plane[:3]) + plane[3]
-            if not np.count_nonzero(np.abs(height) < self.plane_threshold) > TABLE_SHARE * len(P):
+            slope, offset = self._height_along_rays(key, plane, rays, origin)
+            height = d[ci] * slope[pix[ci]] + offset
+            if not np.count_nonzero(np.abs(height) < self.plane_threshold) > TABLE_SHARE * len(ci):
                 plane = None
         if plane is None:
+            P[:] = world(ci)
+            projected = True
             plane = self._table_plane(o3d, P, top)
-            height = P @ np.asarray(plane[:3]) + plane[3]
+            height = P @ np.asarray(plane[:3], dtype=np.float32) + np.float32(plane[3])
             if plane != (0.0, 0.0, 1.0, -top):  # only a fitted plane is worth keeping
                 self._planes[key] = plane
         lap("plane")
@@ -295,6 +305,8 @@ class Open3DSegmenter:
             raise EmptyFrameError(f"nothing stands on the table inside the workspace of task '{self.task.name}' "
                                   f"({int(cand.sum())} points above the table plane)")
         cidx = np.flatnonzero(cand)
+        if not projected:
+            P[cidx] = world(ci[cidx])
         labels = self._cluster(o3d, P[cidx])
         lap("cluster")
 
@@ -485,6 +497,15 @@ class Open3DSegmenter:
             self._crop_cache = (near.max(axis=1).astype(np.float32), far.min(axis=1).astype(np.float32))
             self._crop_key = key
         return self._crop_cache
+
+    def _height_along_rays(self, key, plane, rays: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.float32]:
+        """(per pixel the height gained per metre of depth along its ray, the camera's own height) above
+        ``plane``, cached per camera pose and plane: height = depth * slope + offset."""
+        if getattr(self, "_slope_key", None) != (key, plane):
+            n = np.asarray(plane[:3], dtype=np.float32)
+            self._slope_cache = (rays @ n, np.float32(origin @ n + plane[3]))
+            self._slope_key = (key, plane)
+        return self._slope_cache
 
     def _world_rays(self, frame: RGBDFrame) -> np.ndarray:
         """Unit-depth pixel rays (H*W, 3) rotated into the world frame, cached per camera."""
