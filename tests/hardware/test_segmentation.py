@@ -166,6 +166,8 @@ def test_the_table_plane_is_fitted_once_per_camera_pose_and_again_when_it_no_lon
     first = seg.segment(frame)
     second = seg.segment(frame)
     assert len(fits) == 1 and second.plane == first.plane and np.array_equal(second.mask, first.mask)
+    # the kept plane's heights come from depth along each pixel's ray (decision 0098): the same cloud
+    assert np.allclose(np.asarray(second.cloud.points), np.asarray(first.cloud.points), atol=1e-6)
     (key,) = seg._planes
     a, b, c, d = seg._planes[key]
     seg._planes[key] = (a, b, c, d - 0.05)  # a plane 5 cm off the table holds none of its points
@@ -176,6 +178,8 @@ def test_the_table_plane_is_fitted_once_per_camera_pose_and_again_when_it_no_lon
     assert np.allclose(third.plane, first.plane, atol=1e-3)
     assert (third.mask & first.mask).sum() / (third.mask | first.mask).sum() >= 0.99
     assert (third.mask & truth).sum() / (third.mask | truth).sum() >= 0.95
+    fourth = seg.segment(frame)  # the re-fitted plane kept, its own per-pixel slopes
+    assert len(fits) == 2 and np.array_equal(fourth.mask, third.mask)
 
 
 def test_voxel_grouping_matches_the_row_wise_unique_it_replaced():
