@@ -8,9 +8,8 @@ of a crumpled one), through a FakeCamera with distractors and depth noise, as in
 ``segmentation_outliers.py``. ``hardware/segmentation.py`` at ``--base`` is loaded beside the tree's
 module; each frame is segmented by both in turn per repeat, each segmenter kept across the frames of a
 task (so its table plane is fitted once and reused, as in the console's loop; one untimed call first).
-Per task: the median ms of
-every phase and of the whole call for both, their ratio, and how many mask pixels the two decide
-differently (0 where a change is meant to keep the result).
+Per task: the median ms of every phase and of the whole call for both, their ratio, and how many mask
+pixels the two decide differently (0 where a change is meant to keep the result).
 """
 
 from __future__ import annotations

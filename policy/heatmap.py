@@ -17,8 +17,9 @@ U-Net reaches the output), and its first point always lies exactly on the observ
 
 Proposals: N first points drawn from the heatmap, each with the mean of one mixture component drawn from
 its weights, ordered by their joint log-likelihood (so ``sl``'s rule, "first", executes the most likely of
-the N; or of ``HeatmapConfig.best_of`` draws where that is set, decision 0097). Checkpoint: ``heatmap.json`` + ``heatmap.safetensors``; ``policy.checkpoint.load_policy`` loads
-either kind of stage-1 model from a folder.
+the N; or of ``HeatmapConfig.best_of`` draws where that is set, decision 0097). Checkpoint:
+``heatmap.json`` + ``heatmap.safetensors``; ``policy.checkpoint.load_policy`` loads either kind of stage-1
+model from a folder.
 """
 
 from __future__ import annotations
@@ -363,15 +364,22 @@ class HeatmapPolicy:
         without it, or where the config's ``best_of`` is 0, n draws at ``self.temperature``."""
         if n < 1:
             raise ConfigError(f"n must be at least 1, got {n}")
-        pool = self.heatmap_config.best_of
-        if best_of and pool > 0:
-            acts = self.sample_state(state, max(n, pool), seed,
-                                     temperature=self.heatmap_config.best_of_temperature)[0][:n]
-        else:
-            acts, _ = self.sample_state(state, n, seed)
+        draws, tau = self._draws(n, best_of)
+        acts = self.sample_state(state, draws, seed, temperature=tau)[0][:n]
         world = self.task.clip_to_workspace(state.frame.to_world(acts))
         return Candidates(points=world, primitive=self.task.primitive, task=self.task.name, model_id=self.model_id,
                           seed=int(seed), steps=0, eta=0.0)
+
+    def _draws(self, n: int, best_of: bool) -> tuple[int, float]:
+        """(how many proposals to draw, at which temperature) for ``n`` candidates (``propose_state``)."""
+        cfg = self.heatmap_config
+        return (max(n, cfg.best_of), cfg.best_of_temperature) if best_of and cfg.best_of > 0 else (n, self.temperature)
+
+    def describe_proposal(self, n: int, best_of: bool = False) -> str:
+        """How ``propose_state(..., n, ..., best_of=best_of)`` draws its candidates, in words."""
+        draws, tau = self._draws(n, best_of)
+        return f"the {n} most likely of {draws} draws at temperature {tau:g}" if draws > n else \
+            f"{n} draws at temperature {tau:g}"
 
     def propose(self, cloud, n: int = 8, seed: int | None = None, *, steps: int | None = None,
                 eta: float | None = None) -> Candidates:

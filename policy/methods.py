@@ -98,11 +98,13 @@ class Method:
         """How this method draws its ``n`` candidates, in words (the console's preamble says it)."""
         p = self.proposer
         if getattr(p, "head", None) == "heatmap":
-            cfg = p.heatmap_config  # type: ignore[attr-defined]
-            if self.rule == "first" and cfg.best_of > 0:
-                return f"the {n} most likely of {max(n, cfg.best_of)} draws at temperature {cfg.best_of_temperature:g}"
-            return f"{n} draws at temperature {p.temperature:g}"  # type: ignore[attr-defined]
+            return p.describe_proposal(n, best_of=self._best_of)  # type: ignore[attr-defined]
         return f"{n} samples of {self.steps or p.diffusion_config.inference_steps} denoising steps"
+
+    @property
+    def _best_of(self) -> bool:
+        """Nothing but the proposal order chooses (rule "first"): a heatmap head may offer its most likely."""
+        return self.rule == "first"
 
     def propose_and_score(self, cloud, n: int = 8, seed: int | None = None) -> Scored:
         """Propose ``n`` candidates and score them (if the method scores); the rule's order of trial.
@@ -115,7 +117,7 @@ class Method:
                  if isinstance(self.scorer, Prefetching) else None)
         state = self.proposer.encode(cloud, seed)
         cands = propose_encoded(self.proposer, state, n, seed, steps=self.steps, eta=self.eta,
-                                best_of=self.rule == "first")
+                                best_of=self._best_of)
         encoded = {self.proposer.model_id: state} | (ahead.result() if ahead is not None else {})
         t1 = time.perf_counter()
         rewards = None

@@ -77,13 +77,14 @@ def test_where_nothing_else_chooses_the_head_offers_the_most_likely_of_its_best_
     cfg = policy.heatmap_config
     assert (cfg.best_of, cfg.best_of_temperature, cfg.temperature) == (32, 1.0, 0.1)  # HeatmapConfig.for_task
     cloud = states[0].points
-    chosen = build_method("heatmap", {"heatmap": trained[1]}, device="cpu").propose_and_score(cloud, 8, seed=5)
+    method = build_method("heatmap", {"heatmap": trained[1]}, device="cpu")
+    chosen = method.propose_and_score(cloud, 8, seed=5)
     wide = load_policy(trained[1], device="cpu")
     wide.temperature = 1.0
     pool = wide.propose(cloud, n=32, seed=5)
     assert np.array_equal(chosen.candidates.points, pool.points[:8]) and chosen.order[0] == 0
-    method = build_method("heatmap", {"heatmap": trained[1]}, device="cpu")
     assert method.proposal_note(8) == "the 8 most likely of 32 draws at temperature 1"
+    assert policy.describe_proposal(8) == "8 draws at temperature 0.1"
     scored = build_method("heatmap-pam", {"heatmap": trained[1], "heatmap-dpo": trained[1]}, device="cpu",
                           check_reference=False).propose_and_score(cloud, 8, seed=5)
     assert np.array_equal(scored.candidates.points, policy.propose(cloud, n=8, seed=5).points)
