@@ -40,7 +40,7 @@ from hardware.waypoints import Move, WaypointPlan, assign_arms, primitive_waypoi
 
 MAX_JUMP = 0.5  # rad a joint may change per cartesian_step of a straight move
 LINE_COARSE = 0.10  # m between IK solutions solved in sequence along a straight move
-EXACT_CAP = 0.03  # m beyond a limit up to which exact PyBullet distances are asked for
+EXACT_CAP = 0.12  # m beyond a limit up to which exact PyBullet distances are asked for
 LIFT_CLEAR = 0.10  # m: plan_home first lifts a low tool straight up to this height
 _CANNED_SEEDS = (
     (0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.785),
