@@ -15,14 +15,11 @@ how many verdicts differ (accepted or refused, the refusing check, the planned w
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -30,38 +27,23 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from at_revision import module_at, short_commit  # noqa: E402  (beside this script)
+
+from hardware.bench import random_action  # noqa: E402
 from hardware.cell import load_cell  # noqa: E402
 from hardware.primitives import Action  # noqa: E402
 from hardware.safety.checker import SafetyChecker  # noqa: E402
 from hardware.tasks import TASKS  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def load_at(rev: str):
     """``hardware.safety.checker`` as it was at ``rev`` (a module of its own; it imports today's helpers)."""
-    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:hardware/safety/checker.py"], check=True,
-                         capture_output=True, text=True).stdout
-    fd, path = tempfile.mkstemp(suffix=".py", prefix="checker_base_")
-    with os.fdopen(fd, "w") as f:
-        f.write(src)
-    spec = importlib.util.spec_from_file_location("checker_base", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["checker_base"] = mod  # its dataclasses look their module up
-    spec.loader.exec_module(mod)
-    os.unlink(path)
-    return mod
+    return module_at(rev, "hardware/safety/checker.py", "checker_base")
 
 
 def actions(task, n: int, seed: int) -> list[Action]:
     rng = np.random.default_rng(seed)
-    lo, hi = np.array(task.workspace.lo), np.array(task.workspace.hi)
-    out = []
-    for _ in range(n):
-        pts = rng.uniform(lo, hi, (2, 3))
-        pts[:, 2] = rng.uniform(0.0, 0.02, 2)
-        out.append(Action(task.primitive, pts, task.params))
-    return out
+    return [random_action(task, rng) for _ in range(n)]
 
 
 def summary(v) -> tuple:
@@ -121,9 +103,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     base_mod = load_at(args.base)
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.base], check=True,
-                            capture_output=True, text=True).stdout.strip()
-    out = {"base": args.base, "base_commit": commit, "machine": platform.processor() or platform.machine(),
+    out = {"base": args.base, "base_commit": short_commit(args.base), "machine": platform.processor() or platform.machine(),
            "load_average": round(os.getloadavg()[0], 2), "tasks": {}}
     for name in args.task or sorted(TASKS):
         out["tasks"][name] = run_task(name, base_mod, args.actions, args.repeats, args.seed)

@@ -15,36 +15,23 @@ pixels the two decide differently (0 where a change is meant to keep the result)
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import statistics
-import subprocess
-import sys
-import tempfile
-from pathlib import Path
 
 import numpy as np
+from at_revision import module_at  # beside this script
 
 from hardware.segmentation import Open3DSegmenter
 from hardware.sim.camera import FakeCamera
 from hardware.sim.registry import make_cell, make_expert
 
-ROOT = Path(__file__).resolve().parents[1]
 TASKS = {"tshirt": (0, 2, 4), "rope": (0, 6), "granular": (0, 6)}  # expert steps before each frame
 
 
 def load_at(rev: str):
     """``hardware.segmentation`` as it was at ``rev`` (a module of its own; it imports today's helpers)."""
-    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:hardware/segmentation.py"], check=True,
-                         capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp()) / "segmentation_base.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("segmentation_base", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["segmentation_base"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return module_at(rev, "hardware/segmentation.py", "segmentation_base")
 
 
 def frames(task: str, seeds: int):

@@ -22,16 +22,22 @@ from hardware.primitives import Action
 from hardware.tasks import TASKS
 
 
+def random_action(task, rng: np.random.Generator) -> Action:
+    """One of ``task``'s primitives with both points uniform in its workspace, just above the table (some
+    the cell can execute, some not: what the safety benchmarks check)."""
+    lo, hi = np.array(task.workspace.lo), np.array(task.workspace.hi)
+    pts = rng.uniform(lo, hi, (2, 3))
+    pts[:, 2] = rng.uniform(0.0, 0.02, 2)
+    return Action(task.primitive, pts, task.params)
+
+
 def _accepted_actions(checker, task, n: int, seed: int) -> list[Action]:
     rng = np.random.default_rng(seed)
-    lo, hi = np.array(task.workspace.lo), np.array(task.workspace.hi)
     out: list[Action] = []
     for _ in range(50 * n):
         if len(out) >= n:
             break
-        pts = rng.uniform(lo, hi, (2, 3))
-        pts[:, 2] = rng.uniform(0.0, 0.02, 2)
-        a = Action(task.primitive, pts, task.params)
+        a = random_action(task, rng)
         v = checker.check(a)
         if v.ok and not v.planned:
             out.append(a)

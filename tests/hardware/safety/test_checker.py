@@ -253,3 +253,30 @@ def test_an_idle_arm_away_from_home_is_named_and_certified_on_its_way_home(check
     assert plan.tool_arms == ("right",) and set(plan.moving_arms()) == {"left", "right"}
     assert np.allclose(plan.end, w.home)
     assert ch.recheck(plan, max_motion=0.01).violations == ()
+
+
+def test_the_exact_query_radius_changes_how_much_a_check_certifies_never_its_verdict(checkers, monkeypatch):
+    """Decision 0100: below EXACT_CAP a distance is exact, beyond it a lower bound, and a piece closes only on
+    lower bounds, so the cap may change the work (pieces certified), never the verdict or the plan."""
+    import hardware.safety.checker as checker_module
+    from hardware.bench import random_action
+
+    rng = np.random.default_rng(7)
+    cases = [(task, act(task, pts)) for task, pts in ((ROPE, PICK_OK), (TSHIRT, FLING_OK))]
+    cases += [(task, random_action(task, rng)) for task in (ROPE, TSHIRT) for _ in range(3)]
+
+    def outcome(cap: float):
+        monkeypatch.setattr(checker_module, "EXACT_CAP", cap)
+        got, probes = [], 0
+        for task, a in cases:
+            v = checkers(task.name).check(a)
+            got.append((v.ok, v.reasons[0].check if v.reasons else None,
+                        None if v.plan is None else v.plan.positions.tobytes()))
+            probes += v.timings.n_configs
+        return got, probes
+
+    narrow, narrow_probes = outcome(0.03)
+    wide, wide_probes = outcome(0.12)
+    assert wide == narrow
+    assert any(ok for ok, _, _ in wide) and not all(ok for ok, _, _ in wide)  # both kinds of verdict compared
+    assert wide_probes < narrow_probes  # what the wider radius is for: fewer pieces to certify
